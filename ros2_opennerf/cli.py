@@ -54,4 +54,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Under `python -m` this file is also `__main__`; the commands raise the CliError of `ros2_opennerf.cli`.
+    from ros2_opennerf.cli import main as _main
+
+    sys.exit(_main())

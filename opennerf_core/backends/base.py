@@ -78,7 +78,7 @@ class Tracker(ABC):
         match them; frames arrive in order, so a tracker may keep state between calls.
         """
 
-    def reset(self) -> None:
+    def reset(self) -> None:  # noqa: B027 - optional hook, stateless trackers keep the default
         """Forget all tracks (a new scene)."""
 
 

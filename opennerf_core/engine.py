@@ -1,0 +1,521 @@
+"""The engine: one pipeline from posed frames to answers, fed by any frame source (bag replay, the live node).
+
+    engine = Engine(EngineConfig())
+    engine.set_labels(labels)            # annotation labels, for the simulated backend
+    for frame in frames: engine.add_keyframe(frame)
+    engine.train(steps=600)
+    result = engine.query("mug")         # segmented surface points, box, level used
+
+Thread model (the node): ``add_keyframe`` and ``train_step`` take the engine lock; ``snapshot()`` copies what a query
+needs under the lock (milliseconds), and queries then run on the snapshot without it, so a query never pauses
+training for longer than its copy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from opennerf_core.backends.base import Backend2D, make_backend
+from opennerf_core.field import EmbeddingField, FieldConfig, field_from_state, field_state
+from opennerf_core.geometry import (
+    backproject_depth,
+    image_rays,
+    optical_axes_focus,
+    scale_intrinsics,
+    scene_box_from_points,
+)
+from opennerf_core.knowledge import KeyframeKnowledge, KnowledgeBase, KnowledgeConfig, extract_knowledge
+from opennerf_core.outputs import atomic_write_bytes
+from opennerf_core.query import (
+    DEFAULT_NEGATIVES,
+    OrientedBox,
+    QueryConfig,
+    choose_level,
+    decomposition_threshold,
+    oriented_box,
+    pairwise_relevancy,
+)
+from opennerf_core.rendering import estimate_surface, render_rays
+from opennerf_core.surface import SurfaceCloud, splat_points
+from opennerf_core.training import Keyframe, RayStore, Trainer, TrainerConfig
+from opennerf_core.types import Frame, SceneLabels
+
+CHECKPOINT_VERSION = 1
+
+
+@dataclass
+class EngineConfig:
+    """Everything that shapes one pipeline."""
+
+    backend: str = "simulated"
+    """2D backend by name ("simulated", "onnx")."""
+    backend_options: dict = dataclasses.field(default_factory=dict)
+    """Keyword options of the backend factory (e.g. models_dir for "onnx")."""
+    knowledge: KnowledgeConfig = dataclasses.field(default_factory=KnowledgeConfig)
+    """The 2D stage (integration on/off)."""
+    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
+    """The embedding field."""
+    trainer: TrainerConfig = dataclasses.field(default_factory=TrainerConfig)
+    """Optimisation."""
+    query: QueryConfig = dataclasses.field(default_factory=QueryConfig)
+    """Relevancy and decomposition."""
+    device: str = "auto"
+    """"auto" (CUDA when available), "cpu" or "cuda[:N]"."""
+    train_max_width: int = 320
+    """Keyframes wider than this are downscaled for training and the 2D stage's maps."""
+    scene_box: tuple[float, ...] | None = None
+    """Fixed scene box (xmin, ymin, zmin, xmax, ymax, zmax) in the fixed frame; None: bound the first keyframes."""
+    max_depth: float = 20.0
+    """Depth beyond this (metres) is ignored when bounding the scene and building the surface cloud."""
+    focus_radius: float = 0.6
+    """Automatic scene box: when the cameras look at a common point, keep depth within this factor of the median
+    camera distance from it (0: bound all depth)."""
+    cloud_stride: int = 2
+    """Pixel stride when back-projecting keyframe depth into the surface cloud."""
+    eval_chunk: int = 8192
+    """Rays per chunk when rendering a whole view (offline evaluation)."""
+    eval_coarse_samples: int = 128
+    """Density-only samples per ray that locate the surface before the rendering pass (views without depth)."""
+    seed: int = 0
+    """Seed of ray sampling and the backend."""
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} requested but CUDA is not available; use 'auto' or 'cpu'")
+    return dev
+
+
+def resize_frame(frame: Frame, max_width: int) -> Frame:
+    """Downscale a frame (area for RGB, nearest for depth and ids) so that its width is at most ``max_width``."""
+    if frame.width <= max_width:
+        return frame
+    s = max_width / frame.width
+    new_w, new_h = max_width, max(1, int(round(frame.height * s)))
+    from PIL import Image
+
+    rgb = np.asarray(Image.fromarray(frame.rgb).resize((new_w, new_h), Image.BILINEAR))
+    rows = (np.arange(new_h) + 0.5) * frame.height / new_h
+    cols = (np.arange(new_w) + 0.5) * frame.width / new_w
+    ri, ci = rows.astype(int).clip(0, frame.height - 1), cols.astype(int).clip(0, frame.width - 1)
+
+    def nearest(a: np.ndarray | None) -> np.ndarray | None:
+        return None if a is None else np.ascontiguousarray(a[ri][:, ci])
+
+    return dataclasses.replace(
+        frame, rgb=rgb, K=scale_intrinsics(frame.K, new_w / frame.width, new_h / frame.height),
+        depth=nearest(frame.depth), gt_objects=nearest(frame.gt_objects), gt_parts=nearest(frame.gt_parts),
+    )
+
+
+@dataclass
+class QueryResult:
+    """An answer: the segmented surface points and what a planner needs from them."""
+
+    text: str
+    level_used: str
+    threshold: float
+    max_relevancy: float
+    points: np.ndarray
+    """[N, 3] segmented points in the fixed frame"""
+    colors: np.ndarray
+    """[N, 3] uint8"""
+    relevancy: np.ndarray
+    """[N] relevancy of the segmented points"""
+    box: OrientedBox
+    centroid: np.ndarray
+    image: np.ndarray | None = None
+    """[H, W] float32 relevancy of the requested view (NaN where nothing was seen)"""
+    view_rgb: np.ndarray | None = None
+    """[H, W, 3] uint8 colours of the same view"""
+
+
+@dataclass
+class Snapshot:
+    """What queries need, copied from the live engine: surface points with their embedding features and heads."""
+
+    step: int
+    points: np.ndarray  # [P, 3]
+    colors: np.ndarray  # [P, 3] uint8
+    features: np.ndarray  # [P, C]
+    heads: dict[str, tuple[np.ndarray, np.ndarray]]  # level -> (A [D, C], b [D])
+    latest_view: tuple[np.ndarray, np.ndarray, int, int, np.ndarray] | None  # K, c2w, w, h, rgb
+
+    def point_relevancy(self, text: np.ndarray, level: str) -> np.ndarray:
+        """Relevancy of each surface point's embedding e(x) = A f(x) + b with the text embedding [D]."""
+        A, b = self.heads[level]
+        return self.features @ (A.T @ text) + float(b @ text)
+
+
+class Engine:
+    def __init__(self, config: EngineConfig | None = None, backend: Backend2D | None = None) -> None:
+        self.config = config or EngineConfig()
+        self.device = resolve_device(self.config.device)
+        self._backend = backend
+        self.labels = SceneLabels()
+        self.kb = KnowledgeBase(self.config.knowledge)
+        self.store = RayStore(tuple(self.config.field.levels), self.device)
+        self.cloud = SurfaceCloud()
+        self.model: EmbeddingField | None = None
+        self.trainer: Trainer | None = None
+        self.lock = threading.RLock()
+        self._text_cache: dict[str, np.ndarray] = {}
+        self._snapshot: Snapshot | None = None
+        self._latest_view: tuple | None = None
+        self.frames_added = 0
+
+    # --- 2D knowledge ---
+    @property
+    def backend(self) -> Backend2D:
+        if self._backend is None:
+            options = dict(self.config.backend_options)
+            options.setdefault("seed", self.config.seed) if self.config.backend == "simulated" else None
+            self._backend = make_backend(self.config.backend, **options)
+            self._backend.set_labels(self.labels)
+        return self._backend
+
+    def set_labels(self, labels: SceneLabels) -> None:
+        self.labels.merge(labels)
+        if self._backend is not None:
+            self._backend.set_labels(self.labels)
+
+    def add_keyframe(self, frame: Frame) -> KeyframeKnowledge:
+        """Run the 2D stage on a keyframe and add it to the training set (and its depth to the surface cloud)."""
+        frame = resize_frame(frame, self.config.train_max_width)
+        knowledge = extract_knowledge(frame, self.backend, self.kb)
+        with self.lock:
+            self.store.add(Keyframe(frame, knowledge))
+            if frame.depth is not None:
+                self._add_to_cloud(frame, frame.depth)
+            self._latest_view = (frame.K, frame.pose_c2w, frame.width, frame.height, frame.rgb)
+            self.frames_added += 1
+        return knowledge
+
+    def remove_keyframe(self, position: int) -> None:
+        with self.lock:
+            self.store.remove(position)
+
+    def _add_to_cloud(self, frame: Frame, depth: np.ndarray) -> None:
+        d = np.where(depth < self.config.max_depth, depth, 0.0)
+        pts, pix = backproject_depth(d, frame.K, frame.pose_c2w, stride=self.config.cloud_stride)
+        if self.model is not None:
+            box = self.model.aabb.cpu().numpy()
+            inside = np.all((pts >= box[0]) & (pts <= box[1]), axis=1)
+            pts, pix = pts[inside], pix[inside]
+        self.cloud.add(pts, frame.rgb[pix[:, 0], pix[:, 1]], self.cloud_voxel())
+
+    def cloud_voxel(self) -> float:
+        if self.model is not None:
+            return self.model.voxel_size
+        if self.config.scene_box is not None:
+            box = np.asarray(self.config.scene_box, dtype=np.float64).reshape(2, 3)
+            return float((box[1] - box[0]).max()) / self.config.field.resolution
+        return 0.01
+
+    # --- the field ---
+    def scene_box(self) -> np.ndarray:
+        if self.config.scene_box is not None:
+            return np.asarray(self.config.scene_box, dtype=np.float32).reshape(2, 3)
+        pts = []
+        for kf in self.store.keyframes:
+            f = kf.frame
+            if f.depth is not None:
+                d = np.where(f.depth < self.config.max_depth, f.depth, 0.0)
+                pts.append(backproject_depth(d, f.K, f.pose_c2w, stride=4)[0])
+        poses = np.stack([kf.frame.pose_c2w for kf in self.store.keyframes])
+        if pts and sum(len(p) for p in pts) >= 4:
+            pts = np.concatenate(pts)
+            focus = optical_axes_focus(poses)
+            if focus is not None and self.config.focus_radius > 0:
+                # Cameras that look at a common point: bound what lies around it, not the far floor and walls.
+                radius = self.config.focus_radius * float(np.median(np.linalg.norm(poses[:, :3, 3] - focus, axis=1)))
+                near = pts[np.linalg.norm(pts - focus, axis=1) <= radius]
+                if len(near) >= 0.05 * len(pts):
+                    pts = near
+            return scene_box_from_points(pts, margin=0.05)
+        # No depth: bound the cameras and what lies in front of them (they look into the scene).
+        centres = poses[:, :3, 3]
+        ahead = centres + poses[:, :3, 2]
+        return scene_box_from_points(np.concatenate([centres, ahead]), margin=0.1, trim=0.0)
+
+    def ensure_field(self) -> EmbeddingField:
+        with self.lock:
+            if self.model is None:
+                if len(self.store) == 0:
+                    raise RuntimeError("the field is built from keyframes: add at least one first")
+                box = self.scene_box()
+                self.model = self.config.field.setup(box, self.backend.embedding_dim).to(self.device)
+                self.trainer = Trainer(self.model, self.kb, self.store, self.config.trainer, seed=self.config.seed)
+                # Points gathered before the box existed: keep only those inside it.
+                self.cloud.crop(box)
+            return self.model
+
+    def train_step(self) -> dict[str, float]:
+        self.ensure_field()
+        with self.lock:
+            return self.trainer.step()
+
+    @property
+    def step_count(self) -> int:
+        return 0 if self.trainer is None else self.trainer.step_count
+
+    def train(
+        self,
+        steps: int,
+        progress: bool = False,
+        time_budget_s: float | None = None,
+        callback: Callable[[int, dict[str, float]], None] | None = None,
+    ) -> dict[str, float]:
+        """Run ``steps`` optimisation steps (or until ``time_budget_s``), with a progress bar if asked."""
+        self.ensure_field()
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=steps, desc="training", unit="step", dynamic_ncols=True)
+        start = time.monotonic()
+        losses: dict[str, float] = {}
+        try:
+            for i in range(steps):
+                losses = self.train_step()
+                if bar is not None:
+                    bar.update(1)
+                    if i % 10 == 0:
+                        bar.set_postfix(psnr=f"{losses['psnr']:.1f}", embed=f"{losses['embed']:.2e}")
+                if callback is not None:
+                    callback(self.step_count, losses)
+                if time_budget_s is not None and time.monotonic() - start > time_budget_s:
+                    break
+        finally:
+            if bar is not None:
+                bar.close()
+        return losses
+
+    # --- text ---
+    def text_embedding(self, text: str) -> np.ndarray:
+        if text not in self._text_cache:
+            self._text_cache[text] = np.asarray(self.backend.text_encoder.encode_text([text])[0], dtype=np.float32)
+        return self._text_cache[text]
+
+    # --- rendering whole views (offline evaluation; on a CPU this is seconds per view) ---
+    @torch.no_grad()
+    def render_view(self, K: np.ndarray, c2w: np.ndarray, width: int, height: int) -> dict[str, np.ndarray]:
+        """Volume-render a view: rgb [H,W,3] uint8, depth [H,W] (z), opacity [H,W], features [H,W,C]."""
+        model = self.ensure_field()
+        o, d, cos = image_rays(K, c2w, width, height)
+        outs = {"rgb": [], "depth": [], "opacity": [], "features": []}
+        with self.lock:
+            for s in range(0, o.shape[0], self.config.eval_chunk):
+                sl = slice(s, s + self.config.eval_chunk)
+                oc, dc = o[sl].to(self.device), d[sl].to(self.device)
+                # Two passes, as without sensor depth: find the surface from density, then sample around it.
+                surface = estimate_surface(model, oc, dc, self.config.eval_coarse_samples)
+                r = render_rays(model, oc, dc, surface, self.config.trainer.sampling, jitter=False)
+                outs["rgb"].append(r.rgb.cpu())
+                outs["depth"].append((r.depth * cos[sl].to(self.device)).cpu())
+                outs["opacity"].append(r.opacity.cpu())
+                outs["features"].append(r.features.cpu())
+        rgb = (torch.cat(outs["rgb"]).clamp(0, 1) * 255).round().to(torch.uint8).numpy().reshape(height, width, 3)
+        return {
+            "rgb": rgb,
+            "depth": torch.cat(outs["depth"]).numpy().reshape(height, width),
+            "opacity": torch.cat(outs["opacity"]).numpy().reshape(height, width),
+            "features": torch.cat(outs["features"]).numpy().reshape(height, width, -1),
+        }
+
+    def heads(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        model = self.ensure_field()
+        return {
+            lv: (h.weight.detach().cpu().numpy().copy(), h.bias.detach().cpu().numpy().copy())
+            for lv, h in model.embed_heads.items()
+        }
+
+    def view_relevancy(self, rendered: dict[str, np.ndarray], text: str, level: str) -> np.ndarray:
+        """Relevancy image [H, W] of a rendered view at one level (the paper's dot product)."""
+        model = self.ensure_field()
+        t = self.text_embedding(text)
+        with torch.no_grad():
+            A, b = self.heads()[level]
+            bg = model.embed_background[level].detach().cpu().numpy()
+        op = rendered["opacity"]
+        return rendered["features"] @ (A.T @ t) + op * float(b @ t) + (1.0 - op) * float(bg @ t)
+
+    def view_relevancy_auto(self, rendered: dict[str, np.ndarray], text: str) -> tuple[np.ndarray, str]:
+        """Object or part level by the paper's rule (N = part_min_pixels)."""
+        rel_obj = self.view_relevancy(rendered, text, "object")
+        if "part" not in self.config.field.levels:
+            return rel_obj, "object"
+        rel_part = self.view_relevancy(rendered, text, "part")
+        level = choose_level(rel_obj, rel_part, self.config.query.part_min_pixels)
+        return (rel_part if level == "part" else rel_obj), level
+
+    # --- queries on a snapshot (fast: no volume rendering) ---
+    def snapshot(self, max_age_steps: int = 0) -> Snapshot:
+        """A consistent copy of what queries need; reused while training has advanced < ``max_age_steps``."""
+        snap = self._snapshot
+        if snap is not None and self.step_count - snap.step <= max_age_steps:
+            return snap
+        model = self.ensure_field()
+        with self.lock:
+            points, colors = self.cloud.arrays()
+            step = self.step_count
+            with torch.no_grad():
+                feats = []
+                pts_t = torch.from_numpy(points.astype(np.float32)).to(self.device)
+                for s in range(0, len(points), 65536):
+                    feats.append(model.embedding_features(pts_t[s : s + 65536]).cpu())
+                features = torch.cat(feats).numpy() if feats else np.zeros((0, model.config.embed_channels))
+            heads = self.heads()
+            latest = self._latest_view
+        snap = Snapshot(step, points, colors, features, heads, latest)
+        self._snapshot = snap
+        return snap
+
+    def query(
+        self,
+        text: str,
+        level: str = "auto",
+        threshold: float = 0.0,
+        negatives: list[str] | None = None,
+        max_points: int = 0,
+        view: tuple[np.ndarray, np.ndarray, int, int] | None = None,
+        render_image: bool = True,
+        snapshot: Snapshot | None = None,
+    ) -> QueryResult:
+        """Segment the surface points relevant to ``text``; with ``render_image`` also a relevancy image of ``view``
+        (K, c2w, width, height; default: the latest keyframe's) made by splatting the points (no volume rendering)."""
+        text = (text or "").strip()
+        if not text:
+            raise ValueError("query text is empty: expected a phrase such as 'mug'")
+        if len(text) > 500:
+            raise ValueError(f"query text is {len(text)} characters long: expected at most 500")
+        levels = tuple(self.config.field.levels)
+        if level not in ("auto", *levels):
+            raise ValueError(f"query level {level!r}: expected one of auto, {', '.join(levels)}")
+        snap = snapshot or self.snapshot()
+        t = self.text_embedding(text)
+        qc = self.config.query
+        if level == "auto":
+            rel_obj = snap.point_relevancy(t, "object")
+            rel_part = snap.point_relevancy(t, "part") if "part" in levels else None
+            level = choose_level(rel_obj, rel_part, qc.part_min_pixels)
+            rel = rel_part if level == "part" else rel_obj
+        else:
+            rel = snap.point_relevancy(t, level)
+        if qc.mode == "pairwise" or negatives:
+            negs = list(negatives or DEFAULT_NEGATIVES)
+            neg = np.stack([snap.point_relevancy(self.text_embedding(n), level) for n in negs], axis=-1)
+            rel = pairwise_relevancy(rel, neg, qc.pairwise_temperature)
+        thr = decomposition_threshold(rel, qc.relative_threshold, threshold)
+        keep = np.flatnonzero(rel >= thr)
+        if max_points and keep.size > max_points:
+            keep = keep[np.argsort(-rel[keep])[:max_points]]
+        pts, cols, rels = snap.points[keep], snap.colors[keep], rel[keep].astype(np.float32)
+        box = oriented_box(pts)
+        centroid = pts.mean(axis=0) if len(pts) else np.zeros(3)
+        image = view_rgb = None
+        if render_image:
+            if view is None and snap.latest_view is not None:
+                K, c2w, w, h, view_rgb = snap.latest_view
+                view = (K, c2w, w, h)
+            if view is not None:
+                K, c2w, w, h = view
+                image, splat_rgb = splat_points(snap.points, rel, snap.colors, K, c2w, int(w), int(h))
+                if view_rgb is None or view_rgb.shape[:2] != (h, w):
+                    view_rgb = splat_rgb
+        return QueryResult(
+            text=text, level_used=level, threshold=float(thr),
+            max_relevancy=float(rel.max()) if rel.size else float("nan"),
+            points=pts, colors=cols, relevancy=rels, box=box, centroid=centroid, image=image, view_rgb=view_rgb,
+        )
+
+    # --- checkpoints ---
+    def state_dict(self) -> dict:
+        model = self.ensure_field()
+        points, colors = self.cloud.arrays()
+        with self.lock:
+            return {
+                "version": CHECKPOINT_VERSION,
+                "engine_config": _config_to_dict(self.config),
+                "field": field_state(model),
+                "knowledge": self.kb.state_dict(),
+                "cloud": {"points": points, "colors": colors},
+                "labels": self.labels.to_json(),
+                "step": self.step_count,
+                "latest_view": self._latest_view,
+            }
+
+    def save_checkpoint(self, path: str) -> None:
+        """Write the field, the fused table and the surface cloud atomically (temp file + rename)."""
+        buf = io.BytesIO()
+        torch.save(self.state_dict(), buf)
+        atomic_write_bytes(path, buf.getvalue())
+
+    @classmethod
+    def load_checkpoint(
+        cls, path: str, config_overrides: dict | None = None, backend: Backend2D | None = None
+    ) -> Engine:
+        """Rebuild an engine that answers queries at once (training can continue with new keyframes)."""
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=False)
+        except FileNotFoundError:
+            raise FileNotFoundError(f"checkpoint {path}: no such file") from None
+        except Exception as exc:  # noqa: BLE001 - any unpickling failure means "not a checkpoint"
+            raise ValueError(f"checkpoint {path}: not a ros2-opennerf checkpoint ({exc})") from None
+        if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
+            raise ValueError(f"checkpoint {path}: expected version {CHECKPOINT_VERSION}, got {state.get('version')!r}")
+        config = _config_from_dict(state["engine_config"], config_overrides or {})
+        engine = cls(config, backend=backend)
+        engine.labels = SceneLabels.from_json(state["labels"])
+        engine.kb.load_state_dict(state["knowledge"])
+        engine.model = field_from_state(state["field"], engine.device)
+        engine.trainer = Trainer(engine.model, engine.kb, engine.store, config.trainer, seed=config.seed)
+        engine.trainer.step_count = int(state["step"])
+        engine.trainer._initialised = True
+        engine.cloud.set(state["cloud"]["points"], state["cloud"]["colors"])
+        engine._latest_view = state.get("latest_view")
+        return engine
+
+
+def _config_to_dict(config: EngineConfig) -> dict:
+    return asdict(config)
+
+
+def _config_from_dict(data: dict, overrides: dict) -> EngineConfig:
+    from opennerf_core.rendering import SamplingConfig
+
+    d = {**data, **overrides}
+    trainer = dict(d.get("trainer", {}))
+    trainer["sampling"] = SamplingConfig(**trainer.get("sampling", {}))
+    fcfg = dict(d.get("field", {}))
+    fcfg["levels"] = tuple(fcfg.get("levels", FieldConfig().levels))
+    kcfg = dict(d.get("knowledge", {}))
+    kcfg["levels"] = tuple(kcfg.get("levels", KnowledgeConfig().levels))
+    return EngineConfig(
+        backend=d.get("backend", "simulated"),
+        backend_options=dict(d.get("backend_options", {})),
+        knowledge=KnowledgeConfig(**kcfg),
+        field=FieldConfig(**fcfg),
+        trainer=TrainerConfig(**trainer),
+        query=QueryConfig(**d.get("query", {})),
+        device=d.get("device", "auto"),
+        train_max_width=d.get("train_max_width", 320),
+        scene_box=tuple(d["scene_box"]) if d.get("scene_box") else None,
+        max_depth=d.get("max_depth", 20.0),
+        focus_radius=d.get("focus_radius", 0.6),
+        cloud_stride=d.get("cloud_stride", 2),
+        eval_chunk=d.get("eval_chunk", 8192),
+        eval_coarse_samples=d.get("eval_coarse_samples", 128),
+        seed=d.get("seed", 0),
+    )

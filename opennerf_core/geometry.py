@@ -1,0 +1,135 @@
+"""Pinhole camera geometry in the optical convention (x right, y down, z forward): rays, back-projection,
+projection, scene boxes and voxel down-sampling."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+
+def pixel_rays(K: Tensor, c2w: Tensor, u: Tensor, v: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Rays through pixel centres.
+
+    K [B, 3, 3] or [3, 3], c2w [B, 4, 4] or [4, 4] (per ray or shared), u, v [B] pixel columns/rows (integers or
+    floats; +0.5 is added for the centre). Returns origins [B, 3], unit directions [B, 3] and ``cos`` [B], the cosine
+    between each ray and the optical axis (z-depth = t * cos).
+    """
+    if K.dim() == 2:
+        K = K.expand(u.shape[0], 3, 3)
+    if c2w.dim() == 2:
+        c2w = c2w.expand(u.shape[0], 4, 4)
+    x = (u.to(K.dtype) + 0.5 - K[:, 0, 2]) / K[:, 0, 0]
+    y = (v.to(K.dtype) + 0.5 - K[:, 1, 2]) / K[:, 1, 1]
+    d_cam = torch.stack([x, y, torch.ones_like(x)], dim=-1)  # [B, 3]
+    d_cam = d_cam / d_cam.norm(dim=-1, keepdim=True)
+    dirs = torch.einsum("bij,bj->bi", c2w[:, :3, :3], d_cam)
+    return c2w[:, :3, 3], dirs, d_cam[:, 2]
+
+
+def image_rays(K: np.ndarray, c2w: np.ndarray, width: int, height: int) -> tuple[Tensor, Tensor, Tensor]:
+    """All rays of a width x height image, row-major: origins, directions [H*W, 3], cos [H*W]."""
+    v, u = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
+    Kt = torch.as_tensor(K, dtype=torch.float32)
+    Tt = torch.as_tensor(c2w, dtype=torch.float32)
+    return pixel_rays(Kt, Tt, u.reshape(-1), v.reshape(-1))
+
+
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Intrinsics of the same camera resampled by (sx, sy) (pixel-centre convention)."""
+    out = np.array(K, dtype=np.float64, copy=True)
+    out[0, 0] *= sx
+    out[0, 2] = (out[0, 2]) * sx
+    out[1, 1] *= sy
+    out[1, 2] = (out[1, 2]) * sy
+    return out
+
+
+def backproject_depth(
+    depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, stride: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
+    """Depth [H, W] (z, metres; 0/NaN invalid) -> world points [N, 3] and their (row, col) [N, 2] pixel indices."""
+    rows = np.arange(0, depth.shape[0], stride)
+    cols = np.arange(0, depth.shape[1], stride)
+    vv, uu = np.meshgrid(rows, cols, indexing="ij")
+    z = depth[vv, uu].astype(np.float64)
+    ok = np.isfinite(z) & (z > 0)
+    vv, uu, z = vv[ok], uu[ok], z[ok]
+    x = (uu + 0.5 - K[0, 2]) / K[0, 0] * z
+    y = (vv + 0.5 - K[1, 2]) / K[1, 1] * z
+    cam = np.stack([x, y, z], axis=-1)
+    world = cam @ c2w[:3, :3].T + c2w[:3, 3]
+    return world, np.stack([vv, uu], axis=-1)
+
+
+def project_points(
+    points: np.ndarray, K: np.ndarray, c2w: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World points [N, 3] -> pixel (u, v) [N, 2] floats, z-depth [N], and in-front mask [N]."""
+    w2c = np.linalg.inv(c2w)
+    cam = points @ w2c[:3, :3].T + w2c[:3, 3]
+    z = cam[:, 2]
+    front = z > 1e-6
+    zs = np.where(front, z, 1.0)
+    u = cam[:, 0] / zs * K[0, 0] + K[0, 2]
+    v = cam[:, 1] / zs * K[1, 1] + K[1, 2]
+    return np.stack([u, v], axis=-1), z, front
+
+
+def scene_box_from_points(points: np.ndarray, margin: float = 0.1, trim: float = 0.5) -> np.ndarray:
+    """Axis-aligned box [2, 3] around the points, ignoring the ``trim`` percent outliers at each end, padded by
+    ``margin`` of its size."""
+    if points.shape[0] < 4:
+        raise ValueError(f"need at least 4 points to bound the scene, got {points.shape[0]}")
+    lo = np.percentile(points, trim, axis=0)
+    hi = np.percentile(points, 100.0 - trim, axis=0)
+    pad = (hi - lo).max() * margin
+    return np.stack([lo - pad, hi + pad]).astype(np.float32)
+
+
+def voxel_downsample(points: np.ndarray, voxel: float, *attrs: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Average points (and per-point attributes) that fall in the same voxel. Returns (points, *attrs)."""
+    if points.shape[0] == 0:
+        return (points, *attrs)
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    out = []
+    for arr in (points, *attrs):
+        flat = arr.reshape(arr.shape[0], -1).astype(np.float64)
+        acc = np.zeros((counts.shape[0], flat.shape[1]))
+        np.add.at(acc, inverse, flat)
+        acc /= counts[:, None]
+        out.append(acc.reshape((counts.shape[0], *arr.shape[1:])).astype(arr.dtype))
+    return tuple(out)
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    """Angle in radians of a 3x3 rotation."""
+    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def optical_axes_focus(poses_c2w: np.ndarray, min_angle_deg: float = 10.0) -> np.ndarray | None:
+    """The point nearest (least squares) to all cameras' optical axes, or None when the axes are nearly parallel
+    (a camera moving straight ahead has no common focus)."""
+    if len(poses_c2w) < 2:
+        return None
+    origins = poses_c2w[:, :3, 3]
+    axes = poses_c2w[:, :3, 2] / np.linalg.norm(poses_c2w[:, :3, 2], axis=1, keepdims=True)
+    spread = np.degrees(np.arccos(np.clip(np.min(axes @ axes.mean(axis=0) / np.linalg.norm(axes.mean(axis=0))),
+                                          -1, 1)))
+    if spread < min_angle_deg:
+        return None
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for o, d in zip(origins, axes):
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ o
+    if np.linalg.cond(A) > 1e6:
+        return None
+    focus = np.linalg.solve(A, b)
+    # The focus must lie in front of most cameras.
+    if np.mean(np.einsum("ij,ij->i", focus - origins, axes) > 0) < 0.8:
+        return None
+    return focus

@@ -1,0 +1,149 @@
+"""The 2D stage of one keyframe: proposals -> masks -> tracking -> majority vote -> crop embeddings -> fusion, and
+the per-pixel maps that the field distils.
+
+Maps hold *rows* of a per-level embedding table rather than painted D-dimensional images: a keyframe costs
+``H x W`` integers per level, and when later views update an object's fused embedding every keyframe that shows it
+sees the new value at once (fusion is incremental by nature: the table keeps running sums).
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from opennerf_core.backends.base import Backend2D
+from opennerf_core.fusion import FusedTable
+from opennerf_core.tracking import majority_vote_ids
+from opennerf_core.types import LEVELS, Frame
+
+UNTRACKED_KEY_BASE = 1 << 40
+"""Table keys for masks that do not join a track (no integration, or no tracked id): never a tracker id."""
+
+
+@dataclass
+class KnowledgeConfig:
+    """How the 2D stage turns proposals into per-pixel knowledge."""
+
+    integration: bool = True
+    """Fuse the embeddings of one tracked object across views (the paper). False: each mask keeps its own embedding
+    ("without integration" in the paper's ablation)."""
+    levels: tuple[str, ...] = LEVELS
+    """Granularities to propose at."""
+    min_mask_pixels: int = 16
+    """Masks smaller than this are ignored."""
+    background_dtype: str = "float16"
+    """Storage of the per-pixel background features."""
+
+
+@dataclass
+class KeyframeKnowledge:
+    """What the 2D stage learnt about one keyframe."""
+
+    frame_index: int
+    rows: dict[str, np.ndarray]
+    """level -> [H, W] int32 row of that level's table (0 = no mask covers the pixel)"""
+    background: np.ndarray
+    """[h, w, D] per-pixel (background level) features on a coarse grid"""
+    num_masks: dict[str, int] = field(default_factory=dict)
+    track_ids: dict[str, np.ndarray] = field(default_factory=dict)
+    """level -> [K] track id each kept mask voted for (0: untracked)"""
+
+
+class KnowledgeBase:
+    """The fused table plus the row allocation shared by all keyframes (thread-safe)."""
+
+    def __init__(self, config: KnowledgeConfig) -> None:
+        self.config = config
+        self.table = FusedTable()
+        self._rows: dict[str, dict[int, int]] = {lv: {} for lv in config.levels}
+        self._keys: dict[str, list[int]] = {lv: [0] for lv in config.levels}  # row -> key; row 0 unused
+        self._next_untracked = UNTRACKED_KEY_BASE
+        self._lock = threading.Lock()
+
+    def row_for(self, level: str, key: int) -> int:
+        with self._lock:
+            rows = self._rows[level]
+            if key not in rows:
+                rows[key] = len(self._keys[level])
+                self._keys[level].append(key)
+            return rows[key]
+
+    def fresh_key(self) -> int:
+        with self._lock:
+            self._next_untracked += 1
+            return self._next_untracked
+
+    def num_rows(self, level: str) -> int:
+        return len(self._keys[level])
+
+    def dense_table(self, level: str, dim: int) -> np.ndarray:
+        """[rows, D] fused embeddings in row order (row 0 and empty rows are zero)."""
+        with self._lock:
+            keys = list(self._keys[level])
+        out = np.zeros((len(keys), dim), dtype=np.float32)
+        ids, emb = self.table.table(level)
+        if len(ids):
+            lookup = {int(k): i for i, k in enumerate(ids)}
+            for row, key in enumerate(keys):
+                i = lookup.get(key)
+                if i is not None:
+                    out[row] = emb[i]
+        return out
+
+    def tracked_objects(self) -> int:
+        """Number of fused entries at the object level."""
+        ids, _ = self.table.table("object") if "object" in self.config.levels else ([], None)
+        return len(ids)
+
+    def state_dict(self) -> dict:
+        return {
+            "table": self.table.state_dict(),
+            "keys": {lv: list(map(int, ks)) for lv, ks in self._keys.items()},
+            "next_untracked": int(self._next_untracked),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.table = FusedTable.from_state_dict(state["table"])
+        self._keys = {lv: list(ks) for lv, ks in state["keys"].items()}
+        self._rows = {lv: {k: i for i, k in enumerate(ks) if i > 0} for lv, ks in self._keys.items()}
+        self._next_untracked = int(state["next_untracked"])
+
+
+def extract_knowledge(frame: Frame, backend: Backend2D, kb: KnowledgeBase) -> KeyframeKnowledge:
+    """Run the 2D stage on one frame (frames must arrive in order: trackers keep state)."""
+    cfg = kb.config
+    rows: dict[str, np.ndarray] = {}
+    num_masks: dict[str, int] = {}
+    votes: dict[str, np.ndarray] = {}
+    h, w = frame.height, frame.width
+    for level in cfg.levels:
+        boxes = np.asarray(backend.proposer.propose(frame, level), dtype=np.float32).reshape(-1, 4)
+        masks = np.asarray(backend.masks.segment(frame, boxes), dtype=bool).reshape(-1, h, w) if len(boxes) else (
+            np.zeros((0, h, w), dtype=bool)
+        )
+        areas = masks.reshape(masks.shape[0], -1).sum(axis=1)
+        keep = areas >= cfg.min_mask_pixels
+        masks, areas = masks[keep], areas[keep]
+        embeddings = (
+            np.asarray(backend.image_encoder.encode_masks(frame, masks), dtype=np.float32)
+            if len(masks)
+            else np.zeros((0, backend.embedding_dim), dtype=np.float32)
+        )
+        ids_image = backend.tracker.track(frame, level, masks, embeddings)
+        track_ids = majority_vote_ids(masks, ids_image) if len(masks) else np.zeros(0, dtype=np.int64)
+        keys = np.empty(len(masks), dtype=np.int64)
+        for k, tid in enumerate(track_ids):
+            keys[k] = int(tid) if (cfg.integration and tid > 0) else kb.fresh_key()
+        if len(masks):
+            kb.table.add(level, keys, embeddings)
+        level_rows = np.zeros((h, w), dtype=np.int32)
+        # Large masks first so that smaller ones (nearer, or finer) stay visible on top.
+        for k in np.argsort(-areas, kind="stable"):
+            level_rows[masks[k]] = kb.row_for(level, int(keys[k]))
+        rows[level] = level_rows
+        num_masks[level] = int(len(masks))
+        votes[level] = track_ids
+    background = np.asarray(backend.pixel_features.extract(frame), dtype=cfg.background_dtype)
+    return KeyframeKnowledge(frame.index, rows, background, num_masks, votes)

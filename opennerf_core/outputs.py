@@ -1,0 +1,113 @@
+"""Results a person looks at: relevancy heat maps and overlays (PNG), segmented clouds (PLY), written atomically."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+# Anchor colours of a perceptual "turbo"-like map, interpolated linearly.
+_HEAT = np.array(
+    [[48, 18, 59], [70, 107, 227], [40, 187, 236], [49, 241, 153], [163, 253, 61], [237, 208, 58], [251, 128, 34],
+     [207, 43, 3], [122, 4, 3]], dtype=np.float64
+)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write to a temporary file beside ``path`` and rename it over: readers never see a partial file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def heatmap(values: np.ndarray, vmin: float | None = None, vmax: float | None = None) -> np.ndarray:
+    """[H, W] float -> [H, W, 3] uint8 heat map (NaN -> black)."""
+    v = np.asarray(values, dtype=np.float64)
+    finite = np.isfinite(v)
+    lo = float(np.min(v[finite])) if vmin is None and finite.any() else (vmin or 0.0)
+    hi = float(np.max(v[finite])) if vmax is None and finite.any() else (vmax if vmax is not None else 1.0)
+    x = np.clip((np.where(finite, v, lo) - lo) / max(hi - lo, 1e-12), 0.0, 1.0) * (len(_HEAT) - 1)
+    i0 = np.floor(x).astype(int).clip(0, len(_HEAT) - 2)
+    frac = (x - i0)[..., None]
+    rgb = _HEAT[i0] * (1 - frac) + _HEAT[i0 + 1] * frac
+    rgb[~finite] = 0
+    return rgb.astype(np.uint8)
+
+
+def overlay(rgb: np.ndarray, values: np.ndarray, threshold: float | None = None, alpha: float = 0.6) -> np.ndarray:
+    """Blend a heat map over the image where relevancy exceeds ``threshold`` (all pixels when None)."""
+    heat = heatmap(values).astype(np.float64)
+    base = np.asarray(rgb, dtype=np.float64)
+    if base.shape[:2] != heat.shape[:2]:
+        raise ValueError(f"overlay: image {base.shape[:2]} and relevancy {heat.shape[:2]} differ in size")
+    mask = np.ones(values.shape, bool) if threshold is None else (np.nan_to_num(values, nan=-np.inf) >= threshold)
+    out = base.copy()
+    out[mask] = (1 - alpha) * base[mask] + alpha * heat[mask]
+    return out.clip(0, 255).astype(np.uint8)
+
+
+def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(image)).save(buf, format="PNG")
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def write_ply(path: str | os.PathLike, xyz: np.ndarray, rgb: np.ndarray, relevancy: np.ndarray) -> None:
+    """Binary little-endian PLY with x, y, z (float32), red, green, blue (uint8) and relevancy (float32)."""
+    n = int(xyz.shape[0])
+    dtype = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
+                      ("relevancy", "<f4")])
+    data = np.empty(n, dtype=dtype)
+    data["x"], data["y"], data["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    rgb = np.asarray(rgb).reshape(n, 3)
+    data["red"], data["green"], data["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    data["relevancy"] = np.asarray(relevancy, dtype=np.float32).reshape(n)
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment ros2-opennerf segmented cloud\n"
+        f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nproperty float relevancy\nend_header\n"
+    )
+    atomic_write_bytes(path, header.encode("ascii") + data.tobytes())
+
+
+def read_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Read back what :func:`write_ply` writes."""
+    raw = Path(path).read_bytes()
+    end = raw.index(b"end_header\n") + len(b"end_header\n")
+    header = raw[:end].decode("ascii").splitlines()
+    n = int(next(line.split()[2] for line in header if line.startswith("element vertex")))
+    dtype = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
+                      ("relevancy", "<f4")])
+    data = np.frombuffer(raw[end:], dtype=dtype, count=n)
+    return {
+        "xyz": np.stack([data["x"], data["y"], data["z"]], axis=-1),
+        "rgb": np.stack([data["red"], data["green"], data["blue"]], axis=-1),
+        "relevancy": data["relevancy"].copy(),
+    }
+
+
+def write_json(path: str | os.PathLike, obj: object) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode())
+
+
+def safe_name(text: str) -> str:
+    """A file-name-safe slug of a query."""
+    slug = "".join(c if c.isalnum() else "_" for c in text.strip().lower()).strip("_")
+    return slug[:60] or "query"

@@ -1,0 +1,102 @@
+"""The scene's surface as a voxel-averaged point cloud (from keyframe depth), and z-buffered splatting of per-point
+values into a view: queries read the field at these points instead of volume-rendering images."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+from opennerf_core.geometry import project_points
+
+
+class SurfaceCloud:
+    """Incremental voxel-averaged points with colours (thread-safe)."""
+
+    def __init__(self) -> None:
+        self._points = np.zeros((0, 3), dtype=np.float64)
+        self._colors = np.zeros((0, 3), dtype=np.float64)
+        self._counts = np.zeros(0, dtype=np.int64)
+        self._voxel: float | None = None
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return int(self._points.shape[0])
+
+    def add(self, points: np.ndarray, colors: np.ndarray, voxel: float) -> None:
+        """Merge new points [N, 3] with colours [N, 3] (uint8) into the cloud at voxel size ``voxel``."""
+        if points.shape[0] == 0:
+            return
+        with self._lock:
+            if self._voxel is None:
+                self._voxel = float(voxel)
+            pts = np.concatenate([self._points, points.astype(np.float64)])
+            cols = np.concatenate([self._colors, colors.astype(np.float64)])
+            w = np.concatenate([self._counts, np.ones(points.shape[0], dtype=np.int64)])
+            keys = np.floor(pts / self._voxel).astype(np.int64)
+            _, inverse = np.unique(keys, axis=0, return_inverse=True)
+            inverse = inverse.reshape(-1)
+            m = int(inverse.max()) + 1
+            counts = np.bincount(inverse, weights=w, minlength=m)
+            sp = np.stack([np.bincount(inverse, weights=pts[:, i] * w, minlength=m) for i in range(3)], 1)
+            sc = np.stack([np.bincount(inverse, weights=cols[:, i] * w, minlength=m) for i in range(3)], 1)
+            self._points = sp / counts[:, None]
+            self._colors = sc / counts[:, None]
+            self._counts = counts.astype(np.int64)
+
+    def crop(self, box: np.ndarray) -> None:
+        with self._lock:
+            inside = np.all((self._points >= box[0]) & (self._points <= box[1]), axis=1)
+            self._points, self._colors, self._counts = self._points[inside], self._colors[inside], self._counts[inside]
+
+    def set(self, points: np.ndarray, colors: np.ndarray) -> None:
+        with self._lock:
+            self._points = np.asarray(points, dtype=np.float64)
+            self._colors = np.asarray(colors, dtype=np.float64)
+            self._counts = np.ones(len(self._points), dtype=np.int64)
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(points [P, 3] float32, colours [P, 3] uint8) copies."""
+        with self._lock:
+            return self._points.astype(np.float32), self._colors.round().clip(0, 255).astype(np.uint8)
+
+
+def splat_points(
+    points: np.ndarray,
+    values: np.ndarray,
+    colors: np.ndarray,
+    K: np.ndarray,
+    c2w: np.ndarray,
+    width: int,
+    height: int,
+    radius: int = 1,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Project points with a z-buffer: the nearest point wins each pixel of a (2 radius + 1)^2 footprint.
+
+    Returns (values image [H, W] float32 with NaN where no point lands, colour image [H, W, 3] uint8).
+    """
+    uv, z, front = project_points(points.astype(np.float64), K, c2w)
+    u = np.floor(uv[:, 0]).astype(np.int64)
+    v = np.floor(uv[:, 1]).astype(np.int64)
+    keep = front & (u >= -radius) & (u < width + radius) & (v >= -radius) & (v < height + radius)
+    u, v, z, vals, cols = u[keep], v[keep], z[keep], values[keep], colors[keep]
+    out = np.full(height * width, np.nan, dtype=np.float32)
+    out_rgb = np.zeros((height * width, 3), dtype=np.uint8)
+    if u.size == 0:
+        return out.reshape(height, width), out_rgb.reshape(height, width, 3)
+    du, dv = np.meshgrid(np.arange(-radius, radius + 1), np.arange(-radius, radius + 1))
+    # Footprint pixels farther from the centre lose to the centre pixel of any point at similar depth.
+    offsets = np.stack([du.ravel(), dv.ravel()], 1)
+    penalty = (np.abs(offsets).sum(1) * 1e-3)[None, :]
+    uu = (u[:, None] + offsets[None, :, 0]).ravel()
+    vv = (v[:, None] + offsets[None, :, 1]).ravel()
+    zz = (z[:, None] + penalty * z[:, None]).ravel()
+    idx = np.repeat(np.arange(u.size), offsets.shape[0])
+    ok = (uu >= 0) & (uu < width) & (vv >= 0) & (vv < height)
+    pix, zz, idx = vv[ok] * width + uu[ok], zz[ok], idx[ok]
+    order = np.lexsort((zz, pix))
+    pix, idx = pix[order], idx[order]
+    first = np.r_[True, pix[1:] != pix[:-1]]
+    out[pix[first]] = vals[idx[first]]
+    out_rgb[pix[first]] = cols[idx[first]]
+    return out.reshape(height, width), out_rgb.reshape(height, width, 3)

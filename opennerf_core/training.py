@@ -1,0 +1,255 @@
+"""Distilling keyframes into the embedding field: total loss = RGB MSE + 0.1 * Huber(embeddings) (+ an optional
+depth term when the source has depth). The embedding loss only optimises the embedding branch."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from opennerf_core.field import EmbeddingField
+from opennerf_core.geometry import pixel_rays
+from opennerf_core.knowledge import KeyframeKnowledge, KnowledgeBase
+from opennerf_core.rendering import SamplingConfig, render_rays
+from opennerf_core.types import Frame
+
+
+@dataclass
+class TrainerConfig:
+    """Optimisation of the field."""
+
+    rays_per_step: int = 4096
+    """Rays (pixels) per optimisation step, drawn uniformly from all keyframes."""
+    embed_loss_weight: float = 0.1
+    """lambda of L = L_p + lambda L_e (the paper's 0.1)."""
+    huber_delta: float = 1.25
+    """Huber loss threshold of the embedding loss."""
+    depth_loss_weight: float = 0.05
+    """Weight of the L1 depth loss on rays with sensor depth (0 disables)."""
+    lr_density: float = 0.5
+    """Adam learning rate of the density grid."""
+    lr_color: float = 0.05
+    """Adam learning rate of the appearance grid (the colour MLP uses a tenth of it)."""
+    lr_embed: float = 0.05
+    """Adam learning rate of the embedding grid (heads use a tenth of it)."""
+    init_density_from_depth: bool = True
+    """Seed the density grid from back-projected depth before the first step (fast convergence on a CPU)."""
+    init_density_value: float = 60.0
+    """Raw density given to voxels that depth marks as surface."""
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    """Where samples go along each ray."""
+
+
+@dataclass
+class Keyframe:
+    """A training view: the frame (possibly resized) and what the 2D stage made of it."""
+
+    frame: Frame
+    knowledge: KeyframeKnowledge
+
+
+def huber(pred: Tensor, target: Tensor, delta: float) -> Tensor:
+    return F.huber_loss(pred, target, delta=delta, reduction="mean")
+
+
+class RayStore:
+    """All keyframes as stacked tensors, rebuilt lazily when keyframes are added or removed."""
+
+    def __init__(self, levels: tuple[str, ...], device: torch.device) -> None:
+        self.levels = levels
+        self.device = device
+        self.keyframes: list[Keyframe] = []
+        self._stacked: dict[str, Tensor] | None = None
+
+    def add(self, keyframe: Keyframe) -> None:
+        if self.keyframes:
+            ref = self.keyframes[0].frame
+            if keyframe.frame.rgb.shape != ref.rgb.shape:
+                raise ValueError(
+                    f"keyframe {keyframe.frame.index}: image size {keyframe.frame.rgb.shape[:2]} differs from the "
+                    f"training set's {ref.rgb.shape[:2]}"
+                )
+        self.keyframes.append(keyframe)
+        self._stacked = None
+
+    def remove(self, position: int) -> Keyframe:
+        kf = self.keyframes.pop(position)
+        self._stacked = None
+        return kf
+
+    def __len__(self) -> int:
+        return len(self.keyframes)
+
+    def stacked(self) -> dict[str, Tensor]:
+        if self._stacked is None:
+            frames = [kf.frame for kf in self.keyframes]
+            dev = self.device
+            out = {
+                "rgb": torch.from_numpy(np.stack([f.rgb for f in frames])).to(dev),
+                "K": torch.from_numpy(np.stack([f.K for f in frames]).astype(np.float32)).to(dev),
+                "c2w": torch.from_numpy(np.stack([f.pose_c2w for f in frames]).astype(np.float32)).to(dev),
+                "bg": torch.from_numpy(np.stack([kf.knowledge.background for kf in self.keyframes])).to(dev),
+            }
+            depths = [
+                f.depth if f.depth is not None else np.full(f.rgb.shape[:2], np.nan, np.float32) for f in frames
+            ]
+            out["depth"] = torch.from_numpy(np.stack(depths).astype(np.float32)).to(dev)
+            for level in self.keyframes[0].knowledge.rows:
+                out[f"rows_{level}"] = torch.from_numpy(
+                    np.stack([kf.knowledge.rows[level] for kf in self.keyframes])
+                ).to(dev)
+            self._stacked = out
+        return self._stacked
+
+
+def surface_distance(depth: Tensor, cos: Tensor) -> Tensor:
+    """z-depth [N] (NaN/0 invalid) -> distance along the unit ray [N] (NaN where unknown)."""
+    valid = torch.isfinite(depth) & (depth > 0)
+    return torch.where(valid, depth / cos.clamp_min(1e-6), torch.full_like(depth, float("nan")))
+
+
+class Trainer:
+    """Owns the optimiser; ``step()`` is one optimisation step over a random batch of keyframe pixels."""
+
+    def __init__(
+        self, model: EmbeddingField, kb: KnowledgeBase, store: RayStore, config: TrainerConfig, seed: int = 0
+    ) -> None:
+        self.model = model
+        self.kb = kb
+        self.store = store
+        self.config = config
+        self.levels = tuple(lv for lv in model.config.levels)
+        self.step_count = 0
+        self.last_losses: dict[str, float] = {}
+        self._generator = torch.Generator(device="cpu").manual_seed(seed)
+        self._tables: dict[str, Tensor] = {}
+        self._table_version = -1
+        self._table_rows: dict[str, int] = {}
+        cfg = config
+        self.optimizer = torch.optim.Adam(
+            [
+                {"params": model.geometry_parameters(), "lr": cfg.lr_density},
+                {"params": [model.color_grid], "lr": cfg.lr_color},
+                {"params": [model.rgb_background, *model.color_mlp.parameters()], "lr": cfg.lr_color * 0.1},
+                {"params": [model.embed_grid], "lr": cfg.lr_embed},
+                {
+                    "params": [*model.embed_heads.parameters(), *model.embed_background.parameters()],
+                    "lr": cfg.lr_embed * 0.1,
+                },
+            ],
+            eps=1e-15,
+        )
+        self._initialised = False
+
+    # --- targets ---
+    def _refresh_tables(self) -> None:
+        version = self.kb.table.version
+        rows = {lv: self.kb.num_rows(lv) for lv in self.levels if lv in self.kb.config.levels}
+        if version == self._table_version and rows == self._table_rows:
+            return
+        dim = self.model.embedding_dim
+        self._tables = {
+            lv: torch.from_numpy(self.kb.dense_table(lv, dim)).to(self.store.device) for lv in rows
+        }
+        self._table_version, self._table_rows = version, rows
+
+    def targets(self, data: dict[str, Tensor], f: Tensor, v: Tensor, u: Tensor) -> dict[str, Tensor]:
+        """Per-pixel embedding targets of each level: fused object/part embeddings where a mask covers the pixel,
+        the per-pixel background features elsewhere (part level falls back to the object level's target)."""
+        self._refresh_tables()
+        bg_grid = data["bg"]  # [F, h, w, D]
+        H, W = data["rgb"].shape[1:3]
+        bh, bw = bg_grid.shape[1:3]
+        bg = bg_grid[f, (v * bh) // H, (u * bw) // W].float()
+        out = {"background": bg}
+        if "object" in self._tables:
+            rows = data["rows_object"][f, v, u].long()
+            out["object"] = torch.where((rows > 0)[:, None], self._tables["object"][rows], bg)
+        if "part" in self._tables:
+            rows = data["rows_part"][f, v, u].long()
+            base = out.get("object", bg)
+            out["part"] = torch.where((rows > 0)[:, None], self._tables["part"][rows], base)
+        return {lv: t for lv, t in out.items() if lv in self.levels}
+
+    # --- initialisation ---
+    @torch.no_grad()
+    def init_density_from_depth(self) -> int:
+        """Mark voxels hit by back-projected depth as surface. Returns how many voxels were set."""
+        data = self.store.stacked()
+        grid = self.model.density_grid
+        nz, ny, nx = grid.shape[2:]
+        lo, hi = self.model.aabb[0], self.model.aabb[1]
+        count = 0
+        for i in range(len(self.store)):
+            depth = data["depth"][i]
+            Hh, Ww = depth.shape
+            v, u = torch.meshgrid(torch.arange(0, Hh, 2), torch.arange(0, Ww, 2), indexing="ij")
+            v, u = v.reshape(-1).to(depth.device), u.reshape(-1).to(depth.device)
+            o, d, cos = pixel_rays(data["K"][i], data["c2w"][i], u, v)
+            t = surface_distance(depth[v, u], cos)
+            ok = torch.isfinite(t)
+            if not ok.any():
+                continue
+            pts = o[ok] + d[ok] * t[ok, None]
+            idx = ((pts - lo) / (hi - lo) * torch.tensor([nx - 1, ny - 1, nz - 1], device=pts.device)).round().long()
+            inside = ((idx >= 0) & (idx < torch.tensor([nx, ny, nz], device=pts.device))).all(dim=1)
+            idx = idx[inside]
+            grid[0, 0, idx[:, 2], idx[:, 1], idx[:, 0]] = self.config.init_density_value
+            count += int(idx.shape[0])
+        return count
+
+    # --- one step ---
+    def step(self) -> dict[str, float]:
+        """One step; not thread-safe on its own (the engine holds its lock around it)."""
+        if len(self.store) == 0:
+            raise RuntimeError("no keyframes to train on")
+        data = self.store.stacked()
+        if not self._initialised:
+            if self.config.init_density_from_depth and torch.isfinite(data["depth"]).any():
+                self.init_density_from_depth()
+            self._initialised = True
+        losses = self._step(data)
+        self.step_count += 1
+        self.last_losses = losses
+        return losses
+
+    def _step(self, data: dict[str, Tensor]) -> dict[str, float]:
+        cfg = self.config
+        n_frames, H, W = data["rgb"].shape[:3]
+        B = cfg.rays_per_step
+        g = self._generator
+        dev = self.store.device
+        f = torch.randint(0, n_frames, (B,), generator=g).to(dev)
+        v = torch.randint(0, H, (B,), generator=g).to(dev)
+        u = torch.randint(0, W, (B,), generator=g).to(dev)
+        origins, dirs, cos = pixel_rays(data["K"][f], data["c2w"][f], u, v)
+        surface_t = surface_distance(data["depth"][f, v, u], cos)
+        has_depth = torch.isfinite(surface_t)
+        out = render_rays(
+            self.model, origins, dirs, surface_t if has_depth.any() else None, cfg.sampling,
+            levels=self.levels, jitter=True,
+        )
+        rgb_gt = data["rgb"][f, v, u].float() / 255.0
+        loss_rgb = F.mse_loss(out.rgb, rgb_gt)
+        loss = loss_rgb
+        result = {"rgb": float(loss_rgb.detach())}
+        if cfg.depth_loss_weight > 0 and has_depth.any():
+            loss_depth = (out.depth[has_depth] - surface_t[has_depth]).abs().mean()
+            loss = loss + cfg.depth_loss_weight * loss_depth
+            result["depth"] = float(loss_depth.detach())
+        targets = self.targets(data, f, v, u)
+        loss_embed = sum(huber(out.embeddings[lv], targets[lv], cfg.huber_delta) for lv in targets) / max(
+            1, len(targets)
+        )
+        loss = loss + cfg.embed_loss_weight * loss_embed
+        result["embed"] = float(loss_embed.detach())
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        with torch.no_grad():
+            result["psnr"] = float(-10.0 * torch.log10(loss_rgb.detach().clamp_min(1e-10)))
+        result["loss"] = float(loss.detach())
+        return result

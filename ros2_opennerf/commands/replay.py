@@ -1,0 +1,144 @@
+"""``opennerf replay BAG``: train on a recorded bag and answer queries offline, with metrics on held-out views."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from ros2_opennerf.cli import CliError
+
+
+def add_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("bag", help="an .mcap or .db3 file, or a rosbag2 directory (metadata.yaml + files)")
+    p.add_argument("--image-topic", default="/camera/image_raw", help="Image or CompressedImage topic")
+    p.add_argument("--camera-info-topic", default="/camera/camera_info", help="CameraInfo topic")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--pose-topic", default=None, help="PoseStamped or Odometry of the camera (default /camera/pose)")
+    g.add_argument("--fixed-frame", default=None, help="take poses from /tf, expressed in this frame")
+    p.add_argument("--depth-topic", default="/camera/depth", help="depth Image topic ('' for none)")
+    p.add_argument("--slop", type=float, default=0.02, help="stamp matching tolerance, seconds")
+    p.add_argument("--holdout-every", type=int, default=8, help="hold out every K-th frame for evaluation")
+    p.add_argument("--iters", type=int, default=None, help="training steps (default: the config's, 600)")
+    p.add_argument("--time-budget", type=float, default=None, help="stop training after this many seconds")
+    p.add_argument("--query", action="append", default=[], metavar="TEXT", help="a query (repeatable)")
+    p.add_argument("--eval", action="store_true", help="write metrics.json on held-out views")
+    p.add_argument("--query-gt", action="append", default=[], metavar="TEXT=ID[,ID...]",
+                   help="ground truth of a query: ids or label names (repeatable)")
+    p.add_argument("--no-integration", action="store_true",
+                   help="the paper's ablation: distil each view's own embeddings, no fusion")
+    p.add_argument("--models", default=None, metavar="DIR",
+                   help="real models directory (ONNX, see `opennerf models`); default: the simulated backend")
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    p.add_argument("--max-frames", type=int, default=None, help="use at most this many frames of the bag")
+    p.add_argument("--seed", type=int, default=0, help="seed of sampling and the simulated backend")
+    p.add_argument("--out", default="runs/replay", help="output directory")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    # Heavy imports only now: `opennerf --help` stays fast.
+    from opennerf_core.engine import Engine, EngineConfig
+    from opennerf_core.evaluation import QuerySpec, default_queries, evaluate, parse_query_gt, write_query_result
+    from opennerf_core.knowledge import KnowledgeConfig
+    from opennerf_core.outputs import write_json
+    from ros2_opennerf.bags import BagError
+    from ros2_opennerf.frames import BagFrameSource, TopicConfig
+    from ros2_opennerf.reporting import print_metrics_table
+
+    if args.holdout_every < 2:
+        raise CliError(f"--holdout-every {args.holdout_every}: expected at least 2")
+    out = Path(args.out)
+    topics = TopicConfig(
+        image_topic=args.image_topic,
+        camera_info_topic=args.camera_info_topic,
+        pose_topic=args.pose_topic if args.fixed_frame is None else None,
+        fixed_frame=args.fixed_frame,
+        depth_topic=args.depth_topic or None,
+        slop_s=args.slop,
+    )
+    if args.pose_topic is None and args.fixed_frame is None:
+        topics.pose_topic = "/camera/pose"
+    config = EngineConfig(
+        device=args.device, seed=args.seed, knowledge=KnowledgeConfig(integration=not args.no_integration)
+    )
+    if args.models:
+        config.backend = "onnx"
+        config.backend_options = {"models_dir": args.models}
+    if args.iters is not None:
+        if args.iters < 1:
+            raise CliError(f"--iters {args.iters}: expected at least 1")
+    iters = args.iters or 600
+    mode = "without integration" if args.no_integration else "with integration"
+    backend_name = "onnx models" if args.models else "simulated"
+    print(f"replay {args.bag}: {backend_name} 2D backend, {mode}, every {args.holdout_every}th frame held out")
+
+    try:
+        source = BagFrameSource(args.bag, topics)
+        engine = Engine(config)
+        train_frames, held_out = [], []
+        t0 = time.monotonic()
+        iterator = iter(source)
+        if not args.quiet:
+            from tqdm.auto import tqdm
+
+            iterator = tqdm(iterator, desc="2D stage (keyframes)", unit="frame", dynamic_ncols=True)
+        for frame in iterator:
+            if args.max_frames is not None and len(train_frames) + len(held_out) >= args.max_frames:
+                break
+            if frame.index % args.holdout_every == 0:
+                held_out.append(frame)
+                continue
+            engine.set_labels(source.labels)
+            engine.add_keyframe(frame)
+            train_frames.append(frame)
+        t_2d = time.monotonic() - t0
+    except (BagError, FileNotFoundError) as exc:
+        raise CliError(str(exc)) from None
+    if not train_frames:
+        raise CliError(f"{args.bag}: no training frames (all {len(held_out)} frames were held out)")
+    engine.set_labels(source.labels)
+    labels = engine.labels
+    print(f"{len(train_frames)} training and {len(held_out)} held-out frames; "
+          f"{engine.kb.tracked_objects()} fused objects ({t_2d:.1f} s); device {engine.device}")
+
+    t1 = time.monotonic()
+    losses = engine.train(iters, progress=not args.quiet, time_budget_s=args.time_budget)
+    t_train = time.monotonic() - t1
+    print(f"trained {engine.step_count} steps in {t_train:.1f} s: psnr {losses.get('psnr', float('nan')):.2f}, "
+          f"embedding loss {losses.get('embed', float('nan')):.2e}")
+
+    queries: list[QuerySpec] = []
+    try:
+        explicit = {q.text: q for q in (parse_query_gt(s, labels) for s in args.query_gt)}
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    for text in args.query:
+        queries.append(explicit.pop(text, QuerySpec(text)))
+    queries.extend(explicit.values())
+    if args.eval or not queries:
+        known = {q.text for q in queries}
+        queries.extend(q for q in default_queries(labels) if q.text not in known)
+    if not queries:
+        raise CliError("no queries: pass --query TEXT (the bag has no labels to default to)")
+
+    out.mkdir(parents=True, exist_ok=True)
+    engine.save_checkpoint(str(out / "checkpoint.pt"))
+    clouds = out / "clouds"
+    for q in queries:
+        result = engine.query(q.text)
+        write_query_result(result, clouds)
+    summary = {"bag": str(args.bag), "integration": not args.no_integration, "steps": engine.step_count,
+               "train_seconds": round(t_train, 1), "train_frames": len(train_frames), "held_out": len(held_out)}
+    if held_out:
+        evaluation = evaluate(engine, held_out, queries, labels, out_dir=out, progress=not args.quiet)
+        if args.eval:
+            write_json(out / "metrics.json", {**evaluation.to_json(), "run": summary})
+        print_metrics_table(evaluation.per_query, evaluation.mean, title=f"held-out views, {mode}")
+    else:
+        print("no held-out frames: nothing to evaluate")
+    print(f"wrote {out}/: checkpoint.pt, clouds/*.ply, images/*_relevancy.png and *_overlay.png"
+          + (", metrics.json" if args.eval else ""))
+    print(json.dumps({"summary": summary}))
+    return 0

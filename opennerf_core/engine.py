@@ -499,7 +499,9 @@ def _config_from_dict(data: dict, overrides: dict) -> EngineConfig:
     trainer = dict(d.get("trainer", {}))
     trainer["sampling"] = SamplingConfig(**trainer.get("sampling", {}))
     fcfg = dict(d.get("field", {}))
-    fcfg["levels"] = tuple(fcfg.get("levels", FieldConfig().levels))
+    for key in ("levels", "color_levels", "embed_levels"):
+        if key in fcfg:
+            fcfg[key] = tuple(fcfg[key])
     kcfg = dict(d.get("knowledge", {}))
     kcfg["levels"] = tuple(kcfg.get("levels", KnowledgeConfig().levels))
     return EngineConfig(

@@ -29,19 +29,30 @@ class FieldConfig:
     """Configuration of :class:`EmbeddingField` (runtime values - bounds, embedding size - go to ``setup``)."""
 
     resolution: int = 128
-    """Voxels along the longest side of the scene box for density and appearance."""
-    embed_resolution: int = 128
-    """Voxels along the longest side for the embedding feature grid."""
-    color_channels: int = 12
-    """Appearance features per voxel, decoded with the view direction by a small MLP."""
-    embed_channels: int = 32
-    """Embedding features per voxel, mapped to each level's embedding by a linear head."""
+    """Voxels along the longest side of the scene box for density (the finest level of the other grids too)."""
+    color_levels: tuple[int, ...] = (32, 64, 128)
+    """Resolutions (voxels along the longest side) of the appearance grids; their features are concatenated.
+    Coarse levels see many rays per voxel and converge in few steps; fine levels add detail."""
+    color_channels_per_level: int = 8
+    """Appearance features per voxel and level, decoded with the view direction by a small MLP."""
+    embed_levels: tuple[int, ...] = (32, 64, 128)
+    """Resolutions of the embedding feature grids (concatenated, like the appearance grids)."""
+    embed_channels_per_level: int = 16
+    """Embedding features per voxel and level; a linear head per hierarchy level maps them to an embedding."""
     color_hidden: int = 32
     """Hidden width of the colour MLP."""
     density_init: float = -4.0
     """Initial raw density (softplus(-4) ~ 0.018 per metre: empty)."""
     levels: tuple[str, ...] = EMBED_LEVELS
     """Embedding heads to build."""
+
+    @property
+    def color_channels(self) -> int:
+        return self.color_channels_per_level * len(self.color_levels)
+
+    @property
+    def embed_channels(self) -> int:
+        return self.embed_channels_per_level * len(self.embed_levels)
 
     def setup(self, aabb: np.ndarray, embedding_dim: int) -> EmbeddingField:
         return EmbeddingField(self, aabb=aabb, embedding_dim=embedding_dim)
@@ -65,16 +76,23 @@ class EmbeddingField(nn.Module):
         self.embedding_dim = int(embedding_dim)
         self.register_buffer("aabb", torch.as_tensor(np.asarray(aabb, dtype=np.float32)))  # [2, 3]
         nx, ny, nz = grid_shape(aabb, config.resolution)
-        ex, ey, ez = grid_shape(aabb, config.embed_resolution)
         # grid_sample reads [N, C, D, H, W] with coordinates (x, y, z) -> (W, H, D).
         self.density_grid = nn.Parameter(torch.full((1, 1, nz, ny, nx), float(config.density_init)))
-        self.color_grid = nn.Parameter(torch.zeros((1, config.color_channels, nz, ny, nx)))
+
+        def grids(levels: tuple[int, ...], channels: int, scale: float) -> nn.ParameterList:
+            out = []
+            for res in levels:
+                gx, gy, gz = grid_shape(aabb, res)
+                out.append(nn.Parameter(torch.randn((1, channels, gz, gy, gx)) * scale))
+            return nn.ParameterList(out)
+
+        self.color_grids = grids(config.color_levels, config.color_channels_per_level, 0.0)
         self.color_mlp = nn.Sequential(
             nn.Linear(config.color_channels + 3, config.color_hidden),
             nn.ReLU(inplace=True),
             nn.Linear(config.color_hidden, 3),
         )
-        self.embed_grid = nn.Parameter(torch.randn((1, config.embed_channels, ez, ey, ex)) * 0.01)
+        self.embed_grids = grids(config.embed_levels, config.embed_channels_per_level, 0.01)
         self.embed_heads = nn.ModuleDict({lv: nn.Linear(config.embed_channels, embedding_dim) for lv in config.levels})
         # Embedding of empty space / far background, composited like a background colour.
         self.embed_background = nn.ParameterDict(
@@ -87,10 +105,10 @@ class EmbeddingField(nn.Module):
         return [self.density_grid]
 
     def color_parameters(self) -> list[nn.Parameter]:
-        return [self.color_grid, self.rgb_background, *self.color_mlp.parameters()]
+        return [*self.color_grids, self.rgb_background, *self.color_mlp.parameters()]
 
     def embedding_parameters(self) -> list[nn.Parameter]:
-        return [self.embed_grid, *self.embed_heads.parameters(), *self.embed_background.parameters()]
+        return [*self.embed_grids, *self.embed_heads.parameters(), *self.embed_background.parameters()]
 
     @property
     def voxel_size(self) -> float:
@@ -118,12 +136,14 @@ class EmbeddingField(nn.Module):
 
     def color(self, points: Tensor, directions: Tensor) -> Tensor:
         """[N, 3] points and unit view directions -> [N, 3] RGB in [0, 1]."""
-        feats = self._sample(self.color_grid, self.normalize(points))
+        coords = self.normalize(points)
+        feats = torch.cat([self._sample(g, coords) for g in self.color_grids], dim=-1)
         return torch.sigmoid(self.color_mlp(torch.cat([feats, directions], dim=-1)))
 
     def embedding_features(self, points: Tensor) -> Tensor:
         """[N, 3] -> [N, embed_channels]: direction-independent; a head maps them to a level's embedding."""
-        return self._sample(self.embed_grid, self.normalize(points))
+        coords = self.normalize(points)
+        return torch.cat([self._sample(g, coords) for g in self.embed_grids], dim=-1)
 
     def decode_embedding(self, features: Tensor, level: str, opacity: Tensor | None = None) -> Tensor:
         """Integrated features [N, C] (and their opacity [N]) -> [N, D] embeddings of ``level``.
@@ -155,7 +175,9 @@ def field_state(field: EmbeddingField) -> dict:
 
 def field_from_state(state: dict, device: str | torch.device = "cpu") -> EmbeddingField:
     cfg = dict(state["config"])
-    cfg["levels"] = tuple(cfg.get("levels", EMBED_LEVELS))
+    for key in ("levels", "color_levels", "embed_levels"):
+        if key in cfg:
+            cfg[key] = tuple(cfg[key])
     config = FieldConfig(**{k: v for k, v in cfg.items() if k in FieldConfig.__dataclass_fields__})
     model = EmbeddingField(config, aabb=np.asarray(state["aabb"]), embedding_dim=int(state["embedding_dim"]))
     model.load_state_dict(state["state_dict"])

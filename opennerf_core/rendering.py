@@ -14,7 +14,7 @@ from opennerf_core.field import EmbeddingField
 class SamplingConfig:
     """Where samples go along each ray."""
 
-    num_uniform: int = 16
+    num_uniform: int = 8
     """Stratified samples between the ray's entry and exit of the scene box."""
     num_surface: int = 16
     """Samples around the known surface depth (sensor or rendered); rays without one get uniform samples instead."""
@@ -22,6 +22,8 @@ class SamplingConfig:
     """Half-width of the surface band, in voxels."""
     near: float = 0.05
     """No sample closer than this to the camera (metres)."""
+    min_weight: float = 1e-4
+    """Colour and embedding are evaluated only at samples whose weight exceeds this."""
 
 
 def ray_box_intersection(origins: Tensor, dirs: Tensor, aabb: Tensor, near: float) -> tuple[Tensor, Tensor]:
@@ -83,6 +85,8 @@ class RenderOutputs:
     """[N, C] integrated embedding features (weights detached: no gradient reaches density)"""
     embeddings: dict[str, Tensor] = field(default_factory=dict)
     """level -> [N, D] rendered embedding"""
+    t_far: Tensor | None = None
+    """[N] where each ray leaves the scene box"""
 
 
 def render_rays(
@@ -96,7 +100,11 @@ def render_rays(
     with_features: bool = True,
     jitter: bool = False,
 ) -> RenderOutputs:
-    """Render rays [N, 3]: colour, depth, opacity and the integrated embedding features/levels."""
+    """Render rays [N, 3]: colour, depth, opacity and the integrated embedding features/levels.
+
+    Density is read at every sample; colour and embedding features only where the sample's weight exceeds
+    ``config.min_weight`` (the rest contribute nothing visible), which on a CPU is most of the saving.
+    """
     t_near, t_far = ray_box_intersection(origins, dirs, model.aabb, config.near)
     ts = sample_ts(t_near, t_far, surface_t, config, model.voxel_size, jitter)  # [N, S]
     hit = (t_far > t_near).to(ts.dtype)
@@ -106,24 +114,27 @@ def render_rays(
     weights = render_weights(sigma, ts)  # [N, S]
     opacity = weights.sum(dim=1)
     depth = (weights * ts).sum(dim=1) + (1.0 - opacity) * t_far.clamp_min(t_near)
+    flat_w = weights.reshape(-1)
+    live = torch.nonzero(flat_w.detach() > config.min_weight, as_tuple=True)[0]  # [L]
+    ray_of = torch.div(live, s, rounding_mode="floor")
     rgb = None
     if with_color:
-        d = dirs[:, None, :].expand(n, s, 3).reshape(-1, 3)
-        colors = model.color(points, d).view(n, s, 3)
-        rgb = (weights[..., None] * colors).sum(dim=1) + (1.0 - opacity)[:, None] * torch.sigmoid(
-            model.rgb_background
-        )
+        colors = model.color(points[live], dirs[ray_of])  # [L, 3]
+        rgb = torch.zeros(n, 3, dtype=ts.dtype, device=ts.device).index_add(0, ray_of, flat_w[live, None] * colors)
+        rgb = rgb + (1.0 - opacity)[:, None] * torch.sigmoid(model.rgb_background)
     features = None
     embeddings: dict[str, Tensor] = {}
     if with_features:
         # The paper keeps the embedding branch from disturbing the NeRF: its loss must not reach density.
-        w = weights.detach()
-        feats = model.embedding_features(points).view(n, s, -1)
-        features = (w[..., None] * feats).sum(dim=1)
-        op = w.sum(dim=1)
+        w = flat_w.detach()[live]
+        feats = model.embedding_features(points[live])  # [L, C]
+        features = torch.zeros(n, feats.shape[1], dtype=ts.dtype, device=ts.device).index_add(
+            0, ray_of, w[:, None] * feats
+        )
+        op = opacity.detach()
         for level in levels:
             embeddings[level] = model.decode_embedding(features, level, op)
-    return RenderOutputs(rgb=rgb, depth=depth, opacity=opacity, features=features, embeddings=embeddings)
+    return RenderOutputs(rgb=rgb, depth=depth, opacity=opacity, features=features, embeddings=embeddings, t_far=t_far)
 
 
 @torch.no_grad()

@@ -13,6 +13,7 @@ from torch import Tensor
 from opennerf_core.field import EmbeddingField
 from opennerf_core.geometry import pixel_rays
 from opennerf_core.knowledge import KeyframeKnowledge, KnowledgeBase
+from opennerf_core.optim import LazyGridAdam
 from opennerf_core.rendering import SamplingConfig, render_rays
 from opennerf_core.types import Frame
 
@@ -129,12 +130,17 @@ class Trainer:
         self._table_version = -1
         self._table_rows: dict[str, int] = {}
         cfg = config
-        self.optimizer = torch.optim.Adam(
+        # Grids: lazy Adam (only touched voxels); the small MLPs and heads: ordinary Adam.
+        self.grid_optimizer = LazyGridAdam(
             [
                 {"params": model.geometry_parameters(), "lr": cfg.lr_density},
-                {"params": [model.color_grid], "lr": cfg.lr_color},
+                {"params": list(model.color_grids), "lr": cfg.lr_color},
+                {"params": list(model.embed_grids), "lr": cfg.lr_embed},
+            ]
+        )
+        self.optimizer = torch.optim.Adam(
+            [
                 {"params": [model.rgb_background, *model.color_mlp.parameters()], "lr": cfg.lr_color * 0.1},
-                {"params": [model.embed_grid], "lr": cfg.lr_embed},
                 {
                     "params": [*model.embed_heads.parameters(), *model.embed_background.parameters()],
                     "lr": cfg.lr_embed * 0.1,
@@ -236,8 +242,9 @@ class Trainer:
         loss_rgb = F.mse_loss(out.rgb, rgb_gt)
         loss = loss_rgb
         result = {"rgb": float(loss_rgb.detach())}
-        if cfg.depth_loss_weight > 0 and has_depth.any():
-            loss_depth = (out.depth[has_depth] - surface_t[has_depth]).abs().mean()
+        in_box = has_depth & (surface_t <= out.t_far)
+        if cfg.depth_loss_weight > 0 and in_box.any():
+            loss_depth = (out.depth[in_box] - surface_t[in_box]).abs().mean()
             loss = loss + cfg.depth_loss_weight * loss_depth
             result["depth"] = float(loss_depth.detach())
         targets = self.targets(data, f, v, u)
@@ -247,8 +254,10 @@ class Trainer:
         loss = loss + cfg.embed_loss_weight * loss_embed
         result["embed"] = float(loss_embed.detach())
         self.optimizer.zero_grad(set_to_none=True)
+        self.grid_optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
+        self.grid_optimizer.step()
         with torch.no_grad():
             result["psnr"] = float(-10.0 * torch.log10(loss_rgb.detach().clamp_min(1e-10)))
         result["loss"] = float(loss.detach())

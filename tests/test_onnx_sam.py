@@ -243,8 +243,8 @@ def test_vit_b_export_matches_torch(tmp_path_factory):
     assert {e.config["variant"] for e in entries} == {"vit_b"}
     torch.manual_seed(0)
     sam = sam_export.build_sam_model("vit_b")  # same seed, same random weights
-    gen = SamOnnxConfig(encoder=str(out / "sam_vit_b_encoder.onnx"), decoder=str(out / "sam_vit_b_decoder.onnx"),
-                        providers=("CPUExecutionProvider",)).setup()
+    assert check_model_dir(out).ok
+    gen = SamOnnxConfig.from_models_dir(out, providers=("CPUExecutionProvider",)).setup()  # what users load
     frame = synthetic_frame()
     emb = gen.image_embedding(frame)
     with torch.no_grad():

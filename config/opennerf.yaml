@@ -1,0 +1,97 @@
+# Parameters of opennerf_node (every one; defaults as declared in ros2_opennerf/node.py PARAMETERS).
+# Use: opennerf_node --ros-args --params-file config/opennerf.yaml   (or launch/opennerf.launch.py)
+# Parameters marked (dynamic) may be changed while the node runs; the others are read at start.
+opennerf:
+  ros__parameters:
+    # Colour image topic (sensor_msgs/Image or CompressedImage).
+    image_topic: "/camera/image_raw"
+    # auto (Image, else <image_topic>/compressed, from the graph), raw or compressed.
+    image_transport: "auto"
+    # sensor_msgs/CameraInfo of the image.
+    camera_info_topic: "/camera/camera_info"
+    # Pose of the camera optical frame in fixed_frame (PoseStamped or Odometry); empty: TF (/tf, /tf_static) when
+    # tf2 messages are importable.
+    pose_topic: "/camera/pose"
+    # auto (from the graph), PoseStamped or Odometry.
+    pose_type: "auto"
+    # Optional depth Image (16UC1 mm or 32FC1 m) aligned with the image; empty: none.
+    depth_topic: "/camera/depth"
+    # Frame of the poses and of every output (clouds, boxes).
+    fixed_frame: "world"
+    # std_msgs/String SceneLabels JSON (simulated backend).
+    labels_topic: "/opennerf/gt/labels"
+    # 16UC1 object-id images (simulated backend).
+    gt_objects_topic: "/opennerf/gt/objects"
+    # 16UC1 part-id images (simulated backend).
+    gt_parts_topic: "/opennerf/gt/parts"
+    # History depth of the sensor-data QoS subscriptions.
+    sensor_queue_depth: 10
+    # Largest stamp difference (s) between an image and the samples matched to it. (dynamic)
+    slop_s: 0.02
+    # Largest gap (s) between two pose samples that is interpolated. (dynamic)
+    max_pose_gap_s: 0.5
+    # An image is matched with what there is once stamps this much newer arrived (s). (dynamic)
+    max_wait_s: 1.0
+    # Images waiting for a match at most (the oldest is decided first).
+    max_pending_images: 32
+    # Metres moved since the last keyframe that make a keyframe. (dynamic)
+    keyframe_min_translation: 0.05
+    # Degrees turned since the last keyframe that make a keyframe. (dynamic)
+    keyframe_min_rotation_deg: 5.0
+    # No keyframe sooner than this after the last one (s). (dynamic)
+    keyframe_min_interval_s: 0.0
+    # A keyframe after this long without one, even without motion (s; 0 = never by time alone). (dynamic)
+    keyframe_max_interval_s: 0.0
+    # Keyframes kept at most; at the cap the most redundant one is dropped. (dynamic)
+    max_keyframes: 300
+    # Memory of the keyframes' arrays kept at most (MiB); at the cap the most redundant keyframe is dropped.
+    # (dynamic)
+    max_keyframe_memory_mb: 2048.0
+    # Keyframes waiting for the 2D stage at most (the oldest is dropped).
+    keyframe_queue_size: 16
+    # Keyframes needed before training starts (the field is bounded by them). (dynamic)
+    min_keyframes: 8
+    # Train while keyframes are available. (dynamic)
+    training_enabled: true
+    # Stop training after this many steps in total (0 = never stop). (dynamic)
+    max_train_steps: 0
+    # Training steps after which ~/status reports ready (a loaded checkpoint is ready at once). (dynamic)
+    ready_steps: 100
+    # 2D backend: simulated (driven by the gt streams) or onnx (real models).
+    backend: "simulated"
+    # Models directory of the onnx backend (see `opennerf models`).
+    models_dir: ""
+    # Torch device: auto, cpu or cuda[:N].
+    device: "auto"
+    # Seed of ray sampling and the simulated backend.
+    seed: 0
+    # Voxels along the scene box's longest side (density, colour).
+    field_resolution: 128
+    # Voxels along the longest side of the embedding grid.
+    embed_resolution: 128
+    # Rays per training step.
+    rays_per_step: 4096
+    # Keyframes wider than this are downscaled for the 2D stage and training.
+    train_max_width: 320
+    # Torch intra-op threads (0 = torch's default).
+    torch_threads: 0
+    # Default segmentation threshold: median + r * (max - median) of the relevancy (used when a request's threshold
+    # <= 0). (dynamic)
+    query_relative_threshold: 0.5
+    # Relevancy: dot (the paper's) or pairwise (LERF-style against negatives). (dynamic)
+    query_mode: "dot"
+    # The part-level rule's N: points of the part level above the object level's maximum that select the part level.
+    # (dynamic)
+    part_min_pixels: 100
+    # A query reuses the last snapshot while training advanced fewer steps. (dynamic)
+    snapshot_max_age_steps: 25
+    # Publish each query's cloud, relevancy and overlay on ~/ topics. (dynamic)
+    publish_results: true
+    # Where ~/save_checkpoint writes (atomically). (dynamic)
+    checkpoint_path: "opennerf_checkpoint.pt"
+    # Checkpoint loaded at start (the node answers queries at once); empty: none.
+    load_checkpoint: ""
+    # Period of ~/status (s).
+    status_period_s: 1.0
+    # The same warning is logged at most once per this many seconds. (dynamic)
+    warn_throttle_s: 5.0

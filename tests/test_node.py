@@ -1,0 +1,328 @@
+"""The live node in process: real rclpy publishers feed a generated scene, real service clients query it.
+
+One node is trained once for the module (24 frames of 160x120, 300 steps at a small field resolution); the tests then
+query it, feed it every kind of bad input, refuse bad parameters, and restart a second node from its checkpoint.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from tests.helpers_ros import ScenePublisher, Spinner, StatusListener, call, isolate_ros, wait_for
+
+isolate_ros(51)
+
+import rclpy  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+
+from opennerf_core.scenes import (  # noqa: E402
+    SceneConfig,
+    build_scene,
+    generate_frames,
+    object_contains,
+    scene_summary,
+)
+from ros2_opennerf.node import PARAMETERS, NodeConfigError, OpenNerfNode, parameter_defaults  # noqa: E402
+
+STEPS = 300
+QUERIED = {"mug": 3, "bowl": 5, "soccer ball": 6, "book": 7, "traffic cone": 8}
+"""Query text -> ground-truth object id of the demo scene (seed 0)."""
+MARGIN = 0.02
+"""Metres: a returned point within this of the object's surface counts as on it."""
+
+
+def node_parameters(**extra) -> list[Parameter]:
+    # query_relative_threshold 0.4 (default 0.5): with only 300 steps at resolution 64 the default's recall is
+    # 0.53-0.89 (precision >= 0.95); 0.4 gives precision >= 0.87 and recall >= 0.84 on the same field.
+    values = dict(min_keyframes=8, max_train_steps=STEPS, ready_steps=STEPS, field_resolution=64,
+                  embed_resolution=64, rays_per_step=1024, torch_threads=1, query_relative_threshold=0.4, **extra)
+    return [Parameter(k, value=v) for k, v in values.items()]
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    rclpy.init()
+    spinner = Spinner()
+    tmp = tmp_path_factory.mktemp("node")
+    node = spinner.add(OpenNerfNode(parameter_overrides=node_parameters(checkpoint_path=str(tmp / "ckpt.pt"))))
+    harness = spinner.add(rclpy.create_node("harness"))
+    status = StatusListener(harness, "/opennerf/status")
+    pub = ScenePublisher(harness)
+    from opennerf_interfaces.srv import Query
+
+    client = harness.create_client(Query, "/opennerf/query")
+    frames, labels = generate_frames(SceneConfig(num_frames=24, width=160, height=120))
+    frames = list(frames)
+    wait_for(lambda: node._image_sub is not None and node._pose_sub is not None, 20.0, what="topic discovery")
+    pub.publish_labels(labels)
+    for f in frames:
+        pub.publish_frame(f)
+        time.sleep(0.08)
+    # One more pose 1.5 s later: the newest stamp then passes max_wait_s, so the last images are decided.
+    pub.publish_pose(frames[-1].pose_c2w, frames[-1].stamp_ns + 1_500_000_000)
+
+    # A query while training runs: answered from a snapshot, and training goes on.
+    during = wait_for(lambda: status.latest if status.latest and 0 < status.latest["training_steps"] else None,
+                      240.0, what="training to start")
+    query_during = call(client, Query.Request(text="mug"), timeout=120.0)
+    wait_for(lambda: status.latest and status.latest["ready"], 400.0, what="ready on ~/status")
+    yield dict(node=node, harness=harness, spinner=spinner, status=status, pub=pub, client=client, frames=frames,
+               labels=labels, scene=build_scene(0), tmp=tmp, during=during, query_during=query_during)
+    spinner.shutdown()
+    node.shutdown()
+    rclpy.try_shutdown()
+
+
+def request(text: str, **fields):
+    from opennerf_interfaces.srv import Query
+
+    req = Query.Request(text=text)
+    for k, v in fields.items():
+        setattr(req, k, v)
+    return req
+
+
+def best_view(frames, oid: int):
+    """The frame in which object ``oid`` covers the most pixels."""
+    return max(frames, key=lambda f: int(np.count_nonzero(f.gt_objects == oid)))
+
+
+def view_fields(frame) -> dict:
+    import msg_adapters
+
+    return dict(render_image=True, camera=msg_adapters.intrinsics_to_camera_info(frame.K, frame.width, frame.height),
+                view_pose=msg_adapters.matrix_to_pose(frame.pose_c2w))
+
+
+def test_status_reports_progress_and_query_during_training(world):
+    s = world["status"].latest
+    assert s["ready"] and s["training_steps"] == STEPS
+    assert s["frames_received"] == 24 and s["keyframes"] == 24  # every frame moved > 5 cm
+    assert s["objects_tracked"] >= 8 and math.isfinite(s["loss"])
+    assert world["query_during"].success, world["query_during"].message
+    assert world["during"]["training_steps"] < STEPS  # that query ran while training was under way
+
+
+def test_queries_segment_the_right_objects(world):
+    import msg_adapters
+
+    node, scene, frames = world["node"], world["scene"], world["frames"]
+    cloud = node.engine.snapshot().points
+    centres = {oid: info.centre for oid, info in scene_summary(scene).items()}
+    report = {}
+    for text, oid in QUERIED.items():
+        frame = best_view(frames, oid)
+        res = call(world["client"], request(text, **view_fields(frame)))
+        assert res.success, res.message
+        pts = msg_adapters.pointcloud2_to_arrays(res.cloud)["xyz"].astype(np.float64)
+        assert res.num_points == len(pts) > 0 and res.cloud.header.frame_id == "world"
+        precision = float(object_contains(scene, oid, pts, margin=MARGIN).mean())
+        on_object = {tuple(p) for p in cloud[object_contains(scene, oid, cloud, margin=0.005)].astype(np.float32)}
+        returned = {tuple(p) for p in pts.astype(np.float32)}
+        recall = len(on_object & returned) / max(len(on_object), 1)
+        report[text] = (round(precision, 3), round(recall, 3))
+        # The box contains the object's centre.
+        R = msg_adapters.pose_to_matrix(res.box_pose)
+        local = R[:3, :3].T @ (centres[oid] - R[:3, 3])
+        half = np.array([res.box_size.x, res.box_size.y, res.box_size.z]) / 2
+        assert np.all(np.abs(local) <= half + MARGIN), (text, local, half)
+        # The relevancy image peaks on the object.
+        rel = msg_adapters.image_to_numpy(res.relevancy)
+        assert res.relevancy.encoding == "32FC1" and rel.shape == (frame.height, frame.width)
+        v, u = np.unravel_index(int(np.nanargmax(rel)), rel.shape)
+        near = frame.gt_objects[max(v - 1, 0): v + 2, max(u - 1, 0): u + 2]
+        assert oid in near, (text, frame.gt_objects[v, u])
+        assert res.overlay.encoding == "rgb8" and res.overlay.width == frame.width
+    print("precision, recall per query:", report)
+    for text, (precision, recall) in report.items():
+        assert precision >= 0.8, (text, report)
+        assert recall >= 0.8, (text, report)
+
+
+def test_results_are_published_latched(world):
+    from sensor_msgs.msg import PointCloud2
+
+    import msg_adapters
+    from ros2_opennerf.node import _latched
+
+    got = []
+    late = world["harness"].create_subscription(PointCloud2, "/opennerf/segmented_cloud", got.append, _latched())
+    res = call(world["client"], request("bowl"))
+    wait_for(lambda: got, 10.0, what="the latched cloud")
+    arrays = msg_adapters.pointcloud2_to_arrays(got[-1])
+    assert {f.name for f in got[-1].fields} >= {"x", "y", "z", "rgb", "relevancy"}
+    assert len(arrays["xyz"]) == res.num_points
+    world["harness"].destroy_subscription(late)
+
+
+def test_bad_inputs_warn_and_node_keeps_answering(world):
+    from geometry_msgs.msg import PoseStamped
+
+    import msg_adapters
+
+    node, pub, frames = world["node"], world["pub"], world["frames"]
+    keyframes_before = len(node.engine.store)
+    first, last = frames[0], frames[-1]
+    base = last.stamp_ns + 5_000_000_000
+    S = 1_000_000_000
+    n_warn = len(node.warnings)
+
+    # Unsupported encoding.
+    bad = msg_adapters.numpy_to_image(last.rgb, "rgb8", base, "camera_optical_frame")
+    bad.encoding = "yuv422_yuy2"
+    pub.image.publish(bad)
+    # NaN pose, zero quaternion, pose in another frame.
+    nan_pose = np.array(last.pose_c2w)
+    nan_pose[0, 3] = np.nan
+    msg = PoseStamped()
+    msg_adapters.poses.fill_header(msg.header, base, "world")
+    msg.pose.position.x = float("nan")
+    pub.pose.publish(msg)
+    zero_q = PoseStamped()
+    msg_adapters.poses.fill_header(zero_q.header, base, "world")
+    zero_q.pose.orientation.w = 0.0
+    pub.pose.publish(zero_q)
+    pub.publish_pose(last.pose_c2w, base, frame_id="map")
+    # An image older than everything (out of order, far before the pose buffer).
+    pub.publish_image(first.rgb, first.stamp_ns - 10 * S)
+    # An image size change (with its own camera_info and pose).
+    small = first.rgb[::2, ::2].copy()
+    pub.publish_info(first.K * np.array([[0.5], [0.5], [1.0]]), 80, 60, base + S)
+    pub.publish_pose(last.pose_c2w, base + S)
+    pub.publish_image(small, base + S)
+    # An image far from any pose (poses at base + 1 s and base + 3 s, max_pose_gap_s 0.5).
+    pub.publish_info(first.K, 160, 120, base + 2 * S)
+    pub.publish_image(first.rgb, base + int(1.9 * S))
+    pub.publish_pose(last.pose_c2w, base + 3 * S)
+    pub.publish_pose(last.pose_c2w, base + 5 * S)
+
+    expected = {
+        "yuv422_yuy2": "unsupported encoding",
+        "is NaN or zero-norm": "zero quaternion",
+        "expected fixed_frame 'world'": "pose frame",
+        "older than the previous": "out-of-order image",
+        "older than the pose buffer": "image before the pose buffer",
+        "size 80x60": "image size change",
+        "gap between poses too large": "image far from any pose",
+    }
+
+    def seen():
+        text = "\n".join(list(node.warnings)[n_warn:])
+        return all(k in text for k in expected) or None
+
+    try:
+        wait_for(seen, 20.0, what="a warning for every bad input")
+    except AssertionError:
+        text = "\n".join(list(node.warnings)[n_warn:])
+        missing = [v for k, v in expected.items() if k not in text]
+        raise AssertionError(f"no warning for {missing}; warnings:\n{text}") from None
+    assert any("invalid pose" in w for w in node.warnings)  # the NaN position
+
+    # Bad queries: a failed response naming the field.
+    client = world["client"]
+    from sensor_msgs.msg import CameraInfo
+
+    for req, needle in (
+        (request(""), "text is empty"),
+        (request("x" * 1000), "at most 500"),
+        (request("mug", level="banana"), "level"),
+        (request("mug", threshold=float("nan")), "threshold"),
+        (request("mug", camera=CameraInfo(width=160, height=120)), "camera.k"),
+        (request("mug", negatives=[""]), "negatives"),
+    ):
+        res = call(client, req)
+        assert not res.success and needle in res.message, (needle, res.message)
+    zero = msg_adapters.matrix_to_pose(np.eye(4))
+    zero.orientation.w = 0.0
+    res = call(client, request("mug", camera=msg_adapters.intrinsics_to_camera_info(first.K, 160, 120),
+                               view_pose=zero))
+    assert not res.success and "view_pose" in res.message
+
+    # Still answering, nothing lost.
+    res = call(client, request("mug"))
+    assert res.success and res.num_points > 0
+    assert len(node.engine.store) >= keyframes_before
+    pub.publish_info(first.K, 160, 120, base + 6 * S)  # leave the camera as it was
+
+
+def test_bad_parameters_are_refused_with_a_reason(world):
+    node = world["node"]
+    results = node.set_parameters([Parameter("slop_s", value=-1.0)])
+    assert not results[0].successful and "slop_s" in results[0].reason and "expected" in results[0].reason
+    results = node.set_parameters([Parameter("query_mode", value="cosine")])
+    assert not results[0].successful and "dot or pairwise" in results[0].reason
+    results = node.set_parameters([Parameter("backend", value="onnx")])  # read-only after start
+    assert not results[0].successful
+    assert node.set_parameters([Parameter("keyframe_min_translation", value=0.1)])[0].successful
+    assert node.selector.config.min_translation == 0.1
+    # Through the real parameter service, too.
+    from rcl_interfaces.msg import Parameter as ParamMsg
+    from rcl_interfaces.msg import ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    cli = world["harness"].create_client(SetParameters, "/opennerf/set_parameters")
+    req = SetParameters.Request(parameters=[ParamMsg(name="min_keyframes", value=ParameterValue(
+        type=ParameterType.PARAMETER_INTEGER, integer_value=0))])
+    res = call(cli, req)
+    assert not res.results[0].successful and "min_keyframes" in res.results[0].reason
+    # A bad value at start is refused with the reason, not a traceback deep in the engine.
+    with pytest.raises(NodeConfigError, match="rays_per_step"):
+        OpenNerfNode("opennerf_bad", parameter_overrides=[Parameter("rays_per_step", value=0)])
+
+
+def test_config_yaml_lists_every_parameter_with_its_default():
+    from pathlib import Path
+
+    import yaml
+
+    data = yaml.safe_load((Path(__file__).parents[1] / "config" / "opennerf.yaml").read_text())
+    params = data["opennerf"]["ros__parameters"]
+    assert params == parameter_defaults()
+    assert all(p.description for p in PARAMETERS)
+
+
+def test_checkpoint_restart_answers_the_same_at_once(world):
+    from std_srvs.srv import Trigger
+
+    import msg_adapters
+    from opennerf_interfaces.srv import Query
+
+    harness, spinner = world["harness"], world["spinner"]
+    save = harness.create_client(Trigger, "/opennerf/save_checkpoint")
+    res = call(save, Trigger.Request())
+    assert res.success, res.message
+    path = res.message
+    before = call(world["client"], request("mug"))
+    assert before.success
+
+    # The restarted node listens elsewhere (and gets compressed images without camera_info: a bad input too).
+    restored = spinner.add(OpenNerfNode("opennerf_restored", parameter_overrides=node_parameters(
+        load_checkpoint=path, image_topic="/restored/image_raw", camera_info_topic="/restored/camera_info",
+        pose_topic="/restored/pose", depth_topic="", gt_objects_topic="", gt_parts_topic="", labels_topic="")))
+    assert restored.ready
+    client = harness.create_client(Query, "/opennerf_restored/query")
+    after = call(client, request("mug"))
+    assert after.success and after.num_points == before.num_points
+    a = msg_adapters.pointcloud2_to_arrays(before.cloud)
+    b = msg_adapters.pointcloud2_to_arrays(after.cloud)
+    np.testing.assert_allclose(a["xyz"], b["xyz"])
+    np.testing.assert_allclose(a["relevancy"], b["relevancy"], rtol=1e-5, atol=1e-6)
+    assert after.level_used == before.level_used
+
+    # Missing camera_info on the restored node's topics: warned, and it keeps answering.
+    pub = ScenePublisher(harness, prefix="/restored", gt_prefix="/restored/gt", compressed=True)
+    frame = world["frames"][3]
+    wait_for(lambda: restored._image_sub is not None and restored._pose_sub is not None, 20.0,
+             what="compressed image discovery")
+    for k in range(3):
+        stamp = frame.stamp_ns + k * 700_000_000
+        pub.publish_pose(frame.pose_c2w, stamp)
+        pub.publish_image(frame.rgb, stamp)
+    wait_for(lambda: any("no camera_info" in w for w in restored.warnings), 20.0, what="a no camera_info warning")
+    assert restored._image_topic == "/restored/image_raw/compressed"
+    assert call(client, request("mug")).success
+    restored.shutdown()

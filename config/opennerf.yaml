@@ -67,7 +67,7 @@ opennerf:
     seed: 0
     # Voxels along the scene box's longest side (density, colour).
     field_resolution: 128
-    # Voxels along the longest side of the embedding grid.
+    # Voxels along the longest side of the finest embedding grid (coarser levels: 1/2 and 1/4 of it).
     embed_resolution: 128
     # Rays per training step.
     rays_per_step: 4096

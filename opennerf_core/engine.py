@@ -84,6 +84,9 @@ class EngineConfig:
     """Rays per chunk when rendering a whole view (offline evaluation)."""
     eval_coarse_samples: int = 128
     """Density-only samples per ray that locate the surface before the rendering pass (views without depth)."""
+    snapshot_every: int = 0
+    """Refresh the query snapshot every this many training steps from the training thread (0: only on demand;
+    the node sets it)."""
     seed: int = 0
     """Seed of ray sampling and the backend."""
 
@@ -262,9 +265,14 @@ class Engine:
             return self.model
 
     def train_step(self) -> dict[str, float]:
+        """One optimisation step; every ``snapshot_every`` steps the training thread also refreshes the query
+        snapshot, so queries find a recent one without waiting."""
         self.ensure_field()
         with self.lock:
-            return self.trainer.step()
+            losses = self.trainer.step()
+            if self.config.snapshot_every > 0 and self.trainer.step_count % self.config.snapshot_every == 0:
+                self._take_snapshot()
+        return losses
 
     @property
     def step_count(self) -> int:
@@ -311,7 +319,8 @@ class Engine:
     # --- rendering whole views (offline evaluation; on a CPU this is seconds per view) ---
     @torch.no_grad()
     def render_view(self, K: np.ndarray, c2w: np.ndarray, width: int, height: int) -> dict[str, np.ndarray]:
-        """Volume-render a view: rgb [H,W,3] uint8, depth [H,W] (z), opacity [H,W], features [H,W,C]."""
+        """Volume-render a view: rgb [H,W,3] uint8, depth [H,W] (z), opacity [H,W], features [H,W,C] and the
+        rays' directions [H*W, 3]."""
         model = self.ensure_field()
         o, d, cos = image_rays(K, c2w, width, height)
         outs = {"rgb": [], "depth": [], "opacity": [], "features": []}
@@ -332,6 +341,7 @@ class Engine:
             "depth": torch.cat(outs["depth"]).numpy().reshape(height, width),
             "opacity": torch.cat(outs["opacity"]).numpy().reshape(height, width),
             "features": torch.cat(outs["features"]).numpy().reshape(height, width, -1),
+            "directions": d.numpy(),
         }
 
     def heads(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -345,11 +355,13 @@ class Engine:
         """Relevancy image [H, W] of a rendered view at one level (the paper's dot product)."""
         model = self.ensure_field()
         t = self.text_embedding(text)
-        with torch.no_grad():
-            A, b = self.heads()[level]
-            bg = model.embed_background[level].detach().cpu().numpy()
+        A, b = self.heads()[level]
         op = rendered["opacity"]
-        return rendered["features"] @ (A.T @ t) + op * float(b @ t) + (1.0 - op) * float(bg @ t)
+        with torch.no_grad():
+            env = model.env_relevancy_at(
+                torch.from_numpy(rendered["directions"]).to(self.device), level, torch.from_numpy(t).to(self.device)
+            ).cpu().numpy().reshape(op.shape)
+        return rendered["features"] @ (A.T @ t) + op * float(b @ t) + (1.0 - op) * env
 
     def view_relevancy_auto(self, rendered: dict[str, np.ndarray], text: str) -> tuple[np.ndarray, str]:
         """Object or part level by the paper's rule (N = part_min_pixels)."""
@@ -362,23 +374,34 @@ class Engine:
 
     # --- queries on a snapshot (fast: no volume rendering) ---
     def snapshot(self, max_age_steps: int = 0) -> Snapshot:
-        """A consistent copy of what queries need; reused while training has advanced < ``max_age_steps``."""
+        """A consistent copy of what queries need.
+
+        Reused while training has advanced at most ``max_age_steps``; while a training step holds the lock, the
+        previous snapshot is returned instead of waiting for the step (a query never waits for training).
+        """
         snap = self._snapshot
         if snap is not None and self.step_count - snap.step <= max_age_steps:
             return snap
-        model = self.ensure_field()
+        if snap is not None:
+            if not self.lock.acquire(blocking=False):
+                return snap
+            try:
+                return self._take_snapshot()
+            finally:
+                self.lock.release()
         with self.lock:
-            points, colors = self.cloud.arrays()
-            step = self.step_count
-            with torch.no_grad():
-                feats = []
-                pts_t = torch.from_numpy(points.astype(np.float32)).to(self.device)
-                for s in range(0, len(points), 65536):
-                    feats.append(model.embedding_features(pts_t[s : s + 65536]).cpu())
-                features = torch.cat(feats).numpy() if feats else np.zeros((0, model.config.embed_channels))
-            heads = self.heads()
-            latest = self._latest_view
-        snap = Snapshot(step, points, colors, features, heads, latest)
+            return self._take_snapshot()
+
+    def _take_snapshot(self) -> Snapshot:
+        model = self.ensure_field()
+        points, colors = self.cloud.arrays()
+        with torch.no_grad():
+            feats = []
+            pts_t = torch.from_numpy(points.astype(np.float32)).to(self.device)
+            for s in range(0, len(points), 65536):
+                feats.append(model.embedding_features(pts_t[s : s + 65536]).cpu())
+            features = torch.cat(feats).numpy() if feats else np.zeros((0, model.config.embed_channels))
+        snap = Snapshot(self.step_count, points, colors, features, self.heads(), self._latest_view)
         self._snapshot = snap
         return snap
 
@@ -492,32 +515,24 @@ def _config_to_dict(config: EngineConfig) -> dict:
     return asdict(config)
 
 
-def _config_from_dict(data: dict, overrides: dict) -> EngineConfig:
-    from opennerf_core.rendering import SamplingConfig
+def dataclass_from_dict(cls: type, data: dict) -> object:
+    """Rebuild a (nested) config dataclass from :func:`dataclasses.asdict` output; unknown keys are ignored (a
+    checkpoint from a newer version still loads) and lists become tuples where the field's default is a tuple."""
+    kwargs = {}
+    defaults = cls()
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        value, current = data[f.name], getattr(defaults, f.name)
+        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+            value = dataclass_from_dict(type(current), value)
+        elif isinstance(current, tuple) and isinstance(value, list):
+            value = tuple(value)
+        elif f.name == "scene_box" and value is not None:
+            value = tuple(value)
+        kwargs[f.name] = value
+    return cls(**kwargs)
 
-    d = {**data, **overrides}
-    trainer = dict(d.get("trainer", {}))
-    trainer["sampling"] = SamplingConfig(**trainer.get("sampling", {}))
-    fcfg = dict(d.get("field", {}))
-    for key in ("levels", "color_levels", "embed_levels"):
-        if key in fcfg:
-            fcfg[key] = tuple(fcfg[key])
-    kcfg = dict(d.get("knowledge", {}))
-    kcfg["levels"] = tuple(kcfg.get("levels", KnowledgeConfig().levels))
-    return EngineConfig(
-        backend=d.get("backend", "simulated"),
-        backend_options=dict(d.get("backend_options", {})),
-        knowledge=KnowledgeConfig(**kcfg),
-        field=FieldConfig(**fcfg),
-        trainer=TrainerConfig(**trainer),
-        query=QueryConfig(**d.get("query", {})),
-        device=d.get("device", "auto"),
-        train_max_width=d.get("train_max_width", 320),
-        scene_box=tuple(d["scene_box"]) if d.get("scene_box") else None,
-        max_depth=d.get("max_depth", 20.0),
-        focus_radius=d.get("focus_radius", 0.6),
-        cloud_stride=d.get("cloud_stride", 2),
-        eval_chunk=d.get("eval_chunk", 8192),
-        eval_coarse_samples=d.get("eval_coarse_samples", 128),
-        seed=d.get("seed", 0),
-    )
+
+def _config_from_dict(data: dict, overrides: dict) -> EngineConfig:
+    return dataclass_from_dict(EngineConfig, {**data, **overrides})  # type: ignore[return-value]

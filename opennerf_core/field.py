@@ -20,6 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from opennerf_core.voxels import VoxelGrid
+
 EMBED_LEVELS = ("object", "part", "background")
 """Embedding heads of the field: the paper's hierarchical levels."""
 
@@ -45,6 +47,8 @@ class FieldConfig:
     """Initial raw density (softplus(-4) ~ 0.018 per metre: empty)."""
     levels: tuple[str, ...] = EMBED_LEVELS
     """Embedding heads to build."""
+    env_resolution: tuple[int, int] = (16, 32)
+    """(latitude, longitude) cells of the environment map that stands for everything outside the scene box."""
 
     @property
     def color_channels(self) -> int:
@@ -75,16 +79,10 @@ class EmbeddingField(nn.Module):
         self.config = config
         self.embedding_dim = int(embedding_dim)
         self.register_buffer("aabb", torch.as_tensor(np.asarray(aabb, dtype=np.float32)))  # [2, 3]
-        nx, ny, nz = grid_shape(aabb, config.resolution)
-        # grid_sample reads [N, C, D, H, W] with coordinates (x, y, z) -> (W, H, D).
-        self.density_grid = nn.Parameter(torch.full((1, 1, nz, ny, nx), float(config.density_init)))
+        self.density_grid = VoxelGrid(grid_shape(aabb, config.resolution), 1, init=config.density_init)
 
-        def grids(levels: tuple[int, ...], channels: int, scale: float) -> nn.ParameterList:
-            out = []
-            for res in levels:
-                gx, gy, gz = grid_shape(aabb, res)
-                out.append(nn.Parameter(torch.randn((1, channels, gz, gy, gx)) * scale))
-            return nn.ParameterList(out)
+        def grids(levels: tuple[int, ...], channels: int, noise: float) -> nn.ModuleList:
+            return nn.ModuleList([VoxelGrid(grid_shape(aabb, res), channels, noise=noise) for res in levels])
 
         self.color_grids = grids(config.color_levels, config.color_channels_per_level, 0.0)
         self.color_mlp = nn.Sequential(
@@ -94,21 +92,23 @@ class EmbeddingField(nn.Module):
         )
         self.embed_grids = grids(config.embed_levels, config.embed_channels_per_level, 0.01)
         self.embed_heads = nn.ModuleDict({lv: nn.Linear(config.embed_channels, embedding_dim) for lv in config.levels})
-        # Embedding of empty space / far background, composited like a background colour.
-        self.embed_background = nn.ParameterDict(
-            {lv: nn.Parameter(torch.zeros(embedding_dim)) for lv in config.levels}
+        # What lies beyond the scene box (far floor, walls, sky) is modelled as an environment map at infinity,
+        # indexed by the ray direction: colour, and embedding features decoded by the same heads.
+        eh, ew = config.env_resolution
+        self.env_color = nn.Parameter(torch.zeros((1, 3, eh, ew)))
+        self.env_embed = nn.ParameterDict(
+            {lv: nn.Parameter(torch.zeros((1, embedding_dim, eh, ew))) for lv in config.levels}
         )
-        self.rgb_background = nn.Parameter(torch.zeros(3))
 
     # --- parameter groups: the embedding branch is kept apart from density and colour ---
     def geometry_parameters(self) -> list[nn.Parameter]:
-        return [self.density_grid]
+        return [self.density_grid.weight]
 
     def color_parameters(self) -> list[nn.Parameter]:
-        return [*self.color_grids, self.rgb_background, *self.color_mlp.parameters()]
+        return [*(g.weight for g in self.color_grids), self.env_color, *self.color_mlp.parameters()]
 
     def embedding_parameters(self) -> list[nn.Parameter]:
-        return [*self.embed_grids, *self.embed_heads.parameters(), *self.embed_background.parameters()]
+        return [*(g.weight for g in self.embed_grids), *self.env_embed.parameters(), *self.embed_heads.parameters()]
 
     @property
     def voxel_size(self) -> float:
@@ -119,46 +119,69 @@ class EmbeddingField(nn.Module):
         """[..., 3] world points -> [..., 3] grid coordinates in [-1, 1] (outside the box: beyond)."""
         return (points - self.aabb[0]) / (self.aabb[1] - self.aabb[0]) * 2.0 - 1.0
 
-    @staticmethod
-    def _sample(grid: Tensor, coords: Tensor) -> Tensor:
-        """Trilinear read of ``grid`` [1, C, D, H, W] at ``coords`` [N, 3] in [-1, 1] -> [N, C] (zeros outside)."""
-        out = F.grid_sample(grid, coords.view(1, -1, 1, 1, 3), mode="bilinear", align_corners=True)
-        return out.view(grid.shape[1], -1).t()
-
     def inside(self, coords: Tensor) -> Tensor:
         return (coords.abs() <= 1.0).all(dim=-1)
 
     def density(self, points: Tensor) -> Tensor:
         """[N, 3] -> [N] density per metre (zero outside the box)."""
         coords = self.normalize(points)
-        raw = self._sample(self.density_grid, coords)[:, 0]
+        raw = self.density_grid(coords)[:, 0]
         return F.softplus(raw) * self.inside(coords).to(raw.dtype)
 
     def color(self, points: Tensor, directions: Tensor) -> Tensor:
         """[N, 3] points and unit view directions -> [N, 3] RGB in [0, 1]."""
         coords = self.normalize(points)
-        feats = torch.cat([self._sample(g, coords) for g in self.color_grids], dim=-1)
+        feats = torch.cat([g(coords) for g in self.color_grids], dim=-1)
         return torch.sigmoid(self.color_mlp(torch.cat([feats, directions], dim=-1)))
 
     def embedding_features(self, points: Tensor) -> Tensor:
         """[N, 3] -> [N, embed_channels]: direction-independent; a head maps them to a level's embedding."""
         coords = self.normalize(points)
-        return torch.cat([self._sample(g, coords) for g in self.embed_grids], dim=-1)
+        return torch.cat([g(coords) for g in self.embed_grids], dim=-1)
 
-    def decode_embedding(self, features: Tensor, level: str, opacity: Tensor | None = None) -> Tensor:
-        """Integrated features [N, C] (and their opacity [N]) -> [N, D] embeddings of ``level``.
+    def decode_embedding(self, features: Tensor, level: str, opacity: Tensor, directions: Tensor) -> Tensor:
+        """Integrated features [N, C], their opacity [N] and the rays' directions [N, 3] -> [N, D] embeddings.
 
-        With ``opacity`` the affine head's bias is scaled by it and the background embedding fills the rest, which
-        equals integrating per-point embeddings and compositing over the background.
+        Each point's embedding is ``A f + b``, so integrating features first and applying the head once is exact:
+        ``sum w (A f + b) = A (sum w f) + opacity b``; what the ray does not hit takes the environment's embedding.
         """
         head = self.embed_heads[level]
-        out = features @ head.weight.t()
-        if opacity is None:
-            return out + head.bias
-        return out + opacity[:, None] * head.bias + (1.0 - opacity)[:, None] * self.embed_background[level]
+        out = features @ head.weight.t() + opacity[:, None] * head.bias
+        rest = 1.0 - opacity
+        # Only rays that see past the scene need the (D-channel) environment read.
+        sel = torch.nonzero(rest > 1e-3, as_tuple=True)[0]
+        if sel.numel() == 0:
+            return out
+        return out.index_add(0, sel, rest[sel, None] * self.env_embedding_at(directions[sel], level))
+
+    @staticmethod
+    def _env_coords(directions: Tensor) -> Tensor:
+        """Unit directions [N, 3] -> [N, 2] (longitude, latitude) in [-1, 1] for grid_sample (world z up)."""
+        lon = torch.atan2(directions[:, 1], directions[:, 0]) / torch.pi
+        lat = torch.asin(directions[:, 2].clamp(-1.0, 1.0)) / (torch.pi / 2)
+        return torch.stack([lon, -lat], dim=-1)
+
+    def _env_sample(self, grid: Tensor, directions: Tensor) -> Tensor:
+        coords = self._env_coords(directions).view(1, -1, 1, 2)
+        out = F.grid_sample(grid, coords, mode="bilinear", padding_mode="border", align_corners=True)
+        return out.view(grid.shape[1], -1).t()
+
+    def env_color_at(self, directions: Tensor) -> Tensor:
+        """[N, 3] unit directions -> [N, 3] colour of what lies beyond the box."""
+        return torch.sigmoid(self._env_sample(self.env_color, directions))
+
+    def env_embedding_at(self, directions: Tensor, level: str) -> Tensor:
+        """[N, 3] unit directions -> [N, D] embedding (of ``level``) of what lies beyond the box."""
+        return self._env_sample(self.env_embed[level], directions)
+
+    def env_relevancy_at(self, directions: Tensor, level: str, text_embedding: Tensor) -> Tensor:
+        """[N] dot products of the environment's embedding with a [D] text embedding (the map is projected first:
+        one channel to sample instead of D)."""
+        grid = torch.einsum("bdhw,d->bhw", self.env_embed[level], text_embedding)[:, None]
+        return self._env_sample(grid, directions)[:, 0]
 
     def text_projection(self, text_embedding: Tensor, level: str) -> tuple[Tensor, Tensor]:
-        """For a [D] text embedding t: (A^T t [C], b.t) so that relevancy = features . A^T t + opacity * b.t."""
+        """For a [D] text embedding t: (A^T t [C], b.t) so that a point's relevancy = f . A^T t + b.t."""
         head = self.embed_heads[level]
         return head.weight.t() @ text_embedding, head.bias @ text_embedding
 
@@ -169,13 +192,14 @@ def field_state(field: EmbeddingField) -> dict:
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(field.config).items()},
         "aabb": field.aabb.detach().cpu().numpy(),
         "embedding_dim": field.embedding_dim,
-        "state_dict": {k: v.detach().cpu() for k, v in field.state_dict().items()},
+        # clone: on the CPU .cpu() is a view, and training may keep changing the weights while they are written
+        "state_dict": {k: v.detach().cpu().clone() for k, v in field.state_dict().items()},
     }
 
 
 def field_from_state(state: dict, device: str | torch.device = "cpu") -> EmbeddingField:
     cfg = dict(state["config"])
-    for key in ("levels", "color_levels", "embed_levels"):
+    for key in ("levels", "color_levels", "embed_levels", "env_resolution"):
         if key in cfg:
             cfg[key] = tuple(cfg[key])
     config = FieldConfig(**{k: v for k, v in cfg.items() if k in FieldConfig.__dataclass_fields__})

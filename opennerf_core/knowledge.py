@@ -123,7 +123,7 @@ def extract_knowledge(frame: Frame, backend: Backend2D, kb: KnowledgeBase) -> Ke
         masks = np.asarray(backend.masks.segment(frame, boxes), dtype=bool).reshape(-1, h, w) if len(boxes) else (
             np.zeros((0, h, w), dtype=bool)
         )
-        areas = masks.reshape(masks.shape[0], -1).sum(axis=1)
+        areas = masks.reshape(masks.shape[0], h * w).sum(axis=1)  # h * w, not -1: a level may have no masks
         keep = areas >= cfg.min_mask_pixels
         masks, areas = masks[keep], areas[keep]
         embeddings = (

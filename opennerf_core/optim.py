@@ -25,30 +25,63 @@ class LazyGridAdam(torch.optim.Optimizer):
     @torch.no_grad()
     def step(self, closure=None):  # noqa: ANN001 - torch's signature
         for group in self.param_groups:
-            b1, b2 = group["betas"]
             for p in group["params"]:
                 if p.grad is None:
                     continue
-                channels = p.shape[1]
-                grad = p.grad.view(channels, -1)  # [C, V]
-                touched = torch.nonzero(grad.abs().amax(dim=0) > 0, as_tuple=True)[0]  # [T]
-                if touched.numel() == 0:
-                    continue
-                state = self.state[p]
-                if not state:
-                    state["m"] = torch.zeros_like(grad)
-                    state["v"] = 0.0
-                    state["t"] = 0
-                state["t"] += 1
-                t = state["t"]
-                g = grad[:, touched]
-                state["v"] = b2 * state["v"] + (1 - b2) * float(g.pow(2).mean())
-                rms = (state["v"] / (1 - b2**t)) ** 0.5 + group["eps"]
-                m = state["m"]
-                mt = m[:, touched].mul_(b1).add_(g, alpha=1 - b1)
-                m[:, touched] = mt
-                # The momentum of a voxel starts at zero: correct it by the global step, like Adam's bias term.
-                update = (mt / (1 - b1**t) / rms).clamp_(-group["max_step"], group["max_step"])
-                flat = p.data.view(channels, -1)
-                flat[:, touched] = flat[:, touched] - group["lr"] * update
+                if p.grad.is_sparse:
+                    # Rows [V, C] read through VoxelGrid: the gradient lists (row, value) pairs with repeats.
+                    # Summing them in a persistent buffer and flagging rows avoids coalesce()'s sort.
+                    rows, g = self._sum_sparse(p)
+                    self._update(p, p.data, rows, g, group, rows_first=True)
+                else:
+                    # [1, C, *spatial] (or any layout whose dim 1 is the channel): find the touched voxels.
+                    channels = p.shape[1]
+                    dense = p.grad.view(channels, -1)
+                    rows = torch.nonzero(dense.abs().amax(dim=0) > 0, as_tuple=True)[0]
+                    self._update(p, p.data.view(channels, -1), rows, dense[:, rows].t(), group, rows_first=False)
         return None
+
+    def _sum_sparse(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Uncoalesced sparse gradient of p [V, C] -> (touched rows [T], summed gradient [T, C])."""
+        grad = p.grad
+        idx, vals = grad._indices()[0], grad._values()
+        state = self.state[p]
+        if "buffer" not in state:
+            state["buffer"] = torch.zeros_like(p.data)
+            state["flag"] = torch.zeros(p.shape[0], dtype=torch.bool, device=p.device)
+        buf, flag = state["buffer"], state["flag"]
+        buf.index_add_(0, idx, vals)
+        flag[idx] = True
+        rows = torch.nonzero(flag, as_tuple=True)[0]
+        flag[rows] = False
+        g = buf[rows]
+        buf[rows] = 0.0
+        return rows, g
+
+    def _update(self, p, table, rows, g, group, rows_first: bool) -> None:  # noqa: ANN001
+        """Adam-like step on ``rows`` of ``table`` ([V, C] when rows_first, else [C, V]) with gradients g [T, C]."""
+        if rows.numel() == 0:
+            return
+        b1, b2 = group["betas"]
+        state = self.state[p]
+        if "m" not in state:
+            state["m"] = torch.zeros_like(table)
+            state["v"] = 0.0
+            state["t"] = 0
+        state["t"] += 1
+        t = state["t"]
+        state["v"] = b2 * state["v"] + (1 - b2) * float(g.pow(2).mean())
+        rms = (state["v"] / (1 - b2**t)) ** 0.5 + group["eps"]
+        m = state["m"]
+        if rows_first:
+            mt = m[rows].mul_(b1).add_(g, alpha=1 - b1)
+            m[rows] = mt
+        else:
+            mt = m[:, rows].t().mul_(b1).add_(g, alpha=1 - b1)
+            m[:, rows] = mt.t()
+        # The momentum of a voxel starts at zero: correct it by the global step, like Adam's bias term.
+        update = (mt / (1 - b1**t) / rms).clamp_(-group["max_step"], group["max_step"]) * group["lr"]
+        if rows_first:
+            table.index_add_(0, rows, -update)
+        else:
+            table[:, rows] -= update.t()

@@ -121,7 +121,7 @@ def render_rays(
     if with_color:
         colors = model.color(points[live], dirs[ray_of])  # [L, 3]
         rgb = torch.zeros(n, 3, dtype=ts.dtype, device=ts.device).index_add(0, ray_of, flat_w[live, None] * colors)
-        rgb = rgb + (1.0 - opacity)[:, None] * torch.sigmoid(model.rgb_background)
+        rgb = rgb + (1.0 - opacity)[:, None] * model.env_color_at(dirs)
     features = None
     embeddings: dict[str, Tensor] = {}
     if with_features:
@@ -133,7 +133,7 @@ def render_rays(
         )
         op = opacity.detach()
         for level in levels:
-            embeddings[level] = model.decode_embedding(features, level, op)
+            embeddings[level] = model.decode_embedding(features, level, op, dirs)
     return RenderOutputs(rgb=rgb, depth=depth, opacity=opacity, features=features, embeddings=embeddings, t_far=t_far)
 
 

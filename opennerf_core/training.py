@@ -134,17 +134,14 @@ class Trainer:
         self.grid_optimizer = LazyGridAdam(
             [
                 {"params": model.geometry_parameters(), "lr": cfg.lr_density},
-                {"params": list(model.color_grids), "lr": cfg.lr_color},
-                {"params": list(model.embed_grids), "lr": cfg.lr_embed},
+                {"params": [g.weight for g in model.color_grids], "lr": cfg.lr_color},
+                {"params": [g.weight for g in model.embed_grids], "lr": cfg.lr_embed},
             ]
         )
         self.optimizer = torch.optim.Adam(
             [
-                {"params": [model.rgb_background, *model.color_mlp.parameters()], "lr": cfg.lr_color * 0.1},
-                {
-                    "params": [*model.embed_heads.parameters(), *model.embed_background.parameters()],
-                    "lr": cfg.lr_embed * 0.1,
-                },
+                {"params": [model.env_color, *model.color_mlp.parameters()], "lr": cfg.lr_color * 0.1},
+                {"params": [*model.env_embed.parameters(), *model.embed_heads.parameters()], "lr": cfg.lr_embed * 0.1},
             ],
             eps=1e-15,
         )
@@ -163,8 +160,8 @@ class Trainer:
         self._table_version, self._table_rows = version, rows
 
     def targets(self, data: dict[str, Tensor], f: Tensor, v: Tensor, u: Tensor) -> dict[str, Tensor]:
-        """Per-pixel embedding targets of each level: fused object/part embeddings where a mask covers the pixel,
-        the per-pixel background features elsewhere (part level falls back to the object level's target)."""
+        """Per-pixel embedding targets of each level: the fused embedding of the object (or part) mask that covers the
+        pixel, and the per-pixel background features where no mask of that level does (the paper's rule)."""
         self._refresh_tables()
         bg_grid = data["bg"]  # [F, h, w, D]
         H, W = data["rgb"].shape[1:3]
@@ -176,8 +173,7 @@ class Trainer:
             out["object"] = torch.where((rows > 0)[:, None], self._tables["object"][rows], bg)
         if "part" in self._tables:
             rows = data["rows_part"][f, v, u].long()
-            base = out.get("object", bg)
-            out["part"] = torch.where((rows > 0)[:, None], self._tables["part"][rows], base)
+            out["part"] = torch.where((rows > 0)[:, None], self._tables["part"][rows], bg)
         return {lv: t for lv, t in out.items() if lv in self.levels}
 
     # --- initialisation ---
@@ -186,7 +182,8 @@ class Trainer:
         """Mark voxels hit by back-projected depth as surface. Returns how many voxels were set."""
         data = self.store.stacked()
         grid = self.model.density_grid
-        nz, ny, nx = grid.shape[2:]
+        nx, ny, nz = grid.shape
+        dims = torch.tensor([nx, ny, nz], device=grid.weight.device)
         lo, hi = self.model.aabb[0], self.model.aabb[1]
         count = 0
         for i in range(len(self.store)):
@@ -200,10 +197,9 @@ class Trainer:
             if not ok.any():
                 continue
             pts = o[ok] + d[ok] * t[ok, None]
-            idx = ((pts - lo) / (hi - lo) * torch.tensor([nx - 1, ny - 1, nz - 1], device=pts.device)).round().long()
-            inside = ((idx >= 0) & (idx < torch.tensor([nx, ny, nz], device=pts.device))).all(dim=1)
-            idx = idx[inside]
-            grid[0, 0, idx[:, 2], idx[:, 1], idx[:, 0]] = self.config.init_density_value
+            idx = ((pts - lo) / (hi - lo) * (dims - 1)).round().long()
+            idx = idx[((idx >= 0) & (idx < dims)).all(dim=1)]
+            grid.weight[grid.voxel_rows(idx[:, 0], idx[:, 1], idx[:, 2]), 0] = self.config.init_density_value
             count += int(idx.shape[0])
         return count
 

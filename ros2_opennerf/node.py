@@ -160,7 +160,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               expected="an integer >= 0"),
     ParamSpec("field_resolution", 128, "Voxels along the scene box's longest side (density, colour).",
               check=lambda v: 8 <= v <= 1024, expected="an integer in [8, 1024]"),
-    ParamSpec("embed_resolution", 128, "Voxels along the longest side of the embedding grid.",
+    ParamSpec("embed_resolution", 128, "Voxels along the longest side of the finest embedding grid (coarser levels: "
+              "1/2 and 1/4 of it).",
               check=lambda v: 8 <= v <= 1024, expected="an integer in [8, 1024]"),
     ParamSpec("rays_per_step", 4096, "Rays per training step.", check=lambda v: 16 <= v <= 1 << 20,
               expected="an integer in [16, 1048576]"),
@@ -192,6 +193,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               dynamic=True, check=_nonneg, expected="a finite value >= 0"),
 )
 SPECS = {p.name: p for p in PARAMETERS}
+
+
+def pyramid(finest: int) -> tuple[int, ...]:
+    """Resolutions of a multi-resolution grid whose finest level is ``finest`` (1/4, 1/2, 1)."""
+    return tuple(sorted({max(8, finest // 4), max(8, finest // 2), int(finest)}))
 
 
 def parameter_defaults() -> dict[str, Any]:
@@ -410,9 +416,12 @@ class OpenNerfNode(Node):
             return engine, True
         config = EngineConfig(
             backend=p["backend"], backend_options=options, device=p["device"], seed=p["seed"],
-            field=FieldConfig(resolution=p["field_resolution"], embed_resolution=p["embed_resolution"]),
+            field=FieldConfig(resolution=p["field_resolution"], color_levels=pyramid(p["field_resolution"]),
+                              embed_levels=pyramid(p["embed_resolution"])),
             trainer=TrainerConfig(rays_per_step=p["rays_per_step"]), query=QueryConfig(**query),
             train_max_width=p["train_max_width"],
+            # The training thread refreshes the query snapshot, so a query never waits for a training step.
+            snapshot_every=max(1, int(p["snapshot_max_age_steps"]) // 2),
         )
         try:
             return Engine(config), False

@@ -38,12 +38,15 @@ requirements_hash() {
 
 if [[ ! -f "$STAMP" || "$(cat "$STAMP")" != "$(requirements_hash)" ]]; then
   req_args=()
+  nodeps_args=()
   for req in "$REPO"/requirements/*.txt; do
-    req_args+=(-r "$req")
+    # *-nodeps.txt: packages whose declared dependencies must not be installed (see the file for why).
+    if [[ "$req" == *-nodeps.txt ]]; then nodeps_args+=(-r "$req"); else req_args+=(-r "$req"); fi
   done
   {
     # The local pip config finds torch's CPU wheel on disk; --only-binary keeps pip from building anything from sdist.
     "$PY" -m pip install -q --only-binary torch "${req_args[@]}" \
+      && { [[ ${#nodeps_args[@]} -eq 0 ]] || "$PY" -m pip install -q --no-deps "${nodeps_args[@]}"; } \
       && "$PY" -m pip install -q --no-deps --no-build-isolation -e "$REPO"
   } >"$LOG" 2>&1 || {
     grep -v '^WARNING: Location' "$LOG" | tail -n 40 >&2

@@ -91,6 +91,9 @@ class SimulatedConfig:
     """Each object's front direction has a random azimuth and an elevation within +- this (world z up, REP 103)."""
     occlusion_penalty: float = 0.8
     """Quality is multiplied by ``1 - occlusion_penalty * occluded_fraction``."""
+    large_region_fraction: float = 0.15
+    """Masks covering at least this fraction of the image are recognised cleanly (no angle or occlusion effect):
+    what fills the view fills its crop (1: never)."""
     occlusion_box_margin: float = 0.25
     """The mask's box is grown by this fraction of its size (+2 px) to look for occluder pixels."""
     occlusion_depth_margin: float = 0.03
@@ -147,7 +150,7 @@ class SimulatedConfig:
         probs = (
             "drop_prob split_part_prob merge_parts_prob part_drop_prob boundary_noise_prob angle_penalty "
             "occlusion_penalty occluder_distractor_prob object_min_fraction part_min_fraction part_max_relative_area "
-            "swap_prob fragment_prob track_loss_prob boundary_error_prob pixel_quality min_fit_iou "
+            "swap_prob fragment_prob track_loss_prob boundary_error_prob pixel_quality min_fit_iou large_region_fraction "
             "pixel_distractor_weight"
         )
         for name in probs.split():
@@ -641,6 +644,9 @@ class SimulatedImageEncoder(_Component, ImageEncoder):
         q_angle = info.q_angle.get(oid, 1.0)
         occ_frac, occluder = self._occlusion(info, mask, oid)
         quality = float(np.clip(q_angle * (1.0 - cfg.occlusion_penalty * occ_frac), 0.0, 1.0))
+        if mask.mean() >= cfg.large_region_fraction:
+            # A region that fills much of the view fills its crop too: recognised from any side (a floor, a table).
+            q_angle, quality = 1.0, 1.0
         distractor = self._distractor(frame, info, kind, rid, oid, occluder, k)
         return MaskReport(kind, rid, oid, world.name(rid), q_angle, occ_frac, quality, distractor, occluder)
 

@@ -1,0 +1,222 @@
+"""The engine on a small generated scene: checkpoints answer identically, query errors are clear, snapshots are
+reused, and the relevancy of views and points agrees with the field's decoded embeddings."""
+
+import dataclasses
+import threading
+
+import numpy as np
+import pytest
+import torch
+from conftest import HASH_DIM, make_fast_backend, tiny_field_config
+
+from opennerf_core.engine import Engine, EngineConfig, dataclass_from_dict, resize_frame, resolve_device
+from opennerf_core.query import choose_level
+from opennerf_core.training import TrainerConfig
+
+
+def engine_config(**overrides) -> EngineConfig:
+    return EngineConfig(field=tiny_field_config(), trainer=TrainerConfig(rays_per_step=256), device="cpu",
+                        **overrides)
+
+
+def build_engine(small_scene, n_frames=5, steps=3, **overrides) -> Engine:
+    frames, labels = small_scene
+    engine = Engine(engine_config(**overrides), backend=make_fast_backend(labels))
+    engine.set_labels(labels)
+    for f in frames[1 : 1 + n_frames]:
+        engine.add_keyframe(f)
+    engine.train(steps)
+    return engine
+
+
+@pytest.fixture(scope="module")
+def engine(small_scene) -> Engine:
+    return build_engine(small_scene)
+
+
+def test_engine_builds_a_field_and_a_surface_cloud(engine):
+    assert engine.step_count == 3
+    assert engine.model is not None and engine.model.embedding_dim == HASH_DIM
+    assert len(engine.cloud) > 100
+    box = engine.model.aabb.numpy()
+    pts, _ = engine.cloud.arrays()
+    assert np.all((pts >= box[0] - 1e-6) & (pts <= box[1] + 1e-6))  # cropped to the scene box
+
+
+def assert_same_result(a, b):
+    assert a.text == b.text and a.level_used == b.level_used
+    assert a.threshold == b.threshold and a.max_relevancy == b.max_relevancy
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.colors, b.colors)
+    np.testing.assert_array_equal(a.relevancy, b.relevancy)
+    np.testing.assert_array_equal(a.box.center, b.box.center)
+    np.testing.assert_array_equal(a.image, b.image)
+
+
+def test_checkpoint_round_trip_answers_identically(engine, small_scene, tmp_path):
+    path = tmp_path / "ckpt" / "checkpoint.pt"
+    engine.save_checkpoint(str(path))
+    assert path.is_file() and [p.name for p in path.parent.iterdir()] == ["checkpoint.pt"]  # no temp file left
+    _, labels = small_scene
+    loaded = Engine.load_checkpoint(str(path), config_overrides={"device": "cpu"}, backend=make_fast_backend(labels))
+    assert loaded.config == engine.config
+    assert loaded.step_count == engine.step_count
+    assert loaded.labels.objects == engine.labels.objects
+    for text, level in (("mug", "auto"), ("toy car", "object"), ("wheel", "part"), ("table", "background")):
+        assert_same_result(engine.query(text, level=level), loaded.query(text, level=level))
+    np.testing.assert_array_equal(loaded.kb.dense_table("object", HASH_DIM), engine.kb.dense_table("object", HASH_DIM))
+    # A loaded engine keeps training on new keyframes.
+    frames, _ = small_scene
+    loaded.add_keyframe(frames[10])
+    loaded.train_step()
+    assert loaded.step_count == engine.step_count + 1
+
+
+def test_checkpoint_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        Engine.load_checkpoint(str(tmp_path / "missing.pt"))
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"this is not a checkpoint")
+    with pytest.raises(ValueError, match="not a ros2-opennerf checkpoint"):
+        Engine.load_checkpoint(str(bad))
+    old = tmp_path / "old.pt"
+    torch.save({"version": 999}, old)
+    with pytest.raises(ValueError, match="expected version"):
+        Engine.load_checkpoint(str(old))
+
+
+@pytest.mark.parametrize(
+    ("text", "level", "message"),
+    [
+        ("", "auto", "query text is empty"),
+        ("   ", "auto", "query text is empty"),
+        (None, "auto", "query text is empty"),
+        ("x" * 501, "auto", "at most 500"),
+        ("mug", "parts", "expected one of auto, object, part, background"),
+        ("mug", "", "expected one of"),
+    ],
+)
+def test_query_errors_are_clear(engine, text, level, message):
+    with pytest.raises(ValueError, match=message):
+        engine.query(text, level=level)
+
+
+def test_query_segments_the_points_above_the_threshold(engine):
+    snap = engine.snapshot()
+    t = engine.text_embedding("mug")
+    for level in ("object", "part"):
+        res = engine.query("mug", level=level)
+        rel = snap.point_relevancy(t, level)
+        keep = rel >= res.threshold
+        assert res.level_used == level
+        assert len(res.points) == int(keep.sum()) > 0
+        np.testing.assert_array_equal(res.points, snap.points[keep])
+        np.testing.assert_allclose(res.relevancy, rel[keep].astype(np.float32))
+        assert res.max_relevancy == pytest.approx(float(rel.max()))
+        np.testing.assert_allclose(res.centroid, res.points.mean(axis=0), rtol=1e-6)
+    auto = engine.query("mug")
+    expected = choose_level(snap.point_relevancy(t, "object"), snap.point_relevancy(t, "part"),
+                            engine.config.query.part_min_pixels)
+    assert auto.level_used == expected
+    top = engine.query("mug", level="object", max_points=10)
+    assert len(top.points) == 10 and top.relevancy.min() >= np.sort(snap.point_relevancy(t, "object"))[-10] - 1e-6
+    strict = engine.query("mug", level="object", threshold=1e9)
+    assert len(strict.points) == 0 and strict.threshold == 1e9
+    # The relevancy image is of the latest keyframe's view.
+    K, c2w, w, h, rgb = snap.latest_view
+    assert auto.image.shape == (h, w) and auto.view_rgb.shape == (h, w, 3)
+    assert np.isfinite(auto.image).any()
+
+
+def test_pairwise_relevancy_lies_in_unit_range(engine):
+    res = engine.query("mug", level="object", negatives=["object", "stuff"], threshold=0.5)
+    assert np.all((res.relevancy >= 0.5) & (res.relevancy <= 1.0))
+
+
+def test_point_relevancy_is_the_decoded_embedding_dot_text(engine):
+    snap = engine.snapshot()
+    t = engine.text_embedding("bowl")
+    pts = torch.from_numpy(snap.points[:500])
+    with torch.no_grad():
+        ref = (engine.model.embed_heads["object"](engine.model.embedding_features(pts)) @ torch.from_numpy(t)).numpy()
+    np.testing.assert_allclose(snap.point_relevancy(t, "object")[:500], ref, rtol=1e-4, atol=1e-5)
+
+
+def test_view_relevancy_matches_the_decoded_embedding(engine, small_scene):
+    frames, _ = small_scene
+    f = resize_frame(frames[0], engine.config.train_max_width)
+    rendered = engine.render_view(f.K, f.pose_c2w, f.width, f.height)
+    assert rendered["rgb"].shape == (f.height, f.width, 3) and rendered["rgb"].dtype == np.uint8
+    assert rendered["features"].shape == (f.height, f.width, engine.model.config.embed_channels)
+    t = engine.text_embedding("bowl")
+    rel = engine.view_relevancy(rendered, "bowl", "object")
+    with torch.no_grad():
+        emb = engine.model.decode_embedding(
+            torch.from_numpy(rendered["features"].reshape(-1, rendered["features"].shape[-1])), "object",
+            torch.from_numpy(rendered["opacity"].reshape(-1)), torch.from_numpy(rendered["directions"]),
+        )
+    ref = (emb.numpy() @ t).reshape(rel.shape)
+    np.testing.assert_allclose(rel, ref, atol=1e-3)
+    auto, level = engine.view_relevancy_auto(rendered, "bowl")
+    assert level in ("object", "part") and auto.shape == rel.shape
+
+
+def test_snapshot_is_reused_until_training_moves_on(small_scene):
+    engine = build_engine(small_scene, n_frames=2, steps=1)
+    s1 = engine.snapshot()
+    assert engine.snapshot() is s1
+    engine.train_step()
+    assert engine.snapshot(max_age_steps=1) is s1
+    s2 = engine.snapshot()
+    assert s2 is not s1 and s2.step == engine.step_count
+    # While another thread holds the engine (a training step), a query takes the previous snapshot, at once.
+    engine.train_step()
+    held, release = threading.Event(), threading.Event()
+
+    def hold():
+        with engine.lock:
+            held.set()
+            release.wait(10)
+
+    th = threading.Thread(target=hold)
+    th.start()
+    held.wait(10)
+    try:
+        assert engine.snapshot() is s2
+    finally:
+        release.set()
+        th.join()
+    assert engine.snapshot() is not s2
+
+
+def test_snapshot_every_refreshes_from_the_training_thread(small_scene):
+    engine = build_engine(small_scene, n_frames=2, steps=4, snapshot_every=2)
+    assert engine._snapshot is not None and engine._snapshot.step == 4
+    assert engine.snapshot() is engine._snapshot
+
+
+def test_no_keyframes_is_a_clear_error(small_scene):
+    _, labels = small_scene
+    engine = Engine(engine_config(), backend=make_fast_backend(labels))
+    with pytest.raises(RuntimeError, match="add at least one"):
+        engine.train(1)
+
+
+def test_resize_frame(small_scene):
+    frames, _ = small_scene
+    f = frames[0]
+    small = resize_frame(f, 40)
+    assert small.rgb.shape == (30, 40, 3) and small.depth.shape == (30, 40)
+    assert small.K[0, 0] == pytest.approx(f.K[0, 0] / 2) and small.K[0, 2] == pytest.approx(f.K[0, 2] / 2)
+    assert set(np.unique(small.gt_objects)) <= set(np.unique(f.gt_objects))  # nearest: no blended ids
+    assert resize_frame(f, 80) is f
+
+
+def test_resolve_device_and_config_round_trip():
+    assert resolve_device("cpu") == torch.device("cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="CUDA is not available"):
+            resolve_device("cuda")
+    cfg = engine_config(scene_box=(-1.0, -1.0, 0.0, 1.0, 1.0, 1.0))
+    back = dataclass_from_dict(EngineConfig, {**dataclasses.asdict(cfg), "from_the_future": 1})
+    assert back == cfg

@@ -1,0 +1,135 @@
+"""The embedding field: grid shapes, disjoint parameter groups, heads, environment map and state round trip."""
+
+import numpy as np
+import pytest
+import torch
+from conftest import tiny_field_config
+
+from opennerf_core.field import EMBED_LEVELS, field_from_state, field_state, grid_shape
+
+AABB = np.array([[-0.5, -0.4, 0.0], [0.5, 0.4, 0.5]], np.float32)
+DIM = 24
+
+
+def make_field(seed=0, **overrides):
+    torch.manual_seed(seed)
+    model = tiny_field_config(**overrides).setup(AABB, DIM)
+    with torch.no_grad():
+        # Random, non-trivial values everywhere (the defaults are constant or zero).
+        for p in model.parameters():
+            p.normal_(0.0, 0.5)
+    return model
+
+
+def test_grid_shape_puts_resolution_on_the_longest_side():
+    assert grid_shape(AABB, 32) == (32, 26, 16)
+    assert grid_shape(np.array([[0, 0, 0], [1.0, 0.01, 1.0]]), 20) == (20, 4, 20)  # at least 4 per axis
+    with pytest.raises(ValueError, match="positive extent"):
+        grid_shape(np.array([[0, 0, 0], [1.0, 0.0, 1.0]]), 20)
+
+
+def test_parameter_groups_are_disjoint_and_cover_the_field():
+    model = make_field()
+    groups = [model.geometry_parameters(), model.color_parameters(), model.embedding_parameters()]
+    ids = [{id(p) for p in g} for g in groups]
+    assert all(len(a & b) == 0 for i, a in enumerate(ids) for b in ids[i + 1:])
+    assert set().union(*ids) == {id(p) for p in model.parameters()}
+    nx, ny, nz = grid_shape(AABB, 32)
+    assert sum(p.numel() for p in model.geometry_parameters()) == nx * ny * nz  # one density value per voxel
+    assert set(model.embed_heads) == set(EMBED_LEVELS)
+
+
+def test_density_is_zero_outside_the_box_and_positive_inside():
+    model = make_field()
+    inside = torch.tensor([[0.0, 0.0, 0.25], [0.4, -0.3, 0.1]])
+    outside = torch.tensor([[0.0, 0.0, 0.6], [-0.6, 0.0, 0.25], [0.0, 0.5, 0.1]])
+    assert torch.all(model.density(inside) > 0)
+    assert torch.all(model.density(outside) == 0)
+    assert model.density(inside).shape == (2,)
+
+
+def test_density_is_softplus_of_the_grid_and_interpolates_within_its_values():
+    model = make_field()
+    (density,) = model.geometry_parameters()
+    with torch.no_grad():
+        density.fill_(1.5)
+    pts = torch.rand(20, 3) * torch.tensor(AABB[1] - AABB[0]) + torch.tensor(AABB[0])
+    torch.testing.assert_close(model.density(pts), torch.nn.functional.softplus(torch.full((20,), 1.5)))
+    with torch.no_grad():
+        density.uniform_(-2.0, 3.0)
+    sp = torch.nn.functional.softplus
+    got = model.density(pts)
+    assert torch.all((got >= sp(torch.tensor(-2.0)) - 1e-5) & (got <= sp(torch.tensor(3.0)) + 1e-5))
+    # Trilinear: continuous, so nearby points have nearby densities.
+    torch.testing.assert_close(model.density(pts + 1e-5), got, rtol=1e-2, atol=1e-2)
+
+
+def test_colour_is_in_unit_range_and_embedding_features_ignore_direction():
+    model = make_field()
+    pts = torch.rand(50, 3) * torch.tensor(AABB[1] - AABB[0]) + torch.tensor(AABB[0])
+    dirs = torch.nn.functional.normalize(torch.randn(50, 3), dim=-1)
+    rgb = model.color(pts, dirs)
+    assert rgb.shape == (50, 3) and torch.all((rgb >= 0) & (rgb <= 1))
+    feats = model.embedding_features(pts)
+    assert feats.shape == (50, model.config.embed_channels)
+    # With full opacity the decoded embedding does not depend on the ray direction (no environment term).
+    ones = torch.ones(50)
+    e1 = model.decode_embedding(feats, "object", ones, dirs)
+    e2 = model.decode_embedding(feats, "object", ones, -dirs)
+    torch.testing.assert_close(e1, e2)
+    head = model.embed_heads["object"]
+    torch.testing.assert_close(e1, head(feats))
+
+
+def test_decode_embedding_blends_the_environment_by_transmittance():
+    model = make_field()
+    feats = torch.randn(8, model.config.embed_channels)
+    op = torch.rand(8)
+    dirs = torch.nn.functional.normalize(torch.randn(8, 3), dim=-1)
+    head = model.embed_heads["part"]
+    ref = feats @ head.weight.t() + op[:, None] * head.bias + (1 - op)[:, None] * model.env_embedding_at(dirs, "part")
+    torch.testing.assert_close(model.decode_embedding(feats, "part", op, dirs), ref)
+
+
+def test_text_projection_gives_the_same_relevancy_as_the_embedding():
+    model = make_field()
+    feats = torch.randn(10, model.config.embed_channels)
+    text = torch.nn.functional.normalize(torch.randn(DIM), dim=0)
+    for level in EMBED_LEVELS:
+        proj, offset = model.text_projection(text, level)
+        direct = model.embed_heads[level](feats) @ text
+        torch.testing.assert_close(feats @ proj + offset, direct, rtol=1e-5, atol=1e-5)
+
+
+def test_environment_relevancy_equals_the_dot_product_of_its_embedding():
+    model = make_field()
+    dirs = torch.nn.functional.normalize(torch.randn(40, 3), dim=-1)
+    text = torch.nn.functional.normalize(torch.randn(DIM), dim=0)
+    ref = model.env_embedding_at(dirs, "object") @ text
+    torch.testing.assert_close(model.env_relevancy_at(dirs, "object", text), ref, rtol=1e-5, atol=1e-5)
+    assert model.env_color_at(dirs).shape == (40, 3)
+
+
+def test_voxel_size_and_normalize():
+    model = make_field()
+    assert model.voxel_size == pytest.approx(1.0 / 32)
+    torch.testing.assert_close(model.normalize(torch.tensor(AABB)), torch.tensor([[-1.0, -1, -1], [1, 1, 1]]))
+
+
+def test_state_round_trip_answers_identically():
+    model = make_field(seed=3, levels=("object", "part"))
+    state = field_state(model)
+    assert isinstance(state["config"]["color_levels"], list)  # plain objects, no tuples
+    rebuilt = field_from_state(state)
+    assert rebuilt.config == model.config
+    pts = torch.rand(30, 3) * 0.4
+    dirs = torch.nn.functional.normalize(torch.randn(30, 3), dim=-1)
+    torch.testing.assert_close(rebuilt.density(pts), model.density(pts), rtol=0, atol=0)
+    torch.testing.assert_close(rebuilt.color(pts, dirs), model.color(pts, dirs), rtol=0, atol=0)
+    torch.testing.assert_close(rebuilt.embedding_features(pts), model.embedding_features(pts), rtol=0, atol=0)
+    # The saved state is a copy: training on after saving does not change it.
+    saved = {k: v.clone() for k, v in state["state_dict"].items()}
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(1.0)
+    assert all(torch.equal(saved[k], v) for k, v in state["state_dict"].items())

@@ -1,0 +1,143 @@
+"""Pinhole geometry in the optical convention: rays, back-projection, projection, boxes, down-sampling, focus."""
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from opennerf_core.geometry import (
+    backproject_depth,
+    image_rays,
+    optical_axes_focus,
+    pixel_rays,
+    project_points,
+    rotation_angle,
+    scale_intrinsics,
+    scene_box_from_points,
+    voxel_downsample,
+)
+
+K = np.array([[60.0, 0.0, 31.5], [0.0, 55.0, 23.5], [0.0, 0.0, 1.0]])
+W, H = 64, 48
+
+
+def pose(seed=0):
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=seed).as_matrix()
+    T[:3, 3] = np.random.default_rng(seed).normal(size=3)
+    return T
+
+
+def look_at(eye, target):
+    z = (np.asarray(target, float) - eye) / np.linalg.norm(np.asarray(target, float) - eye)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    T[:3, 3] = eye
+    return T
+
+
+def test_pixel_rays_are_unit_and_pass_through_pixel_centres():
+    T = pose(1)
+    u = torch.tensor([0, 10, 63, 31])
+    v = torch.tensor([0, 20, 47, 23])
+    o, d, cos = pixel_rays(torch.tensor(K, dtype=torch.float64), torch.tensor(T), u, v)
+    torch.testing.assert_close(d.norm(dim=-1), torch.ones(4, dtype=torch.float64))
+    # A point along the ray at z-depth 2 projects back to the pixel centre.
+    t = 2.0 / cos
+    pts = (o + d * t[:, None]).numpy()
+    uv, z, front = project_points(pts, K, T)
+    np.testing.assert_allclose(uv, np.stack([u.numpy() + 0.5, v.numpy() + 0.5], 1), atol=1e-9)
+    np.testing.assert_allclose(z, 2.0, atol=1e-9)
+    assert front.all()
+    np.testing.assert_allclose(o.numpy(), np.tile(T[:3, 3], (4, 1)))
+    # The optical convention: z forward, x right, y down.
+    _, d0, c0 = pixel_rays(torch.tensor(K), torch.tensor(np.eye(4)), torch.tensor([31]), torch.tensor([23]))
+    np.testing.assert_allclose(d0.numpy()[0], [0, 0, 1], atol=1e-12)
+    assert float(c0[0]) == pytest.approx(1.0)
+
+
+def test_image_rays_are_row_major():
+    o, d, cos = image_rays(K, np.eye(4), W, H)
+    assert o.shape == (W * H, 3) and d.shape == (W * H, 3) and cos.shape == (W * H,)
+    assert float(d[1, 0]) > float(d[0, 0])  # next along a row: x grows
+    assert float(d[W, 1]) > float(d[0, 1])  # next row: y grows (down)
+
+
+def test_backproject_then_project_returns_the_pixels():
+    T = pose(2)
+    depth = np.random.default_rng(0).uniform(0.5, 3.0, (H, W)).astype(np.float32)
+    depth[0, 0] = 0.0
+    depth[5, 7] = np.nan
+    pts, pix = backproject_depth(depth, K, T)
+    assert pts.shape == (H * W - 2, 3) and pix.shape == (H * W - 2, 2)
+    uv, z, front = project_points(pts, K, T)
+    np.testing.assert_allclose(uv, pix[:, ::-1] + 0.5, atol=1e-6)
+    np.testing.assert_allclose(z, depth[pix[:, 0], pix[:, 1]], rtol=1e-6)
+    assert front.all()
+    pts2, pix2 = backproject_depth(depth, K, T, stride=4)
+    assert np.all(pix2 % 4 == 0) and len(pts2) == (H // 4) * (W // 4) - 1
+
+
+def test_project_points_behind_the_camera():
+    _, z, front = project_points(np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]]), K, np.eye(4))
+    assert front.tolist() == [False, True] and z[0] == pytest.approx(-1.0)
+
+
+def test_scale_intrinsics_keeps_rays_of_corresponding_pixels():
+    K2 = scale_intrinsics(K, 0.5, 0.5)
+    assert K2[0, 0] == pytest.approx(30.0) and K2[1, 2] == pytest.approx(11.75)
+    # The centre of half-resolution pixel (u, v) is the corner shared by full-resolution pixels 2u, 2u+1.
+    _, d_half, _ = pixel_rays(torch.tensor(K2), torch.tensor(np.eye(4)), torch.tensor([3.0]), torch.tensor([4.0]))
+    _, d_full, _ = pixel_rays(torch.tensor(K), torch.tensor(np.eye(4)), torch.tensor([6.5]), torch.tensor([8.5]))
+    torch.testing.assert_close(d_half, d_full)
+
+
+def test_scene_box_from_points():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([-1, -2, 0], [1, 2, 1], (5000, 3))
+    box = scene_box_from_points(pts, margin=0.1, trim=0.0)
+    np.testing.assert_allclose(box, [[-1 - 0.4, -2 - 0.4, 0 - 0.4], [1 + 0.4, 2 + 0.4, 1 + 0.4]], atol=0.01)
+    outliers = np.concatenate([pts, [[100.0, 0, 0]]])
+    assert scene_box_from_points(outliers, margin=0.0, trim=0.5)[1, 0] < 2.0  # a stray point is trimmed
+    with pytest.raises(ValueError, match="at least 4 points"):
+        scene_box_from_points(pts[:3])
+
+
+def test_voxel_downsample_equals_a_direct_mean():
+    rng = np.random.default_rng(1)
+    pts = rng.random((400, 3))
+    attr = rng.random((400, 2))
+    out_p, out_a = voxel_downsample(pts, 0.25, attr)
+    keys = np.floor(pts / 0.25).astype(int)
+    uniq = np.unique(keys, axis=0)
+    assert len(out_p) == len(uniq)
+    got = {tuple(np.floor(p / 0.25).astype(int)): (p, a) for p, a in zip(out_p, out_a)}
+    for key in uniq:
+        sel = np.all(keys == key, axis=1)
+        np.testing.assert_allclose(got[tuple(key)][0], pts[sel].mean(axis=0), atol=1e-12)
+        np.testing.assert_allclose(got[tuple(key)][1], attr[sel].mean(axis=0), atol=1e-12)
+    empty = voxel_downsample(np.zeros((0, 3)), 0.1)
+    assert empty[0].shape == (0, 3)
+
+
+def test_rotation_angle():
+    assert rotation_angle(Rotation.from_rotvec([0, 0, 0.3]).as_matrix()) == pytest.approx(0.3)
+    assert rotation_angle(np.eye(3)) == pytest.approx(0.0)
+
+
+def test_optical_axes_focus():
+    target = np.array([0.2, -0.1, 0.8])
+    poses = np.stack([look_at(target + 1.5 * np.array([np.cos(a), np.sin(a), 0.5]), target)
+                      for a in np.linspace(0, 2 * np.pi, 12, endpoint=False)])
+    np.testing.assert_allclose(optical_axes_focus(poses), target, atol=1e-9)
+    # A camera driving straight ahead: the axes are parallel, there is no common focus.
+    straight = np.stack([look_at(np.array([x, 0, 1.0]), np.array([x + 5, 0, 1.0])) for x in range(5)])
+    assert optical_axes_focus(straight) is None
+    assert optical_axes_focus(poses[:1]) is None
+    # Cameras looking away from a point: it lies behind them.
+    away = poses.copy()
+    away[:, :3, 2] *= -1
+    away[:, :3, 0] *= -1
+    assert optical_axes_focus(away) is None

@@ -1,0 +1,258 @@
+"""The 2D stage per keyframe: row maps point at the right fused embeddings; integration shares rows across views of a
+tracked object, "without integration" does not."""
+
+import numpy as np
+import pytest
+from conftest import HASH_DIM, make_fast_backend
+
+from opennerf_core.backends.base import (
+    Backend2D,
+    ImageEncoder,
+    MaskGenerator,
+    PixelFeatureExtractor,
+    RegionProposer,
+    TextEncoder,
+    Tracker,
+)
+from opennerf_core.fusion import fuse_embeddings
+from opennerf_core.knowledge import UNTRACKED_KEY_BASE, KnowledgeBase, KnowledgeConfig, extract_knowledge
+from opennerf_core.types import Frame
+
+H, W, D = 12, 16, 8
+
+
+# --- a scripted backend: each frame's masks, embeddings and tracker ids are given by the test ---
+
+class Script:
+    def __init__(self):
+        self.masks: dict[tuple[int, str], np.ndarray] = {}  # (frame, level) -> [K, H, W]
+        self.embeddings: dict[tuple[int, str], np.ndarray] = {}  # -> [K, D]
+        self.ids: dict[tuple[int, str], np.ndarray] = {}  # -> [H, W]
+
+
+class Proposer(RegionProposer):
+    def __init__(self, s):
+        self.s = s
+
+    def propose(self, frame, level):
+        k = len(self.s.masks.get((frame.index, level), []))
+        return np.tile(np.array([[0, 0, W, H]], np.float32), (k, 1))
+
+
+class Masks(MaskGenerator):
+    def __init__(self, s):
+        self.s = s
+        self.current = None
+
+    def segment(self, frame, boxes):
+        return self.s.masks[(frame.index, self.s.level)]
+
+
+class Encoder(ImageEncoder):
+    embedding_dim = D
+
+    def __init__(self, s):
+        self.s = s
+
+    def encode_masks(self, frame, masks):
+        full = self.s.embeddings[(frame.index, self.s.level)]
+        # The stage drops small masks before encoding: match the kept ones by content.
+        all_masks = self.s.masks[(frame.index, self.s.level)]
+        keep = [next(i for i, m in enumerate(all_masks) if np.array_equal(m, mk)) for mk in masks]
+        return full[keep]
+
+
+class Text(TextEncoder):
+    embedding_dim = D
+
+    def encode_text(self, texts):
+        return np.eye(D, dtype=np.float32)[: len(texts)]
+
+
+class Track(Tracker):
+    def __init__(self, s):
+        self.s = s
+
+    def track(self, frame, level, masks, embeddings):
+        return self.s.ids[(frame.index, level)]
+
+
+class Pixels(PixelFeatureExtractor):
+    embedding_dim = D
+
+    def extract(self, frame):
+        out = np.zeros((3, 4, D), np.float32)
+        out[..., 0] = 1.0
+        return out
+
+
+class LevelProposer(Proposer):
+    """Remembers the level being processed so the other scripted parts can look it up."""
+
+    def propose(self, frame, level):
+        self.s.level = level
+        return super().propose(frame, level)
+
+
+def scripted_backend(script):
+    return Backend2D("scripted", LevelProposer(script), Masks(script), Encoder(script), Text(), Track(script),
+                     Pixels())
+
+
+def frame(index):
+    return Frame(index=index, stamp_ns=index, rgb=np.zeros((H, W, 3), np.uint8), K=np.eye(3), pose_c2w=np.eye(4))
+
+
+def box_mask(y0, y1, x0, x1):
+    m = np.zeros((H, W), bool)
+    m[y0:y1, x0:x1] = True
+    return m
+
+
+def unit(v):
+    v = np.asarray(v, np.float64)
+    return (v / np.linalg.norm(v)).astype(np.float32)
+
+
+@pytest.fixture
+def two_views():
+    """Two frames; at the object level a big mask (track 5) holding a small one (track 9) and, in frame 0 only, an
+    untracked mask; part level: nothing."""
+    rng = np.random.default_rng(0)
+    s = Script()
+    for fi in (0, 1):
+        big, small = box_mask(0, 12, 0, 10), box_mask(2 + fi, 6 + fi, 2, 6)
+        masks = [big, small]
+        ids = np.zeros((H, W), np.int32)
+        ids[big] = 5
+        ids[small] = 9
+        if fi == 0:
+            masks.append(box_mask(0, 6, 11, 16))  # on untracked pixels
+        s.masks[(fi, "object")] = np.stack(masks)
+        s.embeddings[(fi, "object")] = np.stack([unit(rng.normal(size=D)) for _ in masks])
+        s.ids[(fi, "object")] = ids
+        s.masks[(fi, "part")] = np.zeros((0, H, W), bool)
+        s.embeddings[(fi, "part")] = np.zeros((0, D), np.float32)
+        s.ids[(fi, "part")] = np.zeros((H, W), np.int32)
+    return s
+
+
+def run(script, integration=True, min_mask_pixels=4):
+    kb = KnowledgeBase(KnowledgeConfig(integration=integration, min_mask_pixels=min_mask_pixels))
+    backend = scripted_backend(script)
+    kn = [extract_knowledge(frame(i), backend, kb) for i in (0, 1)]
+    return kb, kn
+
+
+def test_rows_point_at_the_fused_embeddings_with_integration(two_views):
+    kb, (k0, k1) = run(two_views)
+    table = kb.dense_table("object", D)
+    e0, e1 = two_views.embeddings[(0, "object")], two_views.embeddings[(1, "object")]
+    small0 = box_mask(2, 6, 2, 6)
+    big_only0 = box_mask(0, 12, 0, 10) & ~small0
+    # Small masks are painted over large ones.
+    assert len(np.unique(k0.rows["object"][small0])) == 1
+    row_small, row_big = k0.rows["object"][small0][0], k0.rows["object"][big_only0][0]
+    assert row_small != row_big and row_small > 0 and row_big > 0
+    np.testing.assert_allclose(table[row_big], fuse_embeddings(np.stack([e0[0], e1[0]])), atol=1e-6)
+    np.testing.assert_allclose(table[row_small], fuse_embeddings(np.stack([e0[1], e1[1]])), atol=1e-6)
+    # Two views of one tracked object share a row.
+    assert k1.rows["object"][box_mask(3, 7, 2, 6)][0] == row_small
+    assert k1.rows["object"][0, 0] == row_big
+    # The untracked mask keeps its own embedding under a key that is never a tracker id.
+    row_untracked = k0.rows["object"][0, 12]
+    assert row_untracked not in (0, row_small, row_big)
+    np.testing.assert_allclose(table[row_untracked], e0[2], atol=1e-6)
+    assert 0 not in k1.rows["object"][box_mask(0, 12, 0, 10)]
+    assert k1.rows["object"][0, 12] == 0  # frame 1 has no mask there
+    assert k0.track_ids["object"].tolist() == [5, 9, 0] and k0.num_masks["object"] == 3
+    assert table[0].tolist() == [0.0] * D  # row 0 is "no mask"
+    assert kb.tracked_objects() == 3
+
+
+def test_without_integration_every_mask_keeps_its_own_row(two_views):
+    kb, (k0, k1) = run(two_views, integration=False)
+    table = kb.dense_table("object", D)
+    e0, e1 = two_views.embeddings[(0, "object")], two_views.embeddings[(1, "object")]
+    r0, r1 = k0.rows["object"], k1.rows["object"]
+    assert r0[0, 0] != r1[0, 0]  # the same tracked object, seen twice: two rows
+    np.testing.assert_allclose(table[r0[0, 0]], e0[0], atol=1e-6)
+    np.testing.assert_allclose(table[r1[0, 0]], e1[0], atol=1e-6)
+    np.testing.assert_allclose(table[r1[4, 3]], e1[1], atol=1e-6)
+    assert kb.num_rows("object") == 1 + 3 + 2
+    assert kb.tracked_objects() == 5
+
+
+def test_small_masks_are_ignored(two_views):
+    kb, (k0, _) = run(two_views, min_mask_pixels=17)  # the 4x4 small mask (16 px) is dropped
+    assert k0.num_masks["object"] == 2
+    assert k0.rows["object"][3, 3] == k0.rows["object"][0, 0]  # the big mask shows through
+
+
+def test_background_features_and_state_round_trip(two_views):
+    kb, (k0, _) = run(two_views)
+    assert k0.background.shape == (3, 4, D) and k0.background.dtype == np.float16
+    restored = KnowledgeBase(kb.config)
+    restored.load_state_dict(kb.state_dict())
+    np.testing.assert_array_equal(restored.dense_table("object", D), kb.dense_table("object", D))
+    assert restored.row_for("object", 5) == kb.row_for("object", 5)
+    assert restored.num_rows("object") == kb.num_rows("object")
+    assert restored.fresh_key() == kb.fresh_key() > UNTRACKED_KEY_BASE
+
+
+# --- on the generated scene, with the simulated backend ---
+
+def run_scene(small_scene, integration, n=4):
+    frames, labels = small_scene
+    backend = make_fast_backend(labels, clean=True)
+    kb = KnowledgeBase(KnowledgeConfig(integration=integration))
+    return frames[:n], kb, [extract_knowledge(f, backend, kb) for f in frames[:n]], labels
+
+
+def interior(mask):
+    """Pixels whose 4-neighbours share the mask (away from boundaries, where larger/smaller masks overlap)."""
+    m = mask.copy()
+    m[1:] &= mask[:-1]
+    m[:-1] &= mask[1:]
+    m[:, 1:] &= mask[:, :-1]
+    m[:, :-1] &= mask[:, 1:]
+    return m
+
+
+def test_scene_rows_map_objects_to_their_fused_embedding(small_scene):
+    frames, kb, kn, labels = run_scene(small_scene, integration=True)
+    table = kb.dense_table("object", HASH_DIM)
+    seen = 0
+    for f, k in zip(frames, kn):
+        for oid in np.unique(f.gt_objects):
+            if oid == 0:
+                continue
+            px = interior(f.gt_objects == oid)
+            if px.sum() < 30:
+                continue
+            rows, counts = np.unique(k.rows["object"][px], return_counts=True)
+            row = rows[np.argmax(counts)]
+            # Clean tracker: the track id is the object id, and the row holds that track's fused embedding.
+            np.testing.assert_allclose(table[row], kb.table.embedding("object", int(oid)), atol=1e-6)
+            assert row == kb.row_for("object", int(oid))
+            seen += 1
+    assert seen >= 10
+
+
+def test_scene_integration_shares_rows_across_views_and_its_absence_does_not(small_scene):
+    frames, kb, kn, labels = run_scene(small_scene, integration=True)
+    _, kb2, kn2, _ = run_scene(small_scene, integration=False)
+    checked = 0
+    for oid in labels.objects:
+        views = [i for i, f in enumerate(frames) if interior(f.gt_objects == oid).sum() >= 30]
+        if len(views) < 2:
+            continue
+
+        def main_row(k, i):
+            return np.bincount(k.rows["object"][interior(frames[i].gt_objects == oid)]).argmax()
+
+        assert len({main_row(kn[i], i) for i in views}) == 1, labels.objects[oid]
+        assert len({main_row(kn2[i], i) for i in views}) == len(views), labels.objects[oid]
+        checked += 1
+    assert checked >= 3
+    assert kb2.tracked_objects() > kb.tracked_objects()

@@ -1,0 +1,124 @@
+"""Relevancy, the paper's part-level rule, decomposition thresholds and oriented boxes."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from opennerf_core.query import (
+    OrientedBox,
+    choose_level,
+    decomposition_threshold,
+    normalize,
+    oriented_box,
+    pairwise_relevancy,
+    relevancy,
+)
+
+
+def part_scores(n_above: int, total: int = 1000, object_max: float = 0.5, seed: int = 0) -> np.ndarray:
+    """``total`` part relevancies of which exactly ``n_above`` exceed ``object_max`` (one equals it exactly)."""
+    rng = np.random.default_rng(seed)
+    below = rng.uniform(-1.0, object_max, total - n_above)
+    below[0] = object_max  # equal is not "exceeds"
+    above = object_max + rng.uniform(1e-6, 1.0, n_above)
+    return rng.permutation(np.concatenate([below, above]))
+
+
+@pytest.mark.parametrize("n", [1, 5, 100, 250])
+def test_part_level_rule_threshold_is_exactly_n(n):
+    rng = np.random.default_rng(n)
+    rel_object = rng.uniform(-1.0, 0.5, 2000)
+    rel_object[7] = 0.5  # the object level's maximum
+    assert choose_level(rel_object, part_scores(n), min_count=n) == "part"
+    assert choose_level(rel_object, part_scores(n - 1), min_count=n) == "object"
+    assert choose_level(rel_object, part_scores(n + 3), min_count=n) == "part"
+
+
+def test_part_level_rule_default_is_the_papers_100():
+    rel_object = np.full(500, 0.5)
+    assert choose_level(rel_object, part_scores(100)) == "part"
+    assert choose_level(rel_object, part_scores(99)) == "object"
+
+
+def test_part_level_rule_counts_strictly_greater_values_on_images():
+    rel_object = np.zeros((10, 10))
+    rel_object[3, 3] = 0.2
+    rel_part = np.full((10, 10), 0.2)  # equal to the object maximum everywhere: not "above"
+    assert choose_level(rel_object, rel_part, min_count=1) == "object"
+    rel_part[:2] = 0.2000001  # 20 pixels above
+    assert choose_level(rel_object, rel_part, min_count=20) == "part"
+    assert choose_level(rel_object, rel_part, min_count=21) == "object"
+
+
+def test_part_level_rule_without_part_level_or_values():
+    assert choose_level(np.zeros(10), None) == "object"
+    assert choose_level(np.zeros(0), np.ones(1000)) == "object"
+
+
+def test_relevancy_is_the_dot_product_with_the_normalised_text():
+    rng = np.random.default_rng(0)
+    emb = rng.normal(size=(4, 5, 16)).astype(np.float32)
+    text = rng.normal(size=16).astype(np.float32) * 7.0
+    ref = np.einsum("hwd,d->hw", emb, text / np.linalg.norm(text))
+    np.testing.assert_allclose(relevancy(emb, text), ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(normalize(rng.normal(size=(3, 8))), axis=-1), 1.0, rtol=1e-12)
+
+
+def test_pairwise_relevancy_is_min_over_negatives_of_the_softmax():
+    rng = np.random.default_rng(1)
+    pos = rng.uniform(-1, 1, 50)
+    neg = rng.uniform(-1, 1, (50, 4))
+    t = 10.0
+    ref = np.min(np.exp(t * pos[:, None]) / (np.exp(t * pos[:, None]) + np.exp(t * neg)), axis=-1)
+    np.testing.assert_allclose(pairwise_relevancy(pos, neg, t), ref, rtol=1e-10)
+    # A query that beats every negative scores above 0.5, one that loses to any scores below.
+    assert pairwise_relevancy(np.array([0.9]), np.array([[0.1, 0.2]]))[0] > 0.5
+    assert pairwise_relevancy(np.array([0.1]), np.array([[0.0, 0.3]]))[0] < 0.5
+
+
+def test_decomposition_threshold():
+    values = np.array([0.0, 1.0, 2.0, 3.0, 10.0])
+    assert decomposition_threshold(values, 0.5) == pytest.approx(2.0 + 0.5 * (10.0 - 2.0))
+    assert decomposition_threshold(values, 0.0) == pytest.approx(2.0)
+    assert decomposition_threshold(values, 1.0) == pytest.approx(10.0)
+    assert decomposition_threshold(values, 0.5, absolute=0.7) == pytest.approx(0.7)
+    assert decomposition_threshold(np.zeros(0), 0.5) == float("inf")
+
+
+def box_points(center, yaw, size, n=4000, seed=0):
+    rng = np.random.default_rng(seed)
+    local = (rng.random((n, 3)) - 0.5) * np.asarray(size)
+    R = Rotation.from_euler("z", yaw).as_matrix()
+    return local @ R.T + np.asarray(center), R
+
+
+def test_oriented_box_recovers_a_yawed_box():
+    center, size = np.array([0.3, -0.2, 0.9]), np.array([0.4, 0.1, 0.2])
+    pts, R = box_points(center, 0.6, size)
+    box = oriented_box(pts)
+    np.testing.assert_allclose(box.center, center, atol=0.01)
+    # Extents are the 2nd..98th percentile: 96 % of the true size along each axis.
+    np.testing.assert_allclose(np.sort(box.size), np.sort(size * 0.96), rtol=0.05)
+    assert abs(abs(box.rotation[:, 0] @ R[:, 0]) - 1.0) < 1e-3  # the long axis is found
+    np.testing.assert_allclose(box.rotation[:, 2], [0, 0, 1], atol=1e-12)  # gravity aligned
+    np.testing.assert_allclose(box.rotation.T @ box.rotation, np.eye(3), atol=1e-12)
+    assert np.linalg.det(box.rotation) == pytest.approx(1.0)
+
+
+def test_oriented_box_of_no_points():
+    box = oriented_box(np.zeros((0, 3)))
+    assert np.all(box.size == 0) and np.all(box.center == 0)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_quaternion_matches_scipy(seed):
+    R = Rotation.random(random_state=seed).as_matrix()
+    q = OrientedBox(np.zeros(3), R, np.ones(3)).quaternion_xyzw()
+    ref = Rotation.from_matrix(R).as_quat()  # x, y, z, w
+    assert abs(abs(q @ ref) - 1.0) < 1e-9  # q and -q are the same rotation
+
+
+def test_quaternion_of_a_half_turn():
+    R = np.diag([-1.0, -1.0, 1.0])  # w = 0: the branch for small w
+    q = OrientedBox(np.zeros(3), R, np.ones(3)).quaternion_xyzw()
+    np.testing.assert_allclose(np.abs(q), [0, 0, 1, 0], atol=1e-9)

@@ -1,0 +1,175 @@
+"""Ray sampling and volume rendering: box intersection, sample placement, weights (eq. 1), compositing, and the
+linear head commuting with integration."""
+
+import numpy as np
+import pytest
+import torch
+from conftest import tiny_field_config
+
+from opennerf_core.rendering import (
+    SamplingConfig,
+    estimate_surface,
+    ray_box_intersection,
+    render_rays,
+    render_weights,
+    sample_ts,
+)
+
+AABB = np.array([[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]], np.float32)
+DIM = 16
+
+
+SLAB_SIGMA = 30.0
+"""Density (per metre) of the slab |x| < 0.1 that the test fields hold."""
+
+
+def slab_density(points: torch.Tensor) -> torch.Tensor:
+    """[N, 3] -> [N]: an opaque slab |x| < 0.1 in a faint haze (analytic, so the test does not depend on how the
+    field stores its grid)."""
+    return torch.where(points[:, 0].abs() < 0.1, SLAB_SIGMA, 0.05) * (points.abs() <= 0.5).all(dim=-1)
+
+
+def make_field(seed=0):
+    torch.manual_seed(seed)
+    model = tiny_field_config().setup(AABB, DIM)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0.0, 0.5)
+    model.density = slab_density  # instance attribute: render_rays and estimate_surface read it
+    return model
+
+
+def rays_along_x(n=64, seed=0):
+    """Rays starting at x = -1.5 in the y-z square, pointing roughly along +x."""
+    g = torch.Generator().manual_seed(seed)
+    origins = torch.cat([torch.full((n, 1), -1.5), (torch.rand(n, 2, generator=g) - 0.5) * 0.6], dim=1)
+    dirs = torch.nn.functional.normalize(
+        torch.cat([torch.ones(n, 1), (torch.rand(n, 2, generator=g) - 0.5) * 0.2], dim=1), dim=-1
+    )
+    return origins, dirs
+
+
+def test_ray_box_intersection_hits_and_misses():
+    aabb = torch.tensor(AABB)
+    o = torch.tensor([[-2.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-2.0, 2.0, 0.0]])
+    d = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    t0, t1 = ray_box_intersection(o, d, aabb, near=0.05)
+    assert t0[0] == pytest.approx(1.5) and t1[0] == pytest.approx(2.5)
+    assert t0[1] == pytest.approx(0.05) and t1[1] == pytest.approx(0.5)  # starts inside: clamped to near
+    assert t1[2] <= t0[2]  # misses
+
+
+def test_sample_ts_sorted_within_the_box_and_around_the_surface():
+    cfg = SamplingConfig(num_uniform=8, num_surface=16, surface_width_voxels=2.0)
+    t_near = torch.tensor([1.0, 1.0, 1.0])
+    t_far = torch.tensor([3.0, 3.0, 3.0])
+    surface = torch.tensor([2.0, float("nan"), 1.5])
+    ts = sample_ts(t_near, t_far, surface, cfg, voxel=0.05, jitter=True)
+    assert ts.shape == (3, 24)
+    assert torch.all(ts[:, 1:] >= ts[:, :-1])
+    assert torch.all((ts[1] >= 1.0) & (ts[1] <= 3.0))  # unknown surface: uniform only
+    for row, c in ((0, 2.0), (2, 1.5)):
+        band = (ts[row] - c).abs() <= 2.0 * 0.05 + 1e-6
+        assert int(band.sum()) >= 16
+    no_surface = sample_ts(t_near, t_far, None, cfg, voxel=0.05, jitter=False)
+    expected = 1.0 + 2.0 * (torch.arange(24) + 0.5) / 24
+    torch.testing.assert_close(no_surface[0], expected)
+
+
+def test_render_weights_equal_a_direct_loop():
+    g = torch.Generator().manual_seed(0)
+    sigma = torch.rand(5, 12, generator=g) * 10
+    ts = torch.sort(torch.rand(5, 12, generator=g) * 3, dim=1).values
+    w = render_weights(sigma, ts)
+    for r in range(5):
+        trans = 1.0
+        for s in range(12):
+            delta = float(ts[r, s + 1] - ts[r, s]) if s < 11 else 1e-3
+            alpha = 1.0 - np.exp(-float(sigma[r, s]) * delta)
+            assert float(w[r, s]) == pytest.approx(trans * alpha, rel=1e-4, abs=1e-6)
+            trans *= 1.0 - alpha
+    assert torch.all(w.sum(dim=1) <= 1.0 + 1e-6)
+
+
+def test_render_rays_composites_colour_and_depth_with_its_weights():
+    model = make_field()
+    o, d = rays_along_x()
+    cfg = SamplingConfig(min_weight=0.0)
+    out = render_rays(model, o, d, None, cfg, levels=("object",), jitter=False)
+    assert out.rgb.shape == (64, 3) and out.depth.shape == (64,) and out.opacity.shape == (64,)
+    assert torch.all(out.opacity > 0.9)  # the slab is opaque
+    # Depth lands on the slab (x ~ -0.1 from x = -1.5 means t ~ 1.4 / cos).
+    assert torch.all((out.depth > 1.3) & (out.depth < 1.55))
+    # Reference composite from the same samples.
+    t_near, t_far = ray_box_intersection(o, d, model.aabb, cfg.near)
+    ts = sample_ts(t_near, t_far, None, cfg, model.voxel_size, jitter=False)
+    pts = o[:, None] + d[:, None] * ts[..., None]
+    sigma = model.density(pts.reshape(-1, 3)).view(ts.shape)
+    w = render_weights(sigma, ts)
+    col = model.color(pts.reshape(-1, 3), d[:, None].expand_as(pts).reshape(-1, 3)).view(*ts.shape, 3)
+    ref = (w[..., None] * col).sum(1) + (1 - w.sum(1))[:, None] * model.env_color_at(d)
+    torch.testing.assert_close(out.rgb, ref, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(out.opacity, w.sum(1), rtol=1e-5, atol=1e-6)
+
+
+def test_an_empty_field_shows_the_environment():
+    model = tiny_field_config().setup(AABB, DIM)  # default init: nearly empty, zero colour/env
+    o, d = rays_along_x(16)
+    out = render_rays(model, o, d, None, SamplingConfig(), levels=("object",))
+    assert torch.all(out.opacity < 0.05)
+    torch.testing.assert_close(out.rgb, model.env_color_at(d) * (1 - out.opacity[:, None]) + 0.5
+                               * out.opacity[:, None], rtol=1e-3, atol=1e-3)
+
+
+@pytest.mark.parametrize("with_surface", [False, True])
+@pytest.mark.parametrize("level", ["object", "part", "background"])
+def test_rendering_commutes_with_the_linear_head(level, with_surface):
+    """decode_embedding(integrated features) == sum_s w_s (A f_s + b) + (1 - opacity) env(dir)."""
+    model = make_field(seed=1)
+    o, d = rays_along_x(48, seed=2)
+    d[:8] = torch.nn.functional.normalize(torch.tensor([[0.0, 1.0, 0.2]]).expand(8, 3), dim=-1)  # miss the slab
+    cfg = SamplingConfig(min_weight=0.0)
+    surface = torch.full((48,), 1.45) if with_surface else None
+    out = render_rays(model, o, d, surface, cfg, levels=(level,), jitter=False)
+    t_near, t_far = ray_box_intersection(o, d, model.aabb, cfg.near)
+    ts = sample_ts(t_near, t_far, surface, cfg, model.voxel_size, jitter=False)
+    pts = (o[:, None] + d[:, None] * ts[..., None]).reshape(-1, 3)
+    hit = (t_far > t_near).to(ts.dtype)
+    w = render_weights(model.density(pts).view(ts.shape) * hit[:, None], ts)
+    per_point = model.embed_heads[level](model.embedding_features(pts)).view(*ts.shape, DIM)  # e(x) = A f + b
+    integrated = (w[..., None] * per_point).sum(1)
+    env = model.env_embedding_at(d, level)
+    ref = integrated + (1 - w.sum(1))[:, None] * env
+    # The field may skip the environment read where a ray's transmittance is below 1e-3 (an approximation it
+    # documents): allow that much of the environment's embedding, no more.
+    env_slack = 1.01e-3 * float(env.abs().max())
+    torch.testing.assert_close(out.embeddings[level], ref, rtol=1e-4, atol=1e-5 + env_slack)
+    # Exactly (no slack) on the rays that see much of the environment, and on the opaque rays without the
+    # environment term.
+    seen = (1 - w.sum(1)) > 0.05
+    assert seen.any() and (~seen).any()
+    torch.testing.assert_close(out.embeddings[level][seen], ref[seen], rtol=1e-4, atol=1e-5)
+    # The default weight cut-off changes the result only by the dropped samples' weight.
+    approx = render_rays(model, o, d, surface, SamplingConfig(), levels=(level,), jitter=False)
+    torch.testing.assert_close(approx.embeddings[level], ref, rtol=1e-2, atol=1e-2)
+    with torch.no_grad():
+        model.env_embed[level].zero_()
+    out0 = render_rays(model, o, d, surface, cfg, levels=(level,), jitter=False)
+    torch.testing.assert_close(out0.embeddings[level], integrated.detach(), rtol=1e-4, atol=1e-5)
+
+
+def test_without_colour_or_features():
+    model = make_field()
+    o, d = rays_along_x(8)
+    out = render_rays(model, o, d, None, SamplingConfig(), with_color=False, with_features=False)
+    assert out.rgb is None and out.features is None and out.embeddings == {}
+
+
+def test_estimate_surface_finds_the_slab_and_nan_where_transparent():
+    model = make_field()
+    o, d = rays_along_x(16)
+    t = estimate_surface(model, o, d, num_samples=256)
+    x_hit = o[:, 0] + d[:, 0] * t
+    assert torch.all((x_hit > -0.16) & (x_hit < 0.0)), x_hit
+    empty = tiny_field_config().setup(AABB, DIM)
+    assert torch.all(torch.isnan(estimate_surface(empty, o, d)))

@@ -1,0 +1,119 @@
+"""The surface cloud (voxel averaging, equal to a direct computation) and z-buffered splatting."""
+
+import numpy as np
+import pytest
+
+from opennerf_core.surface import SurfaceCloud, splat_points
+
+
+def direct_voxel_average(points, colors, voxel):
+    """Reference: group by floor(p / voxel), mean of points and colours per group (dict of key -> (p, c))."""
+    groups = {}
+    for p, c in zip(points, colors):
+        key = tuple(np.floor(p / voxel).astype(int))
+        groups.setdefault(key, []).append((p, c.astype(float)))
+    return {k: (np.mean([p for p, _ in v], axis=0), np.mean([c for _, c in v], axis=0)) for k, v in groups.items()}
+
+
+def as_dict(points, colors, voxel):
+    return {tuple(np.floor(p / voxel).astype(int)): (p, c) for p, c in zip(points, colors)}
+
+
+def test_voxel_averaging_equals_a_direct_computation_over_several_adds():
+    rng = np.random.default_rng(0)
+    voxel = 0.1
+    batches = [(rng.random((n, 3)) * 0.5, rng.integers(0, 256, (n, 3)).astype(np.uint8)) for n in (300, 1, 200)]
+    cloud = SurfaceCloud()
+    for pts, cols in batches:
+        cloud.add(pts, cols, voxel)
+    all_pts = np.concatenate([b[0] for b in batches])
+    all_cols = np.concatenate([b[1] for b in batches])
+    ref = direct_voxel_average(all_pts, all_cols, voxel)
+    pts, cols = cloud.arrays()
+    assert pts.dtype == np.float32 and cols.dtype == np.uint8
+    assert len(cloud) == len(ref) == len(pts)
+    # Keep float64 copies for the comparison (arrays() rounds to float32 / uint8).
+    got = as_dict(cloud._points, cloud._colors, voxel)
+    assert set(got) == set(ref)
+    for key, (p, c) in ref.items():
+        np.testing.assert_allclose(got[key][0], p, atol=1e-12)
+        np.testing.assert_allclose(got[key][1], c, atol=1e-9)
+    np.testing.assert_array_equal(cols, np.round(cloud._colors).astype(np.uint8))
+
+
+def test_the_first_voxel_size_is_kept():
+    cloud = SurfaceCloud()
+    cloud.add(np.array([[0.01, 0.01, 0.01]]), np.zeros((1, 3), np.uint8), 0.1)
+    cloud.add(np.array([[0.05, 0.05, 0.05]]), np.full((1, 3), 200, np.uint8), 0.01)  # same 0.1 voxel
+    assert len(cloud) == 1
+    pts, cols = cloud.arrays()
+    np.testing.assert_allclose(pts[0], [0.03, 0.03, 0.03], atol=1e-7)
+    assert cols[0].tolist() == [100, 100, 100]
+
+
+def test_empty_add_crop_and_set():
+    cloud = SurfaceCloud()
+    cloud.add(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), 0.1)
+    assert len(cloud) == 0 and cloud.arrays()[0].shape == (0, 3)
+    cloud.add(np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [0.5, 0.2, 0.3]]), np.zeros((3, 3), np.uint8), 0.05)
+    cloud.crop(np.array([[-0.1, -0.1, -0.1], [0.6, 0.6, 0.6]]))
+    assert len(cloud) == 2
+    cloud.set(np.ones((4, 3)), np.full((4, 3), 7))
+    pts, cols = cloud.arrays()
+    assert pts.shape == (4, 3) and np.all(cols == 7)
+
+
+K = np.array([[50.0, 0.0, 20.0], [0.0, 50.0, 15.0], [0.0, 0.0, 1.0]])
+EYE = np.eye(4)  # camera at the origin looking along +z
+
+
+def project_to(u, v, z):
+    """A world point (camera = world here) that projects to pixel centre (u, v) at depth z."""
+    return np.array([(u + 0.5 - K[0, 2]) / K[0, 0] * z, (v + 0.5 - K[1, 2]) / K[1, 1] * z, z])
+
+
+def test_splat_keeps_the_nearest_point():
+    pts = np.stack([project_to(10, 8, 3.0), project_to(10, 8, 1.0), project_to(10, 8, 2.0)])
+    vals = np.array([3.0, 1.0, 2.0])
+    cols = np.array([[3, 3, 3], [1, 1, 1], [2, 2, 2]], np.uint8)
+    img, rgb = splat_points(pts, vals, cols, K, EYE, 40, 30, radius=0)
+    assert img.shape == (30, 40) and rgb.shape == (30, 40, 3)
+    assert img[8, 10] == 1.0 and rgb[8, 10].tolist() == [1, 1, 1]
+    assert np.isnan(img).sum() == 40 * 30 - 1
+    # Order of the inputs does not matter.
+    img2, _ = splat_points(pts[::-1], vals[::-1], cols[::-1], K, EYE, 40, 30, radius=0)
+    assert img2[8, 10] == 1.0
+
+
+def test_splat_footprint_and_centre_priority():
+    far = project_to(10, 8, 2.0)
+    near_neighbour = project_to(11, 8, 1.999)  # within 0.1 % of the depth, one pixel right
+    img, _ = splat_points(np.stack([far, near_neighbour]), np.array([5.0, 7.0]), np.zeros((2, 3), np.uint8), K, EYE,
+                          40, 30, radius=1)
+    # Each point covers its 3x3 footprint; where both land, a point's centre pixel beats the other's rim.
+    assert img[8, 10] == 5.0 and img[8, 11] == 7.0
+    assert img[7, 9] == 5.0 and img[9, 12] == 7.0
+    assert np.isfinite(img).sum() == 3 * 4
+
+
+def test_splat_ignores_points_behind_or_outside():
+    behind = np.array([[0.0, 0.0, -1.0]])
+    outside = project_to(100, 8, 1.0)[None]
+    img, rgb = splat_points(np.concatenate([behind, outside]), np.ones(2), np.full((2, 3), 9, np.uint8), K, EYE,
+                            40, 30)
+    assert np.all(np.isnan(img)) and rgb.sum() == 0
+
+
+def test_splat_with_a_moved_camera():
+    c2w = np.eye(4)
+    c2w[:3, 3] = [1.0, -2.0, 0.5]
+    p = project_to(5, 25, 1.5) + c2w[:3, 3]
+    img, _ = splat_points(p[None], np.array([0.25]), np.zeros((1, 3), np.uint8), K, c2w, 40, 30, radius=0)
+    assert img[25, 5] == pytest.approx(0.25)
+
+
+def test_a_clearly_nearer_footprint_occludes_a_farther_centre():
+    far = project_to(10, 8, 2.0)
+    near = project_to(11, 8, 1.5)
+    img, _ = splat_points(np.stack([far, near]), np.array([5.0, 7.0]), np.zeros((2, 3), np.uint8), K, EYE, 40, 30)
+    assert img[8, 10] == 7.0

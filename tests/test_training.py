@@ -1,0 +1,216 @@
+"""Distillation: the embedding loss reaches neither density nor colour, the RGB loss not the embedding branch; the
+ray store, the per-pixel targets and a few real training steps."""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from conftest import HASH_DIM, make_fast_backend, tiny_field_config
+
+from opennerf_core.geometry import pixel_rays
+from opennerf_core.knowledge import KnowledgeBase, KnowledgeConfig, extract_knowledge
+from opennerf_core.rendering import SamplingConfig, render_rays
+from opennerf_core.training import Keyframe, RayStore, Trainer, TrainerConfig, huber, surface_distance
+
+AABB = np.array([[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]], np.float32)
+DIM = 16
+
+
+def textured_field(seed=0):
+    """A tiny field with random values in every parameter (density high enough that rays hit something)."""
+    torch.manual_seed(seed)
+    model = tiny_field_config().setup(AABB, DIM)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0.0, 0.5)
+        for p in model.geometry_parameters():
+            p.normal_(2.0, 2.0)
+    return model
+
+
+def rays(n=256, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    origins = torch.tensor([-1.5, 0.0, 0.0]).expand(n, 3).clone()
+    dirs = F.normalize(torch.cat([torch.ones(n, 1), (torch.rand(n, 2, generator=g) - 0.5) * 0.6], 1), dim=-1)
+    depth = 1.2 + torch.rand(n, generator=g) * 0.6  # "sensor" surface distances inside the box
+    depth[::5] = float("nan")  # some rays without depth
+    return origins, dirs, depth
+
+
+def dense(g):
+    """Grid gradients may be sparse (only the touched voxel rows)."""
+    return g.to_dense() if g is not None and g.is_sparse else g
+
+
+def is_zero(g):
+    return g is None or bool(torch.all(dense(g) == 0))
+
+
+@pytest.mark.parametrize("with_depth", [True, False])
+def test_embedding_loss_gradient_is_zero_on_density_and_colour(with_depth):
+    model = textured_field()
+    o, d, depth = rays()
+    out = render_rays(model, o, d, depth if with_depth else None, SamplingConfig(), levels=model.config.levels,
+                      jitter=True)
+    targets = F.normalize(torch.randn(o.shape[0], DIM), dim=-1)
+    loss = sum(huber(out.embeddings[lv], targets, 1.25) for lv in model.config.levels)
+    model.zero_grad(set_to_none=True)
+    loss.backward()
+    for p in [*model.geometry_parameters(), *model.color_parameters()]:
+        assert is_zero(p.grad), "the embedding loss reached a density or colour parameter"
+    got = [p for p in model.embedding_parameters() if not is_zero(p.grad)]
+    # Grids, heads (weight and bias of each level) and the environment embeddings all learn.
+    assert len(got) == len(model.embedding_parameters())
+
+
+def test_rgb_and_depth_losses_give_no_gradient_to_the_embedding_branch():
+    model = textured_field(seed=1)
+    o, d, depth = rays(seed=1)
+    out = render_rays(model, o, d, depth, SamplingConfig(), levels=model.config.levels, jitter=True)
+    ok = torch.isfinite(depth)
+    loss = F.mse_loss(out.rgb, torch.rand_like(out.rgb)) + (out.depth[ok] - depth[ok]).abs().mean()
+    model.zero_grad(set_to_none=True)
+    loss.backward()
+    assert all(is_zero(p.grad) for p in model.embedding_parameters())
+    assert all(not is_zero(p.grad) for p in model.geometry_parameters())
+    assert all(not is_zero(p.grad) for p in model.color_parameters())
+
+
+def test_total_loss_gives_density_and_colour_exactly_the_rgb_gradient():
+    """Adding 0.1 Huber(embeddings) to the loss leaves the density and colour gradients bit for bit unchanged."""
+    model = textured_field(seed=2)
+    o, d, depth = rays(seed=2)
+    rgb_gt = torch.rand(o.shape[0], 3)
+    targets = F.normalize(torch.randn(o.shape[0], DIM), dim=-1)
+
+    def run(with_embed):
+        torch.manual_seed(7)  # same jitter
+        out = render_rays(model, o, d, depth, SamplingConfig(), levels=("object",), jitter=True)
+        loss = F.mse_loss(out.rgb, rgb_gt)
+        if with_embed:
+            loss = loss + 0.1 * huber(out.embeddings["object"], targets, 1.25)
+        model.zero_grad(set_to_none=True)
+        loss.backward()
+        return [dense(p.grad).clone() for p in [*model.geometry_parameters(), *model.color_parameters()]]
+
+    for a, b in zip(run(False), run(True)):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_huber_and_surface_distance():
+    a, b = torch.randn(10, 4), torch.randn(10, 4) * 3
+    torch.testing.assert_close(huber(a, b, 1.25), F.huber_loss(a, b, delta=1.25))
+    depth = torch.tensor([2.0, 0.0, float("nan"), 1.0])
+    cos = torch.tensor([0.5, 1.0, 1.0, 1.0])
+    t = surface_distance(depth, cos)
+    assert t[0] == pytest.approx(4.0) and t[3] == pytest.approx(1.0)
+    assert torch.isnan(t[1]) and torch.isnan(t[2])
+
+
+# --- with real keyframes of the generated scene ---
+
+@pytest.fixture(scope="module")
+def keyframes(small_scene):
+    frames, labels = small_scene
+    backend = make_fast_backend(labels, clean=True)
+    kb = KnowledgeBase(KnowledgeConfig())
+    kfs = [Keyframe(f, extract_knowledge(f, backend, kb)) for f in frames[:6]]
+    return kfs, kb
+
+
+def scene_box(frames):
+    from opennerf_core.geometry import backproject_depth, scene_box_from_points
+
+    pts = np.concatenate([backproject_depth(f.depth, f.K, f.pose_c2w, stride=4)[0] for f in frames])
+    pts = pts[np.linalg.norm(pts[:, :2], axis=1) < 1.0]  # the table and what is on it
+    return scene_box_from_points(pts, margin=0.05)
+
+
+def test_ray_store_stacks_keyframes_and_rejects_other_sizes(keyframes, small_scene):
+    kfs, _ = keyframes
+    store = RayStore(("object", "part", "background"), torch.device("cpu"))
+    for kf in kfs[:3]:
+        store.add(kf)
+    data = store.stacked()
+    assert data["rgb"].shape == (3, 60, 80, 3) and data["depth"].shape == (3, 60, 80)
+    assert data["rows_object"].shape == (3, 60, 80) and data["bg"].shape[0] == 3 and data["bg"].shape[-1] == HASH_DIM
+    store.add(kfs[3])
+    assert store.stacked()["rgb"].shape[0] == 4  # rebuilt after a change
+    store.remove(0)
+    assert len(store) == 3 and store.stacked()["rgb"].shape[0] == 3
+    import dataclasses
+
+    small = dataclasses.replace(kfs[0].frame, rgb=np.zeros((30, 40, 3), np.uint8))
+    with pytest.raises(ValueError, match="image size"):
+        store.add(Keyframe(small, kfs[0].knowledge))
+
+
+def make_trainer(keyframes, **cfg):
+    kfs, kb = keyframes
+    model = tiny_field_config().setup(scene_box([kf.frame for kf in kfs]), HASH_DIM)
+    store = RayStore(model.config.levels, torch.device("cpu"))
+    for kf in kfs:
+        store.add(kf)
+    config = TrainerConfig(rays_per_step=512, **cfg)
+    return Trainer(model, kb, store, config, seed=0), model, store, kb
+
+
+def test_targets_are_fused_rows_where_masks_cover_and_background_elsewhere(keyframes):
+    trainer, model, store, kb = make_trainer(keyframes)
+    data = store.stacked()
+    n = 400
+    g = torch.Generator().manual_seed(0)
+    f = torch.randint(0, len(store), (n,), generator=g)
+    v = torch.randint(0, 60, (n,), generator=g)
+    u = torch.randint(0, 80, (n,), generator=g)
+    targets = trainer.targets(data, f, v, u)
+    assert set(targets) == {"object", "part", "background"}
+    table = torch.from_numpy(kb.dense_table("object", HASH_DIM))
+    rows = data["rows_object"][f, v, u].long()
+    covered = rows > 0
+    assert covered.any() and (~covered).any()
+    torch.testing.assert_close(targets["object"][covered], table[rows[covered]])
+    torch.testing.assert_close(targets["object"][~covered], targets["background"][~covered])
+    bh, bw = data["bg"].shape[1:3]
+    torch.testing.assert_close(targets["background"], data["bg"][f, (v * bh) // 60, (u * bw) // 80].float())
+
+
+def test_init_density_from_depth_marks_surface_voxels(keyframes):
+    trainer, model, _, _ = make_trainer(keyframes)
+    (density,) = model.geometry_parameters()
+    before = density.detach().clone()
+    count = trainer.init_density_from_depth()
+    assert count > 0
+    changed = density.detach() != before
+    assert 0 < int(changed.sum()) <= count
+    assert torch.all(density.detach()[changed] == trainer.config.init_density_value)
+
+
+def test_a_few_steps_reduce_the_losses(keyframes):
+    trainer, model, store, _ = make_trainer(keyframes)
+    first = trainer.step()
+    assert {"rgb", "embed", "loss", "psnr", "depth"} <= set(first)
+    for _ in range(14):
+        last = trainer.step()
+    assert trainer.step_count == 15
+    assert last["rgb"] < first["rgb"]
+    assert last["embed"] < first["embed"]
+    # Rendered depth of a training view's pixels is near the sensor depth after a few steps.
+    data = store.stacked()
+    v, u = torch.meshgrid(torch.arange(10, 50, 4), torch.arange(10, 70, 4), indexing="ij")
+    v, u = v.reshape(-1), u.reshape(-1)
+    o, d, cos = pixel_rays(data["K"][0], data["c2w"][0], u, v)
+    t = surface_distance(data["depth"][0, v, u], cos)
+    with torch.no_grad():
+        out = render_rays(model, o, d, t, trainer.config.sampling, with_color=False, with_features=False)
+    inside = torch.isfinite(t) & (t <= out.t_far)
+    err = (out.depth[inside] - t[inside]).abs().median()
+    assert err < 0.1, err
+
+
+def test_step_without_keyframes_is_an_error(keyframes):
+    kfs, kb = keyframes
+    model = tiny_field_config().setup(AABB, HASH_DIM)
+    trainer = Trainer(model, kb, RayStore(model.config.levels, torch.device("cpu")), TrainerConfig())
+    with pytest.raises(RuntimeError, match="no keyframes"):
+        trainer.step()

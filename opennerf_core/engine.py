@@ -29,6 +29,7 @@ from opennerf_core.geometry import (
     backproject_depth,
     image_rays,
     optical_axes_focus,
+    pixel_rays,
     scale_intrinsics,
     scene_box_from_points,
 )
@@ -80,6 +81,8 @@ class EngineConfig:
     camera distance from it (0: bound all depth)."""
     cloud_stride: int = 2
     """Pixel stride when back-projecting keyframe depth into the surface cloud."""
+    rendered_cloud_after_steps: int = 200
+    """Keyframes without sensor depth join the surface cloud with rendered depth after this many training steps."""
     eval_chunk: int = 8192
     """Rays per chunk when rendering a whole view (offline evaluation)."""
     eval_coarse_samples: int = 128
@@ -176,6 +179,7 @@ class Engine:
         self._text_cache: dict[str, np.ndarray] = {}
         self._snapshot: Snapshot | None = None
         self._latest_view: tuple | None = None
+        self._without_depth: list[Frame] = []
         self.frames_added = 0
 
     # --- 2D knowledge ---
@@ -183,7 +187,8 @@ class Engine:
     def backend(self) -> Backend2D:
         if self._backend is None:
             options = dict(self.config.backend_options)
-            options.setdefault("seed", self.config.seed) if self.config.backend == "simulated" else None
+            if self.config.backend == "simulated":
+                options.setdefault("seed", self.config.seed)
             self._backend = make_backend(self.config.backend, **options)
             self._backend.set_labels(self.labels)
         return self._backend
@@ -201,6 +206,8 @@ class Engine:
             self.store.add(Keyframe(frame, knowledge))
             if frame.depth is not None:
                 self._add_to_cloud(frame, frame.depth)
+            else:
+                self._without_depth.append(frame)
             self._latest_view = (frame.K, frame.pose_c2w, frame.width, frame.height, frame.rgb)
             self.frames_added += 1
         return knowledge
@@ -270,9 +277,33 @@ class Engine:
         self.ensure_field()
         with self.lock:
             losses = self.trainer.step()
+            if self._without_depth and self.trainer.step_count >= self.config.rendered_cloud_after_steps:
+                self._add_rendered_depth(self._without_depth.pop(0))
             if self.config.snapshot_every > 0 and self.trainer.step_count % self.config.snapshot_every == 0:
                 self._take_snapshot()
         return losses
+
+    @torch.no_grad()
+    def _add_rendered_depth(self, frame: Frame) -> None:
+        """Keyframes without sensor depth join the surface cloud with depth rendered from the field (once it has
+        trained a while), so queries find points in RGB-only scenes too."""
+        model = self.ensure_field()
+        stride = self.config.cloud_stride
+        v, u = torch.meshgrid(torch.arange(0, frame.height, stride), torch.arange(0, frame.width, stride),
+                              indexing="ij")
+        v, u = v.reshape(-1), u.reshape(-1)
+        o, d, _ = pixel_rays(torch.as_tensor(frame.K, dtype=torch.float32),
+                             torch.as_tensor(frame.pose_c2w, dtype=torch.float32), u, v)
+        t = estimate_surface(model, o.to(self.device), d.to(self.device), self.config.eval_coarse_samples).cpu()
+        ok = torch.isfinite(t)
+        pts = (o[ok] + d[ok] * t[ok, None]).numpy()
+        self.cloud.add(pts, frame.rgb[v[ok].numpy(), u[ok].numpy()], self.cloud_voxel())
+
+    def finish_cloud(self) -> None:
+        """Add every keyframe still waiting for rendered depth to the surface cloud (end of an offline replay)."""
+        with self.lock:
+            while self._without_depth:
+                self._add_rendered_depth(self._without_depth.pop(0))
 
     @property
     def step_count(self) -> int:

@@ -21,6 +21,8 @@ class QuerySpec:
 
     text: str
     gt_ids: list[int] = field(default_factory=list)
+    kind: str = "custom"
+    """"label": an object label against its own mask (these make the reported mean); "custom": any other query."""
 
 
 def parse_query_gt(spec: str, labels: SceneLabels) -> QuerySpec:
@@ -54,7 +56,7 @@ def parse_query_gt(spec: str, labels: SceneLabels) -> QuerySpec:
 
 def default_queries(labels: SceneLabels) -> list[QuerySpec]:
     """Every object label, against its own mask."""
-    return [QuerySpec(name, [gid]) for gid, name in sorted(labels.objects.items())]
+    return [QuerySpec(name, [gid], kind="label") for gid, name in sorted(labels.objects.items())]
 
 
 def gt_mask(frame: Frame, ids: list[int]) -> np.ndarray | None:
@@ -72,9 +74,12 @@ def gt_mask(frame: Frame, ids: list[int]) -> np.ndarray | None:
 class Evaluation:
     per_query: dict[str, dict] = field(default_factory=dict)
     mean: dict[str, float] = field(default_factory=dict)
+    """over the object-label queries"""
+    mean_custom: dict[str, float] = field(default_factory=dict)
+    """over the other queries that have ground truth (paraphrases, parts)"""
 
     def to_json(self) -> dict:
-        return {"queries": self.per_query, "mean": self.mean}
+        return {"queries": self.per_query, "mean": self.mean, "mean_custom": self.mean_custom}
 
 
 def evaluate(
@@ -122,7 +127,7 @@ def evaluate(
                 write_png(out_dir / "images" / f"{stem}_overlay.png", overlay(frame.rgb, rel, threshold=thr))
     result = Evaluation()
     for q in queries:
-        entry: dict = {"level": levels[q.text].most_common(1)[0][0] if levels[q.text] else "object"}
+        entry: dict = {"level": levels[q.text].most_common(1)[0][0] if levels[q.text] else "object", "kind": q.kind}
         if scores[q.text]:
             s = np.concatenate(scores[q.text])
             y = np.concatenate(truths[q.text])
@@ -136,7 +141,9 @@ def evaluate(
             if q.gt_ids:
                 entry["ranked_first"] = bool(top in q.gt_ids or labels.parts.get(q.gt_ids[0], ("", -1))[1] == top)
         result.per_query[q.text] = entry
-    result.mean = mean_metrics({k: v for k, v in result.per_query.items() if "auprc" in v})
+    scored = {k: v for k, v in result.per_query.items() if "auprc" in v}
+    result.mean = mean_metrics({k: v for k, v in scored.items() if v["kind"] == "label"})
+    result.mean_custom = mean_metrics({k: v for k, v in scored.items() if v["kind"] != "label"})
     return result
 
 

@@ -5,7 +5,8 @@ A mask's *track id* is the majority id of the tracker's id image inside it (what
 id 0, counts as a candidate: a mask mostly on background has ground truth 0). Over all pairs of masks of one level in
 *different* frames:
 
-- precision = pairs sharing a (non-zero) track id that also share a (non-zero) ground-truth id / pairs sharing a track id;
+- precision = pairs sharing a (non-zero) track id that also share a (non-zero) ground-truth id, over pairs
+  sharing a track id;
 - recall = the same count / pairs sharing a ground-truth id.
 
 Ground-truth ids per level follow the simulated tracker's scheme: the object id at "object"; at "part" the part id,

@@ -22,8 +22,8 @@ def print_metrics_table(per_query: dict[str, dict], mean: dict[str, float], titl
     for text, m in per_query.items():
         table.add_row(text, _fmt(m.get("auprc")), _fmt(m.get("fpr95")), _fmt(m.get("auroc")), m.get("level", ""),
                       str(m.get("top_object", "-")))
-    table.add_row("mean", _fmt(mean.get("auprc")), _fmt(mean.get("fpr95")), _fmt(mean.get("auroc")), "", "",
-                  style="bold")
+    table.add_row("mean (object labels)", _fmt(mean.get("auprc")), _fmt(mean.get("fpr95")), _fmt(mean.get("auroc")),
+                  "", "", style="bold")
     Console(width=110).print(table)
 
 
@@ -46,12 +46,16 @@ def print_comparison(with_path: str, without_path: str) -> None:
                       _fmt(m.get("auroc")), _fmt(n.get("auroc")), str(m.get("top_object", "-")),
                       str(n.get("top_object", "-")))
     ma, mb = a["mean"], b["mean"]
-    table.add_row("mean", _fmt(ma.get("auprc")), _fmt(mb.get("auprc")), _fmt(ma.get("fpr95")), _fmt(mb.get("fpr95")),
-                  _fmt(ma.get("auroc")), _fmt(mb.get("auroc")), "", "", style="bold")
+    table.add_row("mean (object labels)", _fmt(ma.get("auprc")), _fmt(mb.get("auprc")), _fmt(ma.get("fpr95")),
+                  _fmt(mb.get("fpr95")), _fmt(ma.get("auroc")), _fmt(mb.get("auroc")), "", "", style="bold")
     console = Console(width=140)
     console.print(table)
-    console.print(f"integration - no integration: {100 * (ma['auprc'] - mb['auprc']):+.1f} AUPRC points, "
-                  f"{100 * (ma['fpr95'] - mb['fpr95']):+.1f} FPR95 points")
+    console.print(f"integration - no integration (object labels): {100 * (ma['auprc'] - mb['auprc']):+.1f} AUPRC "
+                  f"points, {100 * (ma['fpr95'] - mb['fpr95']):+.1f} FPR95 points")
+    firsts = [(t, m.get("ranked_first")) for t, m in a["queries"].items() if m.get("kind") != "label"]
+    if firsts:
+        console.print("custom queries ranking the right object first (with integration): "
+                      + ", ".join(f"{t}: {'yes' if ok else 'no'}" for t, ok in firsts))
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ set -euo pipefail
 REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$REPO"
 OUT="${OUT:-runs/demo}"
-ITERS="${ITERS:-400}"
+ITERS="${ITERS:-300}"
 
 echo "== set-up (.venv) =="
 bash scripts/setup_env.sh
@@ -20,7 +20,7 @@ opennerf make-scene "$OUT/scene.mcap" --seed 0 --frames 72 --size 200x150
 
 # Paraphrases that are not the labels: the right object must rank first.
 PARAPHRASES=(--query-gt "coffee cup=mug" --query-gt "doughnut=donut" --query-gt "road cone=traffic cone"
-             --query-gt "football=soccer ball")
+             --query-gt "football=soccer ball" --query-gt "wheel=wheel" --query-gt "mug handle=handle")
 
 echo "== replay with integration (Open-NeRF) =="
 opennerf replay "$OUT/scene.mcap" --eval --iters "$ITERS" "${PARAPHRASES[@]}" --out "$OUT/with_integration"

@@ -248,7 +248,7 @@ def test_scene_integration_shares_rows_across_views_and_its_absence_does_not(sma
         if len(views) < 2:
             continue
 
-        def main_row(k, i):
+        def main_row(k, i, oid=oid):
             return np.bincount(k.rows["object"][interior(frames[i].gt_objects == oid)]).argmax()
 
         assert len({main_row(kn[i], i) for i in views}) == 1, labels.objects[oid]

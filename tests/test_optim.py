@@ -16,7 +16,7 @@ def test_untouched_voxels_do_not_change():
     opt = LazyGridAdam([p], lr=0.1)
     touched = torch.zeros(p.shape[2:], dtype=torch.bool)
     touched[1, 2, 3] = touched[0, 0, 0] = touched[3, 4, 5] = True
-    for step in range(3):
+    for _ in range(3):
         opt.zero_grad()
         # Gradient on one channel only at two voxels, and on all channels at the third.
         loss = p[0, 1, 1, 2, 3] * 2.0 + p[0, 2, 0, 0, 0] - p[0, :, 3, 4, 5].sum()

@@ -150,7 +150,8 @@ class SimulatedConfig:
         probs = (
             "drop_prob split_part_prob merge_parts_prob part_drop_prob boundary_noise_prob angle_penalty "
             "occlusion_penalty occluder_distractor_prob object_min_fraction part_min_fraction part_max_relative_area "
-            "swap_prob fragment_prob track_loss_prob boundary_error_prob pixel_quality min_fit_iou large_region_fraction "
+            "swap_prob fragment_prob track_loss_prob boundary_error_prob pixel_quality min_fit_iou "
+            "large_region_fraction "
             "pixel_distractor_weight"
         )
         for name in probs.split():

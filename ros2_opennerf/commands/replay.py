@@ -114,15 +114,18 @@ def run(args: argparse.Namespace) -> int:
         explicit = {q.text: q for q in (parse_query_gt(s, labels) for s in args.query_gt)}
     except ValueError as exc:
         raise CliError(str(exc)) from None
+    if args.eval or not (args.query or explicit):
+        queries.extend(q for q in default_queries(labels) if q.text not in explicit)
+    known = {q.text for q in queries}
     for text in args.query:
-        queries.append(explicit.pop(text, QuerySpec(text)))
-    queries.extend(explicit.values())
-    if args.eval or not queries:
-        known = {q.text for q in queries}
-        queries.extend(q for q in default_queries(labels) if q.text not in known)
+        if text not in known:
+            queries.append(explicit.pop(text, QuerySpec(text)))
+            known.add(text)
+    queries.extend(q for q in explicit.values() if q.text not in known)
     if not queries:
         raise CliError("no queries: pass --query TEXT (the bag has no labels to default to)")
 
+    engine.finish_cloud()
     out.mkdir(parents=True, exist_ok=True)
     engine.save_checkpoint(str(out / "checkpoint.pt"))
     clouds = out / "clouds"

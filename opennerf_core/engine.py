@@ -83,6 +83,9 @@ class EngineConfig:
     """Pixel stride when back-projecting keyframe depth into the surface cloud."""
     rendered_cloud_after_steps: int = 200
     """Keyframes without sensor depth join the surface cloud with rendered depth after this many training steps."""
+    tracker_rendered_depth: bool = False
+    """Give trackers that warp masks between views (the onnx backend's) depth rendered from the field for frames
+    without sensor depth. A whole-view render: seconds per keyframe on a CPU, so off by default; turn on with CUDA."""
     eval_chunk: int = 8192
     """Rays per chunk when rendering a whole view (offline evaluation)."""
     eval_coarse_samples: int = 128
@@ -191,7 +194,16 @@ class Engine:
                 options.setdefault("seed", self.config.seed)
             self._backend = make_backend(self.config.backend, **options)
             self._backend.set_labels(self.labels)
+            if self.config.tracker_rendered_depth and hasattr(self._backend.tracker, "set_depth_provider"):
+                self._backend.tracker.set_depth_provider(self._rendered_depth)
         return self._backend
+
+    def _rendered_depth(self, frame: Frame) -> np.ndarray | None:
+        """Depth of a frame without sensor depth, rendered from the field once it has trained a while (for trackers
+        that warp masks between views); None before that."""
+        if self.model is None or self.step_count < self.config.rendered_cloud_after_steps:
+            return None
+        return self.render_view(frame.K, frame.pose_c2w, frame.width, frame.height)["depth"]
 
     def set_labels(self, labels: SceneLabels) -> None:
         self.labels.merge(labels)

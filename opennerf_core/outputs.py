@@ -103,8 +103,21 @@ def read_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
     }
 
 
+def _finite(obj: object) -> object:
+    """NaN and infinities become null: strict JSON readers (jq, browsers) reject bare NaN."""
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
 def write_json(path: str | os.PathLike, obj: object) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode())
+    """Strict JSON (NaN -> null), written atomically."""
+    text = json.dumps(_finite(obj), indent=2, sort_keys=False, allow_nan=False)
+    atomic_write_bytes(path, (text + "\n").encode())
 
 
 def safe_name(text: str) -> str:

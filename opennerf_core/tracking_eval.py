@@ -106,7 +106,7 @@ def frame_masks(
             boxes = np.asarray(backend.proposer.propose(frame, level), np.float32).reshape(-1, 4)
             m = np.asarray(backend.masks.segment(frame, boxes), bool).reshape(-1, h, w) if len(boxes) else (
                 np.zeros((0, h, w), bool))
-            m = m[m.reshape(len(m), -1).sum(axis=1) >= min_mask_pixels]
+            m = m[m.reshape(len(m), h * w).sum(axis=1) >= min_mask_pixels]
             e = (np.asarray(backend.image_encoder.encode_masks(frame, m), np.float32) if len(m)
                  else np.zeros((0, backend.embedding_dim), np.float32))
             masks[level], embeddings[level] = m, e

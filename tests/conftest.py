@@ -14,14 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from opennerf_core.backends.base import Backend2D, TextEncoder
 from opennerf_core.types import Frame, SceneLabels
-
-# Several processes share this machine's two cores: torch's intra-op threads then spin against each other and a
-# tiny training step takes ~8x longer than on one thread. The tests' tensors are small; one thread is fastest.
-torch.set_num_threads(1)
 
 REPO = Path(__file__).resolve().parents[1]
 """The repository root (where ``python -m ros2_opennerf.cli`` is run)."""
@@ -64,6 +59,22 @@ def make_fast_backend(labels: SceneLabels | None = None, clean: bool = False, **
     return make_simulated_backend(config, text_encoder=HashTextEncoder(), labels=labels)
 
 
+@pytest.fixture(scope="module")
+def torch_one_thread():
+    """Run a module's tests on one torch thread, then restore the previous setting.
+
+    Several processes share this machine's two cores: torch's intra-op threads then spin against each other and a
+    tiny training step takes ~8x longer than on one thread. Scoped to the modules that ask for it
+    (``pytestmark = pytest.mark.usefixtures("torch_one_thread")``) so other tests keep their threading.
+    """
+    import torch  # imported here: collecting this conftest must not load torch for test modules that never use it
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 @pytest.fixture(scope="session")
 def small_scene() -> tuple[list[Frame], SceneLabels]:
     """16 frames, 80x60, of the procedural demo scene (with depth and ground-truth ids), and its labels.
@@ -87,7 +98,7 @@ def run_cli(*args: str, cwd: Path | None = None, timeout: float = 300) -> subpro
     # Nothing here starts ROS, but keep any accidental discovery on this host.
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     env.setdefault("ROS_LOCALHOST_ONLY", "1")
-    env.setdefault("OMP_NUM_THREADS", "1")  # see torch.set_num_threads above
+    env.setdefault("OMP_NUM_THREADS", "1")  # see torch_one_thread
     return subprocess.run(
         [sys.executable, "-m", "ros2_opennerf.cli", *args],
         cwd=str(cwd or REPO), env=env, capture_output=True, text=True, timeout=timeout,

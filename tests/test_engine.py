@@ -13,6 +13,8 @@ from opennerf_core.engine import Engine, EngineConfig, dataclass_from_dict, resi
 from opennerf_core.query import choose_level
 from opennerf_core.training import TrainerConfig
 
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
 
 def engine_config(**overrides) -> EngineConfig:
     return EngineConfig(field=tiny_field_config(), trainer=TrainerConfig(rays_per_step=256), device="cpu",

@@ -7,6 +7,8 @@ from conftest import tiny_field_config
 
 from opennerf_core.field import EMBED_LEVELS, field_from_state, field_state, grid_shape
 
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
 AABB = np.array([[-0.5, -0.4, 0.0], [0.5, 0.4, 0.5]], np.float32)
 DIM = 24
 

@@ -292,3 +292,14 @@ def test_association_precision_and_recall_on_the_generated_scene(scene_masks):
     by_index = {m.frame.index: m.frame.depth for m in scene_masks}
     via_provider = association_scores(scene_masks, GeometricTracker(), depth_provider=lambda f: by_index[f.index])
     assert dataclasses.replace(via_provider["all"], seconds=0) == dataclasses.replace(scores["all"], seconds=0)
+
+
+def test_frames_without_masks():
+    tracker = GeometricTracker()
+    masks, depth = _two_objects(0.0)
+    empty = np.zeros((0, H, W), bool)
+    img = tracker.track(_frame(0, _pose(), depth), "object", empty, np.zeros((0,), np.float32))
+    assert img.shape == (H, W) and img.dtype == np.int32 and not img.any()
+    tracker.track(_frame(1, _pose(), depth), "object", masks, _emb([1, 0], [0, 1]))
+    assert not tracker.track(_frame(2, _pose(), depth), "object", empty, np.zeros((0, 2))).any()
+    assert mask_overlaps(empty, masks).__len__() == 2 and mask_overlaps(empty, masks)[0].shape == (2, 0)

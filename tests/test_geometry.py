@@ -17,6 +17,8 @@ from opennerf_core.geometry import (
     voxel_downsample,
 )
 
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
 K = np.array([[60.0, 0.0, 31.5], [0.0, 55.0, 23.5], [0.0, 0.0, 1.0]])
 W, H = 64, 48
 

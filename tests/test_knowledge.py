@@ -18,6 +18,8 @@ from opennerf_core.fusion import fuse_embeddings
 from opennerf_core.knowledge import UNTRACKED_KEY_BASE, KnowledgeBase, KnowledgeConfig, extract_knowledge
 from opennerf_core.types import Frame
 
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
 H, W, D = 12, 16, 8
 
 

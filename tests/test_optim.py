@@ -1,8 +1,11 @@
 """LazyGridAdam: only touched voxels move, they move against the gradient, and it converges."""
 
+import pytest
 import torch
 
 from opennerf_core.optim import LazyGridAdam
+
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def grid(channels=3, shape=(4, 5, 6), seed=0) -> torch.nn.Parameter:

@@ -15,6 +15,8 @@ from opennerf_core.rendering import (
     sample_ts,
 )
 
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
 AABB = np.array([[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]], np.float32)
 DIM = 16
 
@@ -142,7 +144,7 @@ def test_rendering_commutes_with_the_linear_head(level, with_surface):
     ref = integrated + (1 - w.sum(1))[:, None] * env
     # The field may skip the environment read where a ray's transmittance is below 1e-3 (an approximation it
     # documents): allow that much of the environment's embedding, no more.
-    env_slack = 1.01e-3 * float(env.abs().max())
+    env_slack = 1.01e-3 * float(env.detach().abs().max())
     torch.testing.assert_close(out.embeddings[level], ref, rtol=1e-4, atol=1e-5 + env_slack)
     # Exactly (no slack) on the rays that see much of the environment, and on the opaque rays without the
     # environment term.

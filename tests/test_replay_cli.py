@@ -12,6 +12,8 @@ from conftest import run_cli
 from opennerf_core.outputs import read_ply
 from ros2_opennerf import cli
 
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
 REAL_BAGS = Path("/work/shared/data/real/rosbag2")
 REPLAY_ITERS = "60"
 """Training steps of the end-to-end replay: enough for relevancy far above chance, few enough for a loaded CPU."""
@@ -72,6 +74,14 @@ def positive_rates() -> dict[str, float]:
     frames, labels = generate_frames(SceneConfig(**DEMO))
     held = [f.gt_objects for f in frames if f.index % 8 == 0]
     return {name: float(np.mean([np.mean(ids == gid) for ids in held])) for gid, name in labels.objects.items()}
+
+
+def reject_constant(name: str) -> None:
+    raise ValueError(f"metrics.json holds {name}, which is not JSON (RFC 8259): jq, browsers and Foxglove reject it")
+
+
+def test_metrics_json_is_strict_json(replay_out):
+    json.loads((replay_out / "metrics.json").read_text(), parse_constant=reject_constant)
 
 
 def test_replay_relevancy_beats_chance_clearly(replay_out):
@@ -170,3 +180,10 @@ def test_replay_on_real_bags_says_there_is_no_camera_data(bag, tmp_path, capsys)
 def test_replay_on_a_real_bag_as_a_process(tmp_path):
     proc = run_cli("replay", str(REAL_BAGS / "talker_mcap"), "--out", str(tmp_path), "--quiet")
     assert_cli_error(proc, "replay", "no camera data", "/rosout")
+
+
+def test_replay_rejects_a_bad_query_gt_before_training(demo_bag, tmp_path, capsys):
+    proc = run_in_process(capsys, "replay", str(demo_bag), "--iters", "1", "--max-frames", "3", "--query-gt", "mug",
+                          "--out", str(tmp_path), "--quiet")
+    assert_cli_error(proc, "replay", "expected TEXT=ID")
+    assert "trained" not in proc.stdout  # a typo must not cost a whole training run

@@ -12,6 +12,8 @@ from opennerf_core.knowledge import KnowledgeBase, KnowledgeConfig, extract_know
 from opennerf_core.rendering import SamplingConfig, render_rays
 from opennerf_core.training import Keyframe, RayStore, Trainer, TrainerConfig, huber, surface_distance
 
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
 AABB = np.array([[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]], np.float32)
 DIM = 16
 

@@ -204,8 +204,9 @@ def warp_mask(
 def mask_overlaps(warped: np.ndarray, masks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``warped [J, H, W]`` x ``masks [K, H, W]`` bool -> ``[K, J]`` IoU and ``[K, J]`` containment
     ``|W & M| / min(|W|, |M|)`` (both 0 where a mask is empty)."""
-    a = np.asarray(masks, bool).reshape(len(masks), -1).astype(np.float32)
-    b = np.asarray(warped, bool).reshape(len(warped), -1).astype(np.float32)
+    masks, warped = np.asarray(masks, bool), np.asarray(warped, bool)
+    a = _flat(masks).astype(np.float32)  # [K, H*W]
+    b = _flat(warped).astype(np.float32)  # [J, H*W]
     inter = a @ b.T  # [K, J]
     na, nb = a.sum(1)[:, None], b.sum(1)[None, :]
     union = na + nb - inter
@@ -248,7 +249,7 @@ def paint_ids(masks: np.ndarray, ids: np.ndarray) -> np.ndarray:
     """``masks [K, H, W]`` bool, ``ids [K]`` -> ``[H, W] int32`` id image, larger masks painted first."""
     masks = np.asarray(masks, bool)
     out = np.zeros(masks.shape[1:], np.int32)
-    areas = masks.reshape(len(masks), -1).sum(axis=1)
+    areas = _flat(masks).sum(axis=1)
     for k in np.argsort(-areas, kind="stable"):
         if ids[k] > 0:
             out[masks[k]] = ids[k]
@@ -320,7 +321,13 @@ class GeometricTracker(Tracker):
         masks = np.asarray(masks, bool)
         if masks.ndim != 3 or masks.shape[1:] != shape:
             raise ValueError(f"GeometricTracker: masks must be [K, H, W] with H, W = {shape}, got {masks.shape}")
-        embeddings = np.asarray(embeddings, np.float64).reshape(len(masks), -1)
+        embeddings = np.asarray(embeddings, np.float64)
+        if embeddings.ndim != 2 or len(embeddings) != len(masks):
+            if len(masks) == 0:
+                embeddings = np.zeros((0, 1))
+            else:
+                raise ValueError(f"GeometricTracker: embeddings must be [K, D] with K = {len(masks)} masks, "
+                                 f"got shape {embeddings.shape}")
         with self._lock:
             depth = frame.depth
             if depth is None and self._depth_provider is not None:
@@ -336,7 +343,7 @@ class GeometricTracker(Tracker):
                 masks: np.ndarray, embeddings: np.ndarray) -> np.ndarray:
         cfg = self.config
         k = len(masks)
-        areas = masks.reshape(k, -1).sum(axis=1)
+        areas = _flat(masks).sum(axis=1)
         usable = areas >= max(cfg.min_mask_pixels, 1)
         tracks = sorted(state.emb_sum)
         score = np.zeros((k, len(tracks)))  # best IoU over the bank's views
@@ -478,6 +485,11 @@ def _rename_track(state: _LevelState, old: int, new: int) -> None:
         view.track_ids[view.track_ids == old] = new
     e_old, e_new = state.emb_sum.pop(old), state.emb_sum.get(new)
     state.emb_sum[new] = e_old if e_new is None else e_new + e_old
+
+
+def _flat(masks: np.ndarray) -> np.ndarray:
+    """``[K, H, W]`` -> ``[K, H * W]`` (also for K = 0, where reshape(-1) cannot infer the size)."""
+    return masks.reshape(masks.shape[0], int(np.prod(masks.shape[1:])))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

@@ -30,6 +30,9 @@ def add_parser(p: argparse.ArgumentParser) -> None:
                    help="the paper's ablation: distil each view's own embeddings, no fusion")
     p.add_argument("--models", default=None, metavar="DIR",
                    help="real models directory (ONNX, see `opennerf models`); default: the simulated backend")
+    p.add_argument("--backend-option", action="append", default=[], metavar="KEY=JSON",
+                   help="an option of the 2D backend's factory, e.g. 'proposer_options={\"points_per_side\": 8}' "
+                   "(onnx) or drop_prob=0 (simulated); repeatable")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
     p.add_argument("--max-frames", type=int, default=None, help="use at most this many frames of the bag")
     p.add_argument("--seed", type=int, default=0, help="seed of sampling and the simulated backend")
@@ -66,6 +69,7 @@ def run(args: argparse.Namespace) -> int:
     if args.models:
         config.backend = "onnx"
         config.backend_options = {"models_dir": args.models}
+    config.backend_options.update(_backend_options(args.backend_option))
     if args.iters is not None:
         if args.iters < 1:
             raise CliError(f"--iters {args.iters}: expected at least 1")
@@ -103,17 +107,19 @@ def run(args: argparse.Namespace) -> int:
     print(f"{len(train_frames)} training and {len(held_out)} held-out frames; "
           f"{engine.kb.tracked_objects()} fused objects ({t_2d:.1f} s); device {engine.device}")
 
+    # Queries are checked before training: a typo must not cost a whole run.
+    queries: list[QuerySpec] = []
+    try:
+        explicit = {q.text: q for q in (parse_query_gt(s, labels) for s in args.query_gt)}
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
     t1 = time.monotonic()
     losses = engine.train(iters, progress=not args.quiet, time_budget_s=args.time_budget)
     t_train = time.monotonic() - t1
     print(f"trained {engine.step_count} steps in {t_train:.1f} s: psnr {losses.get('psnr', float('nan')):.2f}, "
           f"embedding loss {losses.get('embed', float('nan')):.2e}")
 
-    queries: list[QuerySpec] = []
-    try:
-        explicit = {q.text: q for q in (parse_query_gt(s, labels) for s in args.query_gt)}
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
     if args.eval or not (args.query or explicit):
         queries.extend(q for q in default_queries(labels) if q.text not in explicit)
     known = {q.text for q in queries}
@@ -145,3 +151,17 @@ def run(args: argparse.Namespace) -> int:
           + (", metrics.json" if args.eval else ""))
     print(json.dumps({"summary": summary}))
     return 0
+
+
+def _backend_options(specs: list[str]) -> dict:
+    """``KEY=JSON`` strings -> options (a value that is not JSON stays a string)."""
+    out = {}
+    for spec in specs:
+        key, sep, value = spec.partition("=")
+        if not sep or not key.strip():
+            raise CliError(f"--backend-option {spec!r}: expected KEY=VALUE (VALUE in JSON)")
+        try:
+            out[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.strip()] = value
+    return out

@@ -1,5 +1,5 @@
 """Pinhole camera geometry in the optical convention (x right, y down, z forward): rays, back-projection,
-projection, scene boxes and voxel down-sampling."""
+projection, scene boxes and the cameras' common focus."""
 
 from __future__ import annotations
 
@@ -85,28 +85,6 @@ def scene_box_from_points(points: np.ndarray, margin: float = 0.1, trim: float =
     hi = np.percentile(points, 100.0 - trim, axis=0)
     pad = (hi - lo).max() * margin
     return np.stack([lo - pad, hi + pad]).astype(np.float32)
-
-
-def voxel_downsample(points: np.ndarray, voxel: float, *attrs: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Average points (and per-point attributes) that fall in the same voxel. Returns (points, *attrs)."""
-    if points.shape[0] == 0:
-        return (points, *attrs)
-    keys = np.floor(points / voxel).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
-    out = []
-    for arr in (points, *attrs):
-        flat = arr.reshape(arr.shape[0], -1).astype(np.float64)
-        acc = np.zeros((counts.shape[0], flat.shape[1]))
-        np.add.at(acc, inverse, flat)
-        acc /= counts[:, None]
-        out.append(acc.reshape((counts.shape[0], *arr.shape[1:])).astype(arr.dtype))
-    return tuple(out)
-
-
-def rotation_angle(R: np.ndarray) -> float:
-    """Angle in radians of a 3x3 rotation."""
-    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
 
 
 def optical_axes_focus(poses_c2w: np.ndarray, min_angle_deg: float = 10.0) -> np.ndarray | None:

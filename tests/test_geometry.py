@@ -11,10 +11,8 @@ from opennerf_core.geometry import (
     optical_axes_focus,
     pixel_rays,
     project_points,
-    rotation_angle,
     scale_intrinsics,
     scene_box_from_points,
-    voxel_downsample,
 )
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
@@ -105,28 +103,6 @@ def test_scene_box_from_points():
     assert scene_box_from_points(outliers, margin=0.0, trim=0.5)[1, 0] < 2.0  # a stray point is trimmed
     with pytest.raises(ValueError, match="at least 4 points"):
         scene_box_from_points(pts[:3])
-
-
-def test_voxel_downsample_equals_a_direct_mean():
-    rng = np.random.default_rng(1)
-    pts = rng.random((400, 3))
-    attr = rng.random((400, 2))
-    out_p, out_a = voxel_downsample(pts, 0.25, attr)
-    keys = np.floor(pts / 0.25).astype(int)
-    uniq = np.unique(keys, axis=0)
-    assert len(out_p) == len(uniq)
-    got = {tuple(np.floor(p / 0.25).astype(int)): (p, a) for p, a in zip(out_p, out_a)}
-    for key in uniq:
-        sel = np.all(keys == key, axis=1)
-        np.testing.assert_allclose(got[tuple(key)][0], pts[sel].mean(axis=0), atol=1e-12)
-        np.testing.assert_allclose(got[tuple(key)][1], attr[sel].mean(axis=0), atol=1e-12)
-    empty = voxel_downsample(np.zeros((0, 3)), 0.1)
-    assert empty[0].shape == (0, 3)
-
-
-def test_rotation_angle():
-    assert rotation_angle(Rotation.from_rotvec([0, 0, 0.3]).as_matrix()) == pytest.approx(0.3)
-    assert rotation_angle(np.eye(3)) == pytest.approx(0.0)
 
 
 def test_optical_axes_focus():

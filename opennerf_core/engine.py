@@ -277,7 +277,9 @@ class Engine:
                 if len(self.store) == 0:
                     raise RuntimeError("the field is built from keyframes: add at least one first")
                 box = self.scene_box()
-                self.model = self.config.field.setup(box, self.backend.embedding_dim).to(self.device)
+                with torch.random.fork_rng(devices=[]):  # the same seed gives the same field
+                    torch.manual_seed(self.config.seed)
+                    self.model = self.config.field.setup(box, self.backend.embedding_dim).to(self.device)
                 self.trainer = Trainer(self.model, self.kb, self.store, self.config.trainer, seed=self.config.seed)
                 # Points gathered before the box existed: keep only those inside it.
                 self.cloud.crop(box)

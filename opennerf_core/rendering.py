@@ -37,9 +37,14 @@ def ray_box_intersection(origins: Tensor, dirs: Tensor, aabb: Tensor, near: floa
 
 
 def sample_ts(
-    t_near: Tensor, t_far: Tensor, surface_t: Tensor | None, config: SamplingConfig, voxel: float, jitter: bool
+    t_near: Tensor, t_far: Tensor, surface_t: Tensor | None, config: SamplingConfig, voxel: float,
+    jitter: bool | torch.Generator,
 ) -> Tensor:
-    """[N, S] sorted distances: stratified uniform samples plus a band around ``surface_t`` ([N], NaN = unknown)."""
+    """[N, S] sorted distances: stratified uniform samples plus a band around ``surface_t`` ([N], NaN = unknown).
+
+    ``jitter``: False puts each sample at its stratum's middle; True draws its offset from torch's global generator;
+    a (CPU) ``torch.Generator`` draws from that one, so a seeded trainer renders the same samples on every run.
+    """
     n = t_near.shape[0]
     s_u, s_s = config.num_uniform, config.num_surface
     total = s_u + s_s
@@ -47,7 +52,9 @@ def sample_ts(
 
     def stratified(lo: Tensor, hi: Tensor, k: int) -> Tensor:
         base = torch.arange(k, dtype=lo.dtype, device=lo.device)[None, :]
-        if jitter:
+        if isinstance(jitter, torch.Generator):
+            off = torch.rand(n, k, dtype=lo.dtype, generator=jitter).to(lo.device)
+        elif jitter:
             off = torch.rand(n, k, dtype=lo.dtype, device=lo.device)
         else:
             off = torch.full((n, k), 0.5, dtype=lo.dtype, device=lo.device)
@@ -98,7 +105,7 @@ def render_rays(
     levels: tuple[str, ...] = (),
     with_color: bool = True,
     with_features: bool = True,
-    jitter: bool = False,
+    jitter: bool | torch.Generator = False,
 ) -> RenderOutputs:
     """Render rays [N, 3]: colour, depth, opacity and the integrated embedding features/levels.
 

@@ -232,7 +232,7 @@ class Trainer:
         has_depth = torch.isfinite(surface_t)
         out = render_rays(
             self.model, origins, dirs, surface_t if has_depth.any() else None, cfg.sampling,
-            levels=self.levels, jitter=True,
+            levels=self.levels, jitter=g,
         )
         rgb_gt = data["rgb"][f, v, u].float() / 255.0
         loss_rgb = F.mse_loss(out.rgb, rgb_gt)

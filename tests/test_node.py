@@ -36,10 +36,10 @@ MARGIN = 0.02
 
 
 def node_parameters(**extra) -> list[Parameter]:
-    # query_relative_threshold 0.4 (default 0.5): with only 300 steps at resolution 64 the default's recall is
-    # 0.53-0.89 (precision >= 0.95); 0.4 gives precision >= 0.87 and recall >= 0.84 on the same field.
-    values = dict(min_keyframes=8, max_train_steps=STEPS, ready_steps=STEPS, field_resolution=64,
-                  embed_resolution=64, rays_per_step=1024, torch_threads=1, query_relative_threshold=0.4, **extra)
+    # min_keyframes 24: training starts once every frame is a keyframe, so the field does not depend on how the
+    # frames' arrival interleaves with training steps (the same field on a busy CI machine as on a quiet one).
+    values = dict(min_keyframes=24, max_train_steps=STEPS, ready_steps=STEPS, field_resolution=64,
+                  embed_resolution=64, rays_per_step=1024, torch_threads=1, **extra)
     return [Parameter(k, value=v) for k, v in values.items()]
 
 

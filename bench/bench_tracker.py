@@ -1,5 +1,6 @@
-"""The geometric tracker on the generated scene: association precision / recall against the ground-truth ids and
-frames per second, with the sensor (ground-truth) depth and with depth rendered from a small trained field.
+"""The trackers on the generated scene: association precision / recall against the ground-truth ids and frames per
+second; the geometric tracker with the sensor (ground-truth) depth and with depth rendered from a small trained field,
+and the video-segmentation (propagation) tracker with a colour+position stand-in key encoder.
 
     python bench/bench_tracker.py [--frames 24] [--size 160x120] [--steps 150] [--seed 0]
 
@@ -75,10 +76,25 @@ def main() -> int:
             s = scores[level]
             fps = len(items) / s.seconds if s.seconds > 0 else float("inf")
             rows.append((name, level, s.precision, s.recall, s.masks, fps))
+    # The video-segmentation option: memory readout over colour+position keys (a stand-in key encoder: no trained
+    # one is available offline; random CLIP weights would give random keys). It needs no depth.
+    import tempfile
+
+    from opennerf_core.backends.propagation_tracker import PropagationTracker
+    from opennerf_core.export.tracker import export_colour_keys, export_tracker
+
+    with tempfile.TemporaryDirectory() as tmp:
+        export_tracker(tmp)
+        export_colour_keys(tmp)
+        scores = association_scores(items, PropagationTracker(tmp))
+    for level in ("object", "part", "all"):
+        s = scores[level]
+        fps = len(items) / s.seconds if s.seconds > 0 else float("inf")
+        rows.append(("none (propagation, colour keys)", level, s.precision, s.recall, s.masks, fps))
     print()
-    print(f"{'depth':<30} {'level':<7} {'precision':>9} {'recall':>7} {'masks':>6} {'frames/s':>9}")
+    print(f"{'depth':<32} {'level':<7} {'precision':>9} {'recall':>7} {'masks':>6} {'frames/s':>9}")
     for name, level, prec, rec, n, fps in rows:
-        print(f"{name:<30} {level:<7} {prec:>9.3f} {rec:>7.3f} {n:>6d} {fps:>9.1f}")
+        print(f"{name:<32} {level:<7} {prec:>9.3f} {rec:>7.3f} {n:>6d} {fps:>9.1f}")
     print("\nframes/s: tracker time only (per level; 'all' = both levels of a frame), this CPU")
     return 0
 

@@ -61,6 +61,9 @@ opennerf:
     backend: "simulated"
     # Models directory of the onnx backend (see `opennerf models`).
     models_dir: ""
+    # Tracker of the onnx backend: geometric (poses + depth) or propagation (video segmentation; needs
+    # tracker_readout.onnx).
+    onnx_tracker: "geometric"
     # Torch device: auto, cpu or cuda[:N].
     device: "auto"
     # Seed of ray sampling and the simulated backend.

@@ -154,6 +154,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("backend", "simulated", "2D backend: simulated (driven by the gt streams) or onnx (real models).",
               check=lambda v: v in ("simulated", "onnx"), expected="simulated or onnx"),
     ParamSpec("models_dir", "", "Models directory of the onnx backend (see `opennerf models`)."),
+    ParamSpec("onnx_tracker", "geometric", "Tracker of the onnx backend: geometric (poses + depth) or propagation "
+              "(video segmentation; needs tracker_readout.onnx).",
+              check=lambda v: v in ("geometric", "propagation"), expected="geometric or propagation"),
     ParamSpec("device", "auto", "Torch device: auto, cpu or cuda[:N].",
               check=lambda v: v in ("auto", "cpu") or v.startswith("cuda"), expected="auto, cpu or cuda[:N]"),
     ParamSpec("seed", 0, "Seed of ray sampling and the simulated backend.", check=lambda v: v >= 0,
@@ -406,7 +409,7 @@ class OpenNerfNode(Node):
         p = self._params
         query = {"relative_threshold": p["query_relative_threshold"], "mode": p["query_mode"],
                  "part_min_pixels": p["part_min_pixels"]}
-        options = {"models_dir": p["models_dir"]} if p["backend"] == "onnx" else {}
+        options = {"models_dir": p["models_dir"], "tracker": p["onnx_tracker"]} if p["backend"] == "onnx" else {}
         if p["load_checkpoint"]:
             path = os.path.expanduser(p["load_checkpoint"])
             try:

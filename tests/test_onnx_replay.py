@@ -42,7 +42,7 @@ def models_and_bag(tmp_path_factory):
     config.write_text(json.dumps(TINY_CLIP))
     models = root / "models"
     assert main(["models", "export", "--out", str(models), "--clip", f"{config}:random", "--dense-size", "32x48",
-                 "--sam", "mobile", "--random-sam"]) == 0
+                 "--sam", "mobile", "--random-sam", "--tracker", "propagation"]) == 0
     bag = root / "scene.mcap"
     assert main(["make-scene", str(bag), "--frames", "10", "--size", "96x72"]) == 0
     return models, bag
@@ -98,3 +98,23 @@ def test_replay_through_the_python_api(models_and_bag):
     rel = engine.view_relevancy(view, "a mug", "object")
     assert rel.shape == (f.height, f.width) and np.isfinite(rel).all()
     assert np.isfinite(view["depth"]).all()
+
+
+def test_replay_with_the_video_segmentation_tracker(models_and_bag, tmp_path, capsys):
+    """The option next to the geometric tracker: memory readout over the CLIP dense keys (no extra weights)."""
+    from opennerf_core.backends.base import make_backend
+    from opennerf_core.backends.propagation_tracker import PropagationTracker
+
+    models, bag = models_and_bag
+    backend = make_backend("onnx", models_dir=str(models), tracker="propagation",
+                           providers=["CPUExecutionProvider"])
+    assert isinstance(backend.tracker, PropagationTracker) and backend.tracker.keys.key == "clip_dense"
+    out = tmp_path / "out"
+    rc = main(["replay", str(bag), "--models", str(models), "--iters", "3", "--out", str(out), "--quiet",
+               "--max-frames", "4", "--query", "mug",
+               "--backend-option", f"proposer_options={json.dumps(PROPOSER)}",
+               "--backend-option", 'tracker="propagation"',
+               "--backend-option", 'providers=["CPUExecutionProvider"]'])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["summary"]
+    assert summary["steps"] == 3

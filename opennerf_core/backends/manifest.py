@@ -177,6 +177,19 @@ REQUIRED_SIGNATURES: dict[str, tuple[tuple[TensorSpec, ...], tuple[TensorSpec, .
             TensorSpec("low_res_masks", ("B", "M", 256, 256)),
         ),
     ),
+    # The video-segmentation tracker (optional): its memory readout, and a key encoder (else clip_dense gives keys).
+    "tracker_readout": (
+        (
+            TensorSpec("query_keys", ("Q", "C")),
+            TensorSpec("memory_keys", ("M", "C")),
+            TensorSpec("memory_values", ("M", "T")),
+        ),
+        (TensorSpec("values", ("Q", "T")),),
+    ),
+    "tracker_keys": (
+        (TensorSpec("image", ("N", 3, "H", "W")),),
+        (TensorSpec("keys", ("N", "h", "w", "C")),),
+    ),
 }
 """key -> (inputs, outputs) that a model of that role must have. Other helpers' roles may add theirs with
 :func:`register_required_signature`."""

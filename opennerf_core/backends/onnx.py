@@ -5,8 +5,9 @@
 - masks: SAM with box prompts (:mod:`.onnx_sam`);
 - image and text encoders: CLIP (:mod:`.onnx_clip`), crops along each mask with the background blanked;
 - pixel features (background level): MaskCLIP value embeddings of the same CLIP (:class:`.onnx_clip.ClipDenseFeatures`);
-- tracker: :class:`opennerf_core.backends.geometric_tracker.GeometricTracker` (poses + depth + embedding check), or
-  any :class:`~opennerf_core.backends.base.Tracker` passed in.
+- tracker: :class:`opennerf_core.backends.geometric_tracker.GeometricTracker` (poses + depth + embedding check, the
+  default), the video-segmentation :class:`opennerf_core.backends.propagation_tracker.PropagationTracker` (memory
+  readout over ONNX keys, ``tracker="propagation"``), or any :class:`~opennerf_core.backends.base.Tracker` passed in.
 
 Build it with ``make_backend("onnx", models_dir=DIR, ...)``; nothing is loaded before first use.
 """
@@ -25,6 +26,8 @@ BACKEND_NAME = "onnx"
 REQUIRED_MODELS = ("clip_image", "clip_text", "clip_dense", "sam_encoder", "sam_decoder")
 """Models the backend cannot do without (the detector is optional: SAM's point grid stands in)."""
 DEFAULT_TRACKER = "opennerf_core.backends.geometric_tracker:GeometricTracker"
+TRACKERS = ("geometric", "propagation")
+"""Trackers the backend builds by name: the geometric one (no model) and the video-segmentation one (ONNX)."""
 
 
 def make_onnx_backend(
@@ -38,7 +41,7 @@ def make_onnx_backend(
     crop_margin: float = 0.1,
     crop_blank: str = "mean",
     intra_op_threads: int | None = None,
-    tracker: Tracker | None = None,
+    tracker: Tracker | str | None = None,
     tracker_options: dict[str, Any] | None = None,
 ) -> Backend2D:
     """The onnx backend of ``models_dir``.
@@ -47,8 +50,8 @@ def make_onnx_backend(
     ``proposer``: ``auto`` (detector if exported, else SAM grid), ``owl`` or ``sam_grid``; ``proposer_options`` go
     to its config (``OwlProposerConfig`` / ``SamGridConfig``). ``sam_options`` go to ``SamOnnxConfig``
     (``mask_threshold``, ``prompt_batch``, ...). ``clip_batch_size``, ``crop_margin``, ``crop_blank``: see
-    :class:`ClipImageEncoder`. ``tracker``: a tracker instance; None builds the geometric tracker with
-    ``tracker_options``.
+    :class:`ClipImageEncoder`. ``tracker``: a tracker instance, or the name of one of :data:`TRACKERS` built with
+    ``tracker_options`` (None: ``geometric``).
     """
     manifest = load_manifest(models_dir)
     missing = [k for k in REQUIRED_MODELS if not manifest.has(k)]
@@ -68,8 +71,8 @@ def make_onnx_backend(
     image_encoder = ClipImageEncoder(manifest, batch_size=clip_batch_size, margin=crop_margin, blank=crop_blank, **ort)
     text_encoder = ClipTextEncoder(manifest, **ort)
     pixel_features = ClipDenseFeatures(manifest, **ort)
-    if tracker is None:
-        tracker = build_default_tracker(**(tracker_options or {}))
+    if tracker is None or isinstance(tracker, str):
+        tracker = build_tracker(tracker or "geometric", manifest, prov, intra_op_threads, **(tracker_options or {}))
     return Backend2D(
         name=BACKEND_NAME,
         proposer=region_proposer,
@@ -88,6 +91,18 @@ def _with_providers(kind: str, manifest, options: dict[str, Any] | None, provide
     if uses_detector and providers and "providers" not in options:
         options["providers"] = providers
     return options
+
+
+def build_tracker(name: str, manifest, providers, intra_op_threads: int | None, **options: Any) -> Tracker:
+    """The tracker called ``name`` (one of :data:`TRACKERS`) with its ``options``."""
+    if name == "geometric":
+        return build_default_tracker(**options)
+    if name == "propagation":
+        from opennerf_core.backends.propagation_tracker import PropagationTracker
+
+        return PropagationTracker(manifest, providers=list(providers) if providers else None,
+                                  intra_op_threads=intra_op_threads, **options)
+    raise ValueError(f"tracker {name!r}: expected one of {', '.join(TRACKERS)} (or a Tracker instance)")
 
 
 def build_default_tracker(**options: Any) -> Tracker:

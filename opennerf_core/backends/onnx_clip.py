@@ -319,17 +319,21 @@ class ClipDenseFeatures(PixelFeatureExtractor):
     """
 
     name = "maskclip_onnx"
+    key = "clip_dense"
+    """Manifest entry of the model (a subclass reads another dense model of the same layout)."""
+    output = "patch_embeds"
+    """Its output tensor."""
 
     def __init__(self, models_dir: str | Path | Manifest, providers: list[str] | None = None,
                  intra_op_threads: int | None = None) -> None:
         manifest = _manifest(models_dir)
-        cfg = manifest.entry("clip_dense").config
+        cfg = manifest.entry(self.key).config
         h, w = (int(v) for v in cfg["input_size"])
         self.preprocess = ImagePreprocess((h, w), tuple(cfg["mean"]), tuple(cfg["std"]),
                                           cfg.get("interpolation", "bicubic"))
         self.embedding_dim = int(cfg["embedding_dim"])
         self.grid = tuple(int(v) for v in cfg.get("grid", (h // cfg["patch_size"], w // cfg["patch_size"])))
-        self.model = _model(manifest, "clip_dense", providers, intra_op_threads)
+        self.model = _model(manifest, self.key, providers, intra_op_threads)
 
     def load(self) -> ClipDenseFeatures:
         self.model.load()
@@ -338,4 +342,4 @@ class ClipDenseFeatures(PixelFeatureExtractor):
     def extract(self, frame: Frame) -> np.ndarray:
         """``frame.rgb`` [H, W, 3] -> ``[h, w, D] float32`` L2-normalised patch features."""
         x = self.preprocess([np.ascontiguousarray(frame.rgb[..., :3])])
-        return l2_normalise(self.model.run({"image": x})["patch_embeds"][0])
+        return l2_normalise(self.model.run({"image": x})[self.output][0])

@@ -2,6 +2,7 @@
 
     opennerf models export --out DIR [--clip NAME:PRETRAINED] [--sam vit_h|vit_l|vit_b|mobile --checkpoint FILE]
                                      [--detector owlv2|owlvit [--detector-checkpoint ID_OR_DIR]]
+                                     [--tracker propagation [--tracker-top-k K]]
     opennerf models check DIR [--no-checksums]
 
 Exporting needs torch and the model packages (requirements/models.txt); weights come from the given files or, when
@@ -43,6 +44,12 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
     exp.add_argument("--detector-checkpoint", metavar="ID_OR_DIR", default=None,
                      help="hub id or save_pretrained directory of the detector (default: the variant's hub id); "
                      "'random' for random weights")
+    exp.add_argument("--tracker", choices=("propagation",), default=None,
+                     help="export the video-segmentation tracker's memory readout (keys: clip_dense or tracker_keys)")
+    exp.add_argument("--tracker-top-k", type=int, default=5, metavar="K",
+                     help="memory cells each new cell reads from (default 5; at most the key grid's cells)")
+    exp.add_argument("--tracker-temperature", type=float, default=0.05, metavar="T",
+                     help="softmax temperature of the readout's affinities (default 0.05)")
     exp.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     chk = sub.add_parser("check", help="validate a models directory",
                          description="Validate a models directory: files, checksums and model signatures.")
@@ -88,9 +95,9 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def _export(args: argparse.Namespace) -> int:
-    if not (args.clip or args.sam or args.detector):
-        raise CliError(f"nothing to export: give --clip [{DEFAULT_CLIP}], --sam VARIANT --checkpoint FILE and/or "
-                       "--detector owlv2")
+    if not (args.clip or args.sam or args.detector or args.tracker):
+        raise CliError(f"nothing to export: give --clip [{DEFAULT_CLIP}], --sam VARIANT --checkpoint FILE, "
+                       "--detector owlv2 and/or --tracker propagation")
     if args.sam and args.checkpoint is None and not args.random_sam:
         raise CliError(f"--sam {args.sam}: give --checkpoint FILE (e.g. sam_vit_h_4b8939.pth) or --random-sam")
     if args.clip_checkpoint and not args.clip:
@@ -103,6 +110,11 @@ def _export(args: argparse.Namespace) -> int:
             _export_sam(args, out)
         if args.detector:
             _export_detector(args, out)
+        if args.tracker:
+            from opennerf_core.export.tracker import export_tracker
+
+            print(f"exporting the {args.tracker} tracker's memory readout (top_k {args.tracker_top_k}) to {out}")
+            export_tracker(out, args.tracker_top_k, args.tracker_temperature, opset=args.opset)
     except ImportError as exc:
         raise CliError(str(exc)) from None
     except (ValueError, FileNotFoundError, OSError) as exc:

@@ -400,7 +400,9 @@ class Engine:
         """Relevancy image [H, W] of a rendered view at one level (the paper's dot product)."""
         model = self.ensure_field()
         t = self.text_embedding(text)
-        A, b = self.heads()[level]
+        head = model.embed_heads[level]
+        with torch.no_grad():
+            A, b = head.weight.detach().cpu().numpy(), head.bias.detach().cpu().numpy()
         op = rendered["opacity"]
         with torch.no_grad():
             env = model.env_relevancy_at(

@@ -180,11 +180,6 @@ class EmbeddingField(nn.Module):
         grid = torch.einsum("bdhw,d->bhw", self.env_embed[level], text_embedding)[:, None]
         return self._env_sample(grid, directions)[:, 0]
 
-    def text_projection(self, text_embedding: Tensor, level: str) -> tuple[Tensor, Tensor]:
-        """For a [D] text embedding t: (A^T t [C], b.t) so that a point's relevancy = f . A^T t + b.t."""
-        head = self.embed_heads[level]
-        return head.weight.t() @ text_embedding, head.bias @ text_embedding
-
 
 def field_state(field: EmbeddingField) -> dict:
     """Everything needed to rebuild a field (config, box, embedding size, weights) as plain objects."""

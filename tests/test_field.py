@@ -93,14 +93,19 @@ def test_decode_embedding_blends_the_environment_by_transmittance():
     torch.testing.assert_close(model.decode_embedding(feats, "part", op, dirs), ref)
 
 
-def test_text_projection_gives_the_same_relevancy_as_the_embedding():
+def test_snapshot_relevancy_is_the_dot_product_of_the_decoded_embedding():
+    """Queries project the text through the heads (f . A^T t + b.t) instead of decoding every point's embedding."""
+    from opennerf_core.engine import Snapshot
+
     model = make_field()
     feats = torch.randn(10, model.config.embed_channels)
     text = torch.nn.functional.normalize(torch.randn(DIM), dim=0)
+    heads = {lv: (h.weight.detach().numpy(), h.bias.detach().numpy()) for lv, h in model.embed_heads.items()}
+    snap = Snapshot(0, np.zeros((10, 3)), np.zeros((10, 3), np.uint8), feats.numpy(), heads, None)
     for level in EMBED_LEVELS:
-        proj, offset = model.text_projection(text, level)
-        direct = model.embed_heads[level](feats) @ text
-        torch.testing.assert_close(feats @ proj + offset, direct, rtol=1e-5, atol=1e-5)
+        with torch.no_grad():
+            direct = model.embed_heads[level](feats) @ text
+        np.testing.assert_allclose(snap.point_relevancy(text.numpy(), level), direct.numpy(), rtol=1e-5, atol=1e-5)
 
 
 def test_environment_relevancy_equals_the_dot_product_of_its_embedding():

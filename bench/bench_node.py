@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import resource
 import sys
 import time
@@ -51,6 +52,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--keyframes", type=int, default=300, help="keyframes for the memory figure (default 300)")
     ap.add_argument("--queries", type=int, default=50, help="queries timed while training runs")
+    ap.add_argument("--torch-threads", type=int, default=1, help="the node's torch_threads (default 1)")
     args = ap.parse_args()
 
     from opennerf_core.scenes import SceneConfig, generate_frames
@@ -64,7 +66,9 @@ def main() -> int:
         Parameter("min_keyframes", value=8), Parameter("max_keyframes", value=max(n, 2)),
         Parameter("keyframe_queue_size", value=max(n, 16)), Parameter("max_pending_images", value=64),
         Parameter("sensor_queue_depth", value=60), Parameter("ready_steps", value=20),
-        Parameter("keyframe_min_translation", value=0.0), Parameter("keyframe_min_rotation_deg", value=0.0)]))
+        Parameter("keyframe_min_translation", value=0.0), Parameter("keyframe_min_rotation_deg", value=0.0),
+        # One of this machine's two cores trains; the other is left to ROS, the 2D stage and queries.
+        Parameter("torch_threads", value=args.torch_threads)]))
     harness = spinner.add(rclpy.create_node("bench_harness"))
     pub = ScenePublisher(harness)
     client = harness.create_client(Query, "/opennerf/query")
@@ -74,29 +78,43 @@ def main() -> int:
     wait_for(lambda: node._image_sub is not None and node._pose_sub is not None, 30.0, what="discovery")
     pub.publish_labels(labels)
 
-    # 1 + 3: publish at 30 Hz, re-using the rendered frames with new stamps and a small pose offset each lap.
+    # 1 + 3: publish at 30 Hz, re-using the rendered frames with new stamps and a small pose offset each lap, until
+    # n keyframes were selected (at 30 Hz on a small CPU some messages are dropped or left unmatched: the table says
+    # how many) or 3n frames were sent.
     t_start = time.monotonic()
     period = 1 / 30
-    for i in range(n):
-        f = frames[i % len(frames)]
-        lap = i // len(frames)
+    sent = 0
+    while node.counters["keyframes_selected"] < n and sent < 3 * n:
+        f = frames[sent % len(frames)]
+        lap = sent // len(frames)
         pose = f.pose_c2w.copy()
         pose[2, 3] += 0.01 * lap
         stamp = f.stamp_ns + int(lap * len(frames) * period * 1e9)
         pub.publish_frame(dataclasses.replace(f, stamp_ns=stamp, pose_c2w=pose))
-        delay = t_start + (i + 1) * period - time.monotonic()
+        sent += 1
+        delay = t_start + sent * period - time.monotonic()
         if delay > 0:
             time.sleep(delay)
-    last = frames[(n - 1) % len(frames)]
-    pub.publish_pose(last.pose_c2w, last.stamp_ns + int(((n - 1) // len(frames)) * len(frames) * period * 1e9)
-                     + 3_000_000_000)
+    t_publish = time.monotonic() - t_start
+    pub.publish_pose(pose, stamp + 3_000_000_000)  # decides the last images
     t_2d = time.monotonic()
-    wait_for(lambda: len(node.engine.store) + node.counters["keyframes_dropped_behind"] >= n - 2
-             and node._keyframes.empty(), 3600.0, step=0.5, what="the 2D stage")
+
+    def drained() -> bool:
+        c = node.counters
+        done = len(node.engine.store) + c["keyframes_dropped_behind"] + c["keyframes_dropped_at_cap"]
+        return node._keyframes.empty() and done >= c["keyframes_selected"]
+
+    wait_for(drained, 3600.0, step=1.0, what="the 2D stage")
     t_2d = time.monotonic() - t_2d
+    status = node.status()
     cb50, cb99 = percentiles(node.callback_seconds)
     kf = np.asarray(node.keyframe_seconds)
     table("ingestion (640x480 rgb8 + depth + gt ids at 30 Hz)", [
+        ("frames sent / received / assembled", f"{sent} / {status['frames_received']} / "
+                                               f"{status['frames_assembled']} in {t_publish:.1f} s"),
+        ("left unmatched (reason: count)", json.dumps(status["dropped"])),
+        ("keyframes selected / dropped behind", f"{status['keyframes_selected']} / "
+                                                f"{node.counters['keyframes_dropped_behind']}"),
         ("image callback p50 / p99", f"{cb50:.2f} ms / {cb99:.2f} ms ({len(node.callback_seconds)} images)"),
         ("keyframes through the 2D stage", f"{len(kf)}"),
         ("2D stage per keyframe (mean)", f"{kf.mean() * 1e3:.0f} ms -> {1 / kf.mean():.2f} keyframes/s"),

@@ -17,6 +17,7 @@ import dataclasses
 import io
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
@@ -45,11 +46,13 @@ from opennerf_core.query import (
     pairwise_relevancy,
 )
 from opennerf_core.rendering import estimate_surface, render_rays
-from opennerf_core.surface import SurfaceCloud, splat_points
+from opennerf_core.surface import SurfaceCloud, fill_splat, splat_index
 from opennerf_core.training import Keyframe, RayStore, Trainer, TrainerConfig
 from opennerf_core.types import Frame, SceneLabels
 
 CHECKPOINT_VERSION = 1
+SPLAT_CACHE_VIEWS = 8
+"""Views whose splat z-buffer the engine keeps (per cloud version)."""
 
 
 @dataclass
@@ -160,6 +163,7 @@ class Snapshot:
     features: np.ndarray  # [P, C]
     heads: dict[str, tuple[np.ndarray, np.ndarray]]  # level -> (A [D, C], b [D])
     latest_view: tuple[np.ndarray, np.ndarray, int, int, np.ndarray] | None  # K, c2w, w, h, rgb
+    cloud_version: int = -1  # SurfaceCloud.version the points were copied at (-1: unknown, nothing is cached)
 
     def point_relevancy(self, text: np.ndarray, level: str) -> np.ndarray:
         """Relevancy of each surface point's embedding e(x) = A f(x) + b with the text embedding [D]."""
@@ -181,6 +185,8 @@ class Engine:
         self.lock = threading.RLock()
         self._text_cache: dict[str, np.ndarray] = {}
         self._snapshot: Snapshot | None = None
+        self._splat_cache: OrderedDict = OrderedDict()
+        self._splat_lock = threading.Lock()
         self._latest_view: tuple | None = None
         self._without_depth: list[Frame] = []
         self.frames_added = 0
@@ -448,7 +454,8 @@ class Engine:
             for s in range(0, len(points), 65536):
                 feats.append(model.embedding_features(pts_t[s : s + 65536]).cpu())
             features = torch.cat(feats).numpy() if feats else np.zeros((0, model.config.embed_channels))
-        snap = Snapshot(self.step_count, points, colors, features, self.heads(), self._latest_view)
+        snap = Snapshot(self.step_count, points, colors, features, self.heads(), self._latest_view,
+                        self.cloud.version)
         self._snapshot = snap
         return snap
 
@@ -501,7 +508,8 @@ class Engine:
                 view = (K, c2w, w, h)
             if view is not None:
                 K, c2w, w, h = view
-                image, splat_rgb = splat_points(snap.points, rel, snap.colors, K, c2w, int(w), int(h))
+                index = self._splat_index(snap, K, c2w, int(w), int(h))
+                image, splat_rgb = fill_splat(index, rel, snap.colors, int(w), int(h))
                 if view_rgb is None or view_rgb.shape[:2] != (h, w):
                     view_rgb = splat_rgb
         return QueryResult(
@@ -509,6 +517,25 @@ class Engine:
             max_relevancy=float(rel.max()) if rel.size else float("nan"),
             points=pts, colors=cols, relevancy=rels, box=box, centroid=centroid, image=image, view_rgb=view_rgb,
         )
+
+    def _splat_index(self, snap: Snapshot, K: np.ndarray, c2w: np.ndarray, w: int, h: int):
+        """The z-buffer of the snapshot's points in a view, cached while the cloud is unchanged (a planner asks
+        many texts of one view; the index is most of a query's time)."""
+        if snap.cloud_version < 0:
+            return splat_index(snap.points, K, c2w, w, h)
+        key = (snap.cloud_version, len(snap.points), np.asarray(K, np.float64).tobytes(),
+               np.asarray(c2w, np.float64).tobytes(), w, h)
+        with self._splat_lock:
+            index = self._splat_cache.get(key)
+            if index is not None:
+                self._splat_cache.move_to_end(key)
+                return index
+        index = splat_index(snap.points, K, c2w, w, h)
+        with self._splat_lock:
+            self._splat_cache[key] = index
+            while len(self._splat_cache) > SPLAT_CACHE_VIEWS:
+                self._splat_cache.popitem(last=False)
+        return index
 
     # --- checkpoints ---
     def state_dict(self) -> dict:

@@ -19,6 +19,8 @@ class SurfaceCloud:
         self._counts = np.zeros(0, dtype=np.int64)
         self._voxel: float | None = None
         self._lock = threading.Lock()
+        self.version = 0
+        """Incremented on every change (caches of views of the cloud key on it)."""
 
     def __len__(self) -> int:
         return int(self._points.shape[0])
@@ -28,6 +30,7 @@ class SurfaceCloud:
         if points.shape[0] == 0:
             return
         with self._lock:
+            self.version += 1
             if self._voxel is None:
                 self._voxel = float(voxel)
             pts = np.concatenate([self._points, points.astype(np.float64)])
@@ -46,11 +49,13 @@ class SurfaceCloud:
 
     def crop(self, box: np.ndarray) -> None:
         with self._lock:
+            self.version += 1
             inside = np.all((self._points >= box[0]) & (self._points <= box[1]), axis=1)
             self._points, self._colors, self._counts = self._points[inside], self._colors[inside], self._counts[inside]
 
     def set(self, points: np.ndarray, colors: np.ndarray) -> None:
         with self._lock:
+            self.version += 1
             self._points = np.asarray(points, dtype=np.float64)
             self._colors = np.asarray(colors, dtype=np.float64)
             self._counts = np.ones(len(self._points), dtype=np.int64)
@@ -59,6 +64,51 @@ class SurfaceCloud:
         """(points [P, 3] float32, colours [P, 3] uint8) copies."""
         with self._lock:
             return self._points.astype(np.float32), self._colors.round().clip(0, 255).astype(np.uint8)
+
+
+def splat_index(
+    points: np.ndarray, K: np.ndarray, c2w: np.ndarray, width: int, height: int, radius: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
+    """The z-buffer of a splat: ``(pixels [M] flat indices, points [M] indices)``, the nearest point of each pixel
+    that any point's (2 radius + 1)^2 footprint reaches. It depends on the points and the view only, so one index
+    serves every query of that view (:func:`fill_splat`)."""
+    uv, z, front = project_points(points.astype(np.float64), K, c2w)
+    u = np.floor(uv[:, 0]).astype(np.int64)
+    v = np.floor(uv[:, 1]).astype(np.int64)
+    keep = front & (u >= -radius) & (u < width + radius) & (v >= -radius) & (v < height + radius)
+    src = np.flatnonzero(keep)
+    u, v, z = u[keep], v[keep], z[keep]
+    if u.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    du, dv = np.meshgrid(np.arange(-radius, radius + 1), np.arange(-radius, radius + 1))
+    # Footprint pixels farther from the centre lose to the centre pixel of any point at similar depth.
+    offsets = np.stack([du.ravel(), dv.ravel()], 1)
+    penalty = (np.abs(offsets).sum(1) * 1e-3)[None, :]
+    uu = (u[:, None] + offsets[None, :, 0]).ravel()
+    vv = (v[:, None] + offsets[None, :, 1]).ravel()
+    zz = (z[:, None] + penalty * z[:, None]).ravel()
+    idx = np.repeat(src, offsets.shape[0])
+    ok = (uu >= 0) & (uu < width) & (vv >= 0) & (vv < height)
+    pix, zz, idx = vv[ok] * width + uu[ok], zz[ok], idx[ok]
+    order = np.lexsort((zz, pix))
+    pix, idx = pix[order], idx[order]
+    first = np.r_[True, pix[1:] != pix[:-1]]
+    return pix[first], idx[first]
+
+
+def fill_splat(index: tuple[np.ndarray, np.ndarray], values: np.ndarray, colors: np.ndarray | None, width: int,
+               height: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """Paint per-point ``values`` (and ``colors``) through a :func:`splat_index`: ``(values image [H, W] float32,
+    NaN where no point lands; colour image [H, W, 3] uint8 or None)``."""
+    pix, idx = index
+    out = np.full(height * width, np.nan, dtype=np.float32)
+    out[pix] = values[idx]
+    rgb = None
+    if colors is not None:
+        rgb = np.zeros((height * width, 3), dtype=np.uint8)
+        rgb[pix] = colors[idx]
+        rgb = rgb.reshape(height, width, 3)
+    return out.reshape(height, width), rgb
 
 
 def splat_points(
@@ -75,28 +125,4 @@ def splat_points(
 
     Returns (values image [H, W] float32 with NaN where no point lands, colour image [H, W, 3] uint8).
     """
-    uv, z, front = project_points(points.astype(np.float64), K, c2w)
-    u = np.floor(uv[:, 0]).astype(np.int64)
-    v = np.floor(uv[:, 1]).astype(np.int64)
-    keep = front & (u >= -radius) & (u < width + radius) & (v >= -radius) & (v < height + radius)
-    u, v, z, vals, cols = u[keep], v[keep], z[keep], values[keep], colors[keep]
-    out = np.full(height * width, np.nan, dtype=np.float32)
-    out_rgb = np.zeros((height * width, 3), dtype=np.uint8)
-    if u.size == 0:
-        return out.reshape(height, width), out_rgb.reshape(height, width, 3)
-    du, dv = np.meshgrid(np.arange(-radius, radius + 1), np.arange(-radius, radius + 1))
-    # Footprint pixels farther from the centre lose to the centre pixel of any point at similar depth.
-    offsets = np.stack([du.ravel(), dv.ravel()], 1)
-    penalty = (np.abs(offsets).sum(1) * 1e-3)[None, :]
-    uu = (u[:, None] + offsets[None, :, 0]).ravel()
-    vv = (v[:, None] + offsets[None, :, 1]).ravel()
-    zz = (z[:, None] + penalty * z[:, None]).ravel()
-    idx = np.repeat(np.arange(u.size), offsets.shape[0])
-    ok = (uu >= 0) & (uu < width) & (vv >= 0) & (vv < height)
-    pix, zz, idx = vv[ok] * width + uu[ok], zz[ok], idx[ok]
-    order = np.lexsort((zz, pix))
-    pix, idx = pix[order], idx[order]
-    first = np.r_[True, pix[1:] != pix[:-1]]
-    out[pix[first]] = vals[idx[first]]
-    out_rgb[pix[first]] = cols[idx[first]]
-    return out.reshape(height, width), out_rgb.reshape(height, width, 3)
+    return fill_splat(splat_index(points, K, c2w, width, height, radius), values, colors, width, height)

@@ -316,6 +316,9 @@ class OpenNerfNode(Node):
         self._stop = threading.Event()
 
         self._ingest_group = MutuallyExclusiveCallbackGroup()
+        # Poses (and TF) get their own group: they are tiny and an image waits for its pose, so they must not queue
+        # behind the conversion of large images when the CPU is busy (the assembler has its own lock).
+        self._pose_group = MutuallyExclusiveCallbackGroup()
         self._query_group = MutuallyExclusiveCallbackGroup()
         self._status_group = MutuallyExclusiveCallbackGroup()
         self._save_group = MutuallyExclusiveCallbackGroup()
@@ -498,7 +501,7 @@ class OpenNerfNode(Node):
             self._discovery_timer.cancel()
 
     def _subscribe_pose(self, types: dict | None) -> Any:
-        p, g = self._params, self._ingest_group
+        p, g = self._params, self._pose_group
         qos = _sensor(max(50, p["sensor_queue_depth"]))
         topic = p["pose_topic"]
         if not topic:
@@ -638,10 +641,12 @@ class OpenNerfNode(Node):
             # Stamps, not the wall clock, decide when to stop waiting: bags replay old stamps.
             frames = self.assembler.poll(self._newest_stamp)
             drops = self.assembler.pop_drops()
+            # Offered under the lock: pose and image callbacks run in different groups, and keyframe selection
+            # must see the frames once each and in stamp order (it only compares poses and enqueues).
+            for frame in frames:
+                self._offer(frame)
         for line in drops:
             self.warn(line.split(":", 1)[0], f"frame matching: {line}")
-        for frame in frames:
-            self._offer(frame)
 
     def _offer(self, frame: Frame) -> None:
         self.counters["frames_assembled"] += 1

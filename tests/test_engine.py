@@ -222,3 +222,32 @@ def test_resolve_device_and_config_round_trip():
     cfg = engine_config(scene_box=(-1.0, -1.0, 0.0, 1.0, 1.0, 1.0))
     back = dataclass_from_dict(EngineConfig, {**dataclasses.asdict(cfg), "from_the_future": 1})
     assert back == cfg
+
+
+def test_relevancy_images_reuse_the_views_z_buffer_until_the_cloud_changes(small_scene):
+    from opennerf_core.surface import splat_points
+
+    frames, _ = small_scene
+    engine = build_engine(small_scene, n_frames=2, steps=1)
+    f = frames[0]
+    view = (f.K, f.pose_c2w, f.width, f.height)
+
+    def uncached(result, snap):
+        rel = snap.point_relevancy(engine.text_embedding("mug"), result.level_used)
+        return splat_points(snap.points, rel, snap.colors, f.K, f.pose_c2w, f.width, f.height)[0]
+
+    snap = engine.snapshot()
+    version = snap.cloud_version
+    first = engine.query("mug", view=view, snapshot=snap)
+    again = engine.query("bowl", view=view, snapshot=snap)
+    assert len(engine._splat_cache) == 1  # one view, one z-buffer, two texts
+    np.testing.assert_array_equal(first.image, uncached(first, snap))
+    assert np.isnan(again.image).sum() == np.isnan(first.image).sum()
+    # A new keyframe changes the cloud: the next query's z-buffer is rebuilt for the new points.
+    engine.add_keyframe(frames[4])
+    engine.train(1)
+    snap = engine.snapshot()
+    assert snap.cloud_version > version
+    later = engine.query("mug", view=view, snapshot=snap)
+    np.testing.assert_array_equal(later.image, uncached(later, snap))
+    assert len(engine._splat_cache) == 2

@@ -26,6 +26,10 @@ opennerf:
     gt_parts_topic: "/opennerf/gt/parts"
     # History depth of the sensor-data QoS subscriptions.
     sensor_queue_depth: 10
+    # Reliability of the image, depth, camera_info and annotation subscriptions: best_effort (sensor data),
+    # reliable, or auto (reliable where every publisher of the topic offers it, else best effort; decided when the
+    # topic first has a publisher). Over DDS, best-effort delivery of 1 MB images drops many of them.
+    sensor_reliability: "auto"
     # Largest stamp difference (s) between an image and the samples matched to it. (dynamic)
     slop_s: 0.02
     # Largest gap (s) between two pose samples that is interpolated. (dynamic)

@@ -19,6 +19,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -167,8 +168,17 @@ class Snapshot:
 
     def point_relevancy(self, text: np.ndarray, level: str) -> np.ndarray:
         """Relevancy of each surface point's embedding e(x) = A f(x) + b with the text embedding [D]."""
-        A, b = self.heads[level]
-        return self.features @ (A.T @ text) + float(b @ text)
+        return self.point_relevancies(text, (level,))[level]
+
+    def point_relevancies(self, text: np.ndarray, levels: tuple[str, ...]) -> dict[str, np.ndarray]:
+        """:meth:`point_relevancy` at several levels: one matrix-vector product over the features per level (a
+        [P, C] x [C, L] product is slower here: OpenBLAS's gemm with a tiny L is not its fast path)."""
+        t = np.asarray(text, self.features.dtype)
+        out = {}
+        for lv in levels:
+            A, b = self.heads[lv]
+            out[lv] = self.features @ (A.T.astype(t.dtype) @ t) + t.dtype.type(b @ t)
+        return out
 
 
 class Engine:
@@ -183,6 +193,9 @@ class Engine:
         self.model: EmbeddingField | None = None
         self.trainer: Trainer | None = None
         self.lock = threading.RLock()
+        """Guards the field, the training set and the cloud. Take it with :meth:`locked` (ahead of training)."""
+        self._waiting = 0  # threads other than training waiting for the lock
+        self._waiting_guard = threading.Lock()
         self._text_cache: dict[str, np.ndarray] = {}
         self._snapshot: Snapshot | None = None
         self._splat_cache: OrderedDict = OrderedDict()
@@ -220,7 +233,7 @@ class Engine:
         """Run the 2D stage on a keyframe and add it to the training set (and its depth to the surface cloud)."""
         frame = resize_frame(frame, self.config.train_max_width)
         knowledge = extract_knowledge(frame, self.backend, self.kb)
-        with self.lock:
+        with self.locked():
             self.store.add(Keyframe(frame, knowledge))
             if frame.depth is not None:
                 self._add_to_cloud(frame, frame.depth)
@@ -231,7 +244,7 @@ class Engine:
         return knowledge
 
     def remove_keyframe(self, position: int) -> None:
-        with self.lock:
+        with self.locked():
             self.store.remove(position)
 
     def _add_to_cloud(self, frame: Frame, depth: np.ndarray) -> None:
@@ -278,7 +291,7 @@ class Engine:
         return scene_box_from_points(np.concatenate([centres, ahead]), margin=0.1, trim=0.0)
 
     def ensure_field(self) -> EmbeddingField:
-        with self.lock:
+        with self.locked():
             if self.model is None:
                 if len(self.store) == 0:
                     raise RuntimeError("the field is built from keyframes: add at least one first")
@@ -291,10 +304,33 @@ class Engine:
                 self.cloud.crop(box)
             return self.model
 
+    @contextmanager
+    def locked(self):
+        """The engine lock, served before the training loop's next step.
+
+        A training loop releases the lock after a step and takes it again at once; a plain lock is not fair, so a
+        keyframe or a snapshot waiting for it could wait many steps (measured: a 0.3 s keyframe took 12 s while
+        training ran). :meth:`train_step` lets every waiter in first.
+        """
+        with self._waiting_guard:
+            self._waiting += 1
+        try:
+            self.lock.acquire()
+        finally:
+            with self._waiting_guard:
+                self._waiting -= 1
+        try:
+            yield
+        finally:
+            self.lock.release()
+
     def train_step(self) -> dict[str, float]:
         """One optimisation step; every ``snapshot_every`` steps the training thread also refreshes the query
         snapshot, so queries find a recent one without waiting."""
         self.ensure_field()
+        deadline = time.monotonic() + 1.0
+        while self._waiting and time.monotonic() < deadline:  # others first (see locked)
+            time.sleep(0.0005)
         with self.lock:
             losses = self.trainer.step()
             if self._without_depth and self.trainer.step_count >= self.config.rendered_cloud_after_steps:
@@ -375,7 +411,7 @@ class Engine:
         model = self.ensure_field()
         o, d, cos = image_rays(K, c2w, width, height)
         outs = {"rgb": [], "depth": [], "opacity": [], "features": []}
-        with self.lock:
+        with self.locked():
             for s in range(0, o.shape[0], self.config.eval_chunk):
                 sl = slice(s, s + self.config.eval_chunk)
                 oc, dc = o[sl].to(self.device), d[sl].to(self.device)
@@ -442,7 +478,7 @@ class Engine:
                 return self._take_snapshot()
             finally:
                 self.lock.release()
-        with self.lock:
+        with self.locked():
             return self._take_snapshot()
 
     def _take_snapshot(self) -> Snapshot:
@@ -484,8 +520,8 @@ class Engine:
         t = self.text_embedding(text)
         qc = self.config.query
         if level == "auto":
-            rel_obj = snap.point_relevancy(t, "object")
-            rel_part = snap.point_relevancy(t, "part") if "part" in levels else None
+            rels = snap.point_relevancies(t, ("object", "part") if "part" in levels else ("object",))
+            rel_obj, rel_part = rels["object"], rels.get("part")
             level = choose_level(rel_obj, rel_part, qc.part_min_pixels)
             rel = rel_part if level == "part" else rel_obj
         else:
@@ -541,7 +577,7 @@ class Engine:
     def state_dict(self) -> dict:
         model = self.ensure_field()
         points, colors = self.cloud.arrays()
-        with self.lock:
+        with self.locked():
             return {
                 "version": CHECKPOINT_VERSION,
                 "engine_config": _config_to_dict(self.config),

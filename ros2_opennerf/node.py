@@ -118,6 +118,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               check=_topic, expected="an absolute topic name or empty"),
     ParamSpec("sensor_queue_depth", 10, "History depth of the sensor-data QoS subscriptions.",
               check=lambda v: 1 <= v <= 1000, expected="an integer in [1, 1000]"),
+    ParamSpec("sensor_reliability", "auto", "Reliability of the image, depth, camera_info and annotation "
+              "subscriptions: best_effort (sensor data), reliable, or auto (reliable where every publisher of the "
+              "topic offers it, else best effort; decided when the topic first has a publisher). Over DDS, "
+              "best-effort delivery of 1 MB images drops many of them.",
+              check=lambda v: v in ("auto", "best_effort", "reliable"), expected="auto, best_effort or reliable"),
     # stamp matching
     ParamSpec("slop_s", 0.02, "Largest stamp difference (s) between an image and the samples matched to it.",
               dynamic=True, check=lambda v: _nonneg(v) and v <= 10, expected="a value in [0, 10] seconds"),
@@ -454,23 +459,49 @@ class OpenNerfNode(Node):
     # --- subscriptions ---
     def _subscribe_fixed_topics(self) -> None:
         p, g = self._params, self._ingest_group
-        sensor = _sensor(p["sensor_queue_depth"])
-        self.create_subscription(CameraInfo, p["camera_info_topic"], self._on_camera_info, sensor, callback_group=g)
+        self._pending_sensor_topics = [(CameraInfo, p["camera_info_topic"], self._on_camera_info)]
         if p["depth_topic"]:
-            self.create_subscription(Image, p["depth_topic"], self._on_depth, sensor, callback_group=g)
+            self._pending_sensor_topics.append((Image, p["depth_topic"], self._on_depth))
         for kind, name in (("objects", "gt_objects_topic"), ("parts", "gt_parts_topic")):
             if p[name]:
-                self.create_subscription(Image, p[name], lambda m, k=kind: self._on_annotation(k, m), sensor,
-                                         callback_group=g)
+                self._pending_sensor_topics.append((Image, p[name], lambda m, k=kind: self._on_annotation(k, m)))
+        self._subscribe_sensor_topics()
         if p["labels_topic"]:
             self.create_subscription(String, p["labels_topic"], self._on_labels, _latched(), callback_group=g)
+
+    def _sensor_qos(self, topic: str) -> QoSProfile | None:
+        """The QoS of a sensor subscription to ``topic``; None while ``auto`` waits for a publisher."""
+        mode = self._params["sensor_reliability"]
+        qos = _sensor(self._params["sensor_queue_depth"])
+        if mode == "reliable":
+            qos.reliability = ReliabilityPolicy.RELIABLE
+        elif mode == "auto":
+            infos = self.get_publishers_info_by_topic(topic)
+            if not infos:
+                return None
+            if all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos):
+                qos.reliability = ReliabilityPolicy.RELIABLE
+        return qos
+
+    def _subscribe_sensor_topics(self) -> None:
+        """Subscribe the fixed sensor topics whose QoS is decided (all at once unless ``auto`` waits)."""
+        waiting = []
+        for msg_type, topic, callback in self._pending_sensor_topics:
+            qos = self._sensor_qos(topic)
+            if qos is None:
+                waiting.append((msg_type, topic, callback))
+                continue
+            # One group per topic: each stream stays in order, and a busy stream does not hold the others up
+            # (their samples would age past max_wait_s while they queue); the assembler has its own lock.
+            self.create_subscription(msg_type, topic, callback, qos, callback_group=MutuallyExclusiveCallbackGroup())
+        self._pending_sensor_topics = waiting
 
     def _topic_types(self) -> dict[str, list[str]]:
         return dict(self.get_topic_names_and_types())
 
     def _discover(self) -> None:
         """Subscribe the image and pose topics once their types are known (from the parameters or the graph)."""
-        p, g = self._params, self._ingest_group
+        p = self._params
         types = None
         if self._image_sub is None:
             topic, msg_type = p["image_topic"], None
@@ -487,17 +518,21 @@ class OpenNerfNode(Node):
                     msg_type = CompressedImage
                 elif COMPRESSED_TYPE in types.get(topic + "/compressed", []):
                     topic, msg_type = topic + "/compressed", CompressedImage
-            if msg_type is None:
+            qos = self._sensor_qos(topic) if msg_type is not None else None
+            if msg_type is None or qos is None:
                 self.warn("waiting for image topic", f"image_topic {topic}: no publisher yet; expected {IMAGE_TYPE} "
                           f"on it or {COMPRESSED_TYPE} on {topic}/compressed (set image_transport to skip the wait)")
             else:
                 self._image_topic = topic
-                self._image_sub = self.create_subscription(msg_type, topic, self._on_image,
-                                                           _sensor(p["sensor_queue_depth"]), callback_group=g)
-                self.get_logger().info(f"subscribed {topic} ({msg_type.__name__})")
+                self._image_sub = self.create_subscription(msg_type, topic, self._on_image, qos,
+                                                           callback_group=MutuallyExclusiveCallbackGroup())
+                reliability = "reliable" if qos.reliability == ReliabilityPolicy.RELIABLE else "best effort"
+                self.get_logger().info(f"subscribed {topic} ({msg_type.__name__}, {reliability})")
         if self._pose_sub is None:
             self._pose_sub = self._subscribe_pose(types)
-        if self._image_sub is not None and self._pose_sub is not None:
+        if self._pending_sensor_topics:
+            self._subscribe_sensor_topics()
+        if self._image_sub is not None and self._pose_sub is not None and not self._pending_sensor_topics:
             self._discovery_timer.cancel()
 
     def _subscribe_pose(self, types: dict | None) -> Any:
@@ -860,7 +895,7 @@ def main(args: list[str] | None = None) -> int:
     code = 0
     try:
         node = OpenNerfNode()
-        executor = MultiThreadedExecutor(num_threads=4)
+        executor = MultiThreadedExecutor(num_threads=8)  # sensor streams, pose, query, status, save
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

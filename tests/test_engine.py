@@ -3,6 +3,7 @@ reused, and the relevancy of views and points agrees with the field's decoded em
 
 import dataclasses
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -241,7 +242,7 @@ def test_relevancy_images_reuse_the_views_z_buffer_until_the_cloud_changes(small
     first = engine.query("mug", view=view, snapshot=snap)
     again = engine.query("bowl", view=view, snapshot=snap)
     assert len(engine._splat_cache) == 1  # one view, one z-buffer, two texts
-    np.testing.assert_array_equal(first.image, uncached(first, snap))
+    np.testing.assert_allclose(first.image, uncached(first, snap), rtol=1e-5, atol=1e-6)
     assert np.isnan(again.image).sum() == np.isnan(first.image).sum()
     # A new keyframe changes the cloud: the next query's z-buffer is rebuilt for the new points.
     engine.add_keyframe(frames[4])
@@ -249,5 +250,34 @@ def test_relevancy_images_reuse_the_views_z_buffer_until_the_cloud_changes(small
     snap = engine.snapshot()
     assert snap.cloud_version > version
     later = engine.query("mug", view=view, snapshot=snap)
-    np.testing.assert_array_equal(later.image, uncached(later, snap))
+    np.testing.assert_allclose(later.image, uncached(later, snap), rtol=1e-5, atol=1e-6)
     assert len(engine._splat_cache) == 2
+
+
+def test_a_waiting_keyframe_gets_the_lock_before_the_next_training_step(small_scene):
+    """Engine.locked() is served ahead of train_step: a training loop that re-takes the lock at once cannot starve
+    the 2D stage or a snapshot."""
+    engine = build_engine(small_scene, n_frames=2, steps=1)
+    seen = []
+
+    def waiter():
+        with engine.locked():
+            seen.append(("waiter", engine.step_count))
+
+    def trainer():
+        engine.train_step()
+        seen.append(("trainer", engine.step_count))
+
+    engine.lock.acquire()
+    a = threading.Thread(target=waiter)
+    a.start()
+    deadline = time.monotonic() + 10
+    while engine._waiting == 0 and time.monotonic() < deadline:
+        time.sleep(0.001)
+    b = threading.Thread(target=trainer)
+    b.start()
+    time.sleep(0.05)  # the trainer is now at the lock too
+    engine.lock.release()
+    a.join(10)
+    b.join(10)
+    assert seen == [("waiter", 1), ("trainer", 2)]

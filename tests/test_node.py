@@ -107,6 +107,16 @@ def test_status_reports_progress_and_query_during_training(world):
     assert world["during"]["training_steps"] < STEPS  # that query ran while training was under way
 
 
+def test_sensor_subscriptions_follow_the_publishers_reliability(world):
+    """sensor_reliability auto: the test's publishers are reliable, so the node subscribes reliably (best-effort
+    delivery of large images over DDS drops many of them); a best-effort camera would get best effort."""
+    from rclpy.qos import ReliabilityPolicy
+
+    for topic in ("/camera/image_raw", "/camera/depth", "/camera/camera_info", "/opennerf/gt/objects"):
+        subs = [i for i in world["harness"].get_subscriptions_info_by_topic(topic) if i.node_name == "opennerf"]
+        assert subs and all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in subs), topic
+
+
 def test_queries_segment_the_right_objects(world):
     import msg_adapters
 

@@ -29,7 +29,8 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-topic", default=None, help="the image topic whose stamps --pose-from-tf follows "
                    "(default: the bag's image topic)")
     p.add_argument("--topics", nargs="*", default=None, help="publish only these topics")
-    p.add_argument("--wait", type=float, default=2.0, help="seconds to wait for a subscriber before starting")
+    p.add_argument("--wait", type=float, default=2.0,
+                   help="seconds to wait, at most, for a subscriber on every topic before starting (default 2)")
     p.add_argument("--quiet", action="store_true", help="no summary line")
 
 
@@ -119,7 +120,9 @@ def run(args: argparse.Namespace) -> int:
         if skipped and not args.quiet:
             print("not published: " + ", ".join(skipped))
         deadline = time.monotonic() + args.wait
-        while time.monotonic() < deadline and not any(p.get_subscription_count() for p in publishers.values()):
+        # Until every topic has a subscriber (a node that discovers its image topic subscribes to it late), or
+        # --wait has passed (topics that nobody reads do not hold playback up longer than that).
+        while time.monotonic() < deadline and not all(p.get_subscription_count() for p in publishers.values()):
             time.sleep(0.05)
 
         start_wall, start_log = time.monotonic(), None

@@ -56,7 +56,10 @@ def call(client: Any, request: Any, timeout: float = 60.0) -> Any:
     """Call a service from the test thread (the executor spins elsewhere)."""
     assert client.wait_for_service(timeout_sec=timeout), f"service {client.srv_name} not available"
     future = client.call_async(request)
-    wait_for(future.done, timeout, what=f"a response from {client.srv_name}")
+    done = threading.Event()
+    future.add_done_callback(lambda _: done.set())  # woken at once (polling would add its period to latencies)
+    if not done.wait(timeout):
+        raise AssertionError(f"timed out after {timeout} s waiting for a response from {client.srv_name}")
     return future.result()
 
 

@@ -59,6 +59,8 @@ def main() -> int:
     ap.add_argument("--queries", type=int, default=50, help="queries timed while training runs")
     ap.add_argument("--frames", type=int, default=0, help="frames in the played bag (default: --keyframes)")
     ap.add_argument("--torch-threads", type=int, default=1, help="the node's torch_threads (default 1)")
+    ap.add_argument("--switch-interval-ms", type=float, default=0.5,
+                    help="the node's python_switch_interval_ms (default 0.5; 0: Python's 5 ms)")
     args = ap.parse_args()
 
     from opennerf_core.scenes import SceneConfig, generate_frames
@@ -93,7 +95,8 @@ def main() -> int:
         Parameter("sensor_queue_depth", value=60), Parameter("ready_steps", value=20),
         Parameter("keyframe_min_translation", value=0.0), Parameter("keyframe_min_rotation_deg", value=0.0),
         # One of this machine's two cores trains; the other is left to ROS, the 2D stage and queries.
-        Parameter("torch_threads", value=args.torch_threads)]))
+        Parameter("torch_threads", value=args.torch_threads),
+        Parameter("python_switch_interval_ms", value=float(args.switch_interval_ms))]))
     harness = spinner.add(rclpy.create_node("bench_harness"))
     client = harness.create_client(Query, "/opennerf/query")
 

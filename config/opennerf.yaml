@@ -80,6 +80,9 @@ opennerf:
     rays_per_step: 4096
     # Keyframes wider than this are downscaled for the 2D stage and training.
     train_max_width: 320
+    # sys.setswitchinterval of the node's process (ms; 0 keeps Python's 5 ms): short turns let callbacks and
+    # queries in between the training thread's Python work.
+    python_switch_interval_ms: 0.5
     # Torch intra-op threads (0 = torch's default).
     torch_threads: 0
     # Default segmentation threshold: median + r * (max - median) of the relevancy (used when a request's threshold

@@ -22,6 +22,7 @@ import json
 import math
 import os
 import queue
+import sys
 import threading
 import time
 from collections import Counter, deque
@@ -175,6 +176,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               expected="an integer in [16, 1048576]"),
     ParamSpec("train_max_width", 320, "Keyframes wider than this are downscaled for the 2D stage and training.",
               check=lambda v: 16 <= v <= 8192, expected="an integer in [16, 8192]"),
+    ParamSpec("python_switch_interval_ms", 0.5, "sys.setswitchinterval of the node's process (ms; 0 keeps Python's "
+              "5 ms): short turns let callbacks and queries in between the training thread's Python work.",
+              check=lambda v: 0 <= v <= 100, expected="a number of milliseconds in [0, 100]"),
     ParamSpec("torch_threads", 0, "Torch intra-op threads (0 = torch's default).", check=lambda v: 0 <= v <= 256,
               expected="an integer in [0, 256]"),
     # queries
@@ -288,6 +292,10 @@ class OpenNerfNode(Node):
         self._declare_parameters()
         p = self._params = {name: self.get_parameter(name).value for name in SPECS}
 
+        if p["python_switch_interval_ms"] > 0:
+            # Measured with bench/bench_node.py on 2 cores while training: image callback p99 108-222 ms -> 10 ms,
+            # query p99 (one view) 125-185 ms -> 52 ms.
+            sys.setswitchinterval(p["python_switch_interval_ms"] / 1000.0)
         if p["torch_threads"]:
             import torch
 

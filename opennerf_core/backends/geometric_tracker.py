@@ -245,6 +245,25 @@ def match_masks(
     return out
 
 
+def check_track_inputs(who: str, frame: Frame, level: str, masks: np.ndarray, embeddings: np.ndarray
+                       ) -> tuple[tuple[int, int], np.ndarray, np.ndarray]:
+    """A tracker's ``track`` arguments checked: ``((H, W), masks [K, H, W] bool, embeddings [K, D] float64)``;
+    ValueError naming ``who`` and the bad argument."""
+    if level not in LEVELS:
+        raise ValueError(f"{who}: level must be one of {LEVELS}, got {level!r}")
+    shape = (frame.height, frame.width)
+    masks = np.asarray(masks, bool)
+    if masks.ndim != 3 or masks.shape[1:] != shape:
+        raise ValueError(f"{who}: masks must be [K, H, W] with H, W = {shape}, got {masks.shape}")
+    embeddings = np.asarray(embeddings, np.float64)
+    if embeddings.ndim != 2 or len(embeddings) != len(masks):
+        if len(masks):
+            raise ValueError(f"{who}: embeddings must be [K, D] with K = {len(masks)} masks, "
+                             f"got shape {embeddings.shape}")
+        embeddings = np.zeros((0, 1))
+    return shape, masks, embeddings
+
+
 def paint_ids(masks: np.ndarray, ids: np.ndarray) -> np.ndarray:
     """``masks [K, H, W]`` bool, ``ids [K]`` -> ``[H, W] int32`` id image, larger masks painted first."""
     masks = np.asarray(masks, bool)
@@ -315,19 +334,7 @@ class GeometricTracker(Tracker):
             return 0 if state is None else len(state.emb_sum)
 
     def track(self, frame: Frame, level: str, masks: np.ndarray, embeddings: np.ndarray) -> np.ndarray:
-        if level not in LEVELS:
-            raise ValueError(f"GeometricTracker: level must be one of {LEVELS}, got {level!r}")
-        shape = (frame.height, frame.width)
-        masks = np.asarray(masks, bool)
-        if masks.ndim != 3 or masks.shape[1:] != shape:
-            raise ValueError(f"GeometricTracker: masks must be [K, H, W] with H, W = {shape}, got {masks.shape}")
-        embeddings = np.asarray(embeddings, np.float64)
-        if embeddings.ndim != 2 or len(embeddings) != len(masks):
-            if len(masks) == 0:
-                embeddings = np.zeros((0, 1))
-            else:
-                raise ValueError(f"GeometricTracker: embeddings must be [K, D] with K = {len(masks)} masks, "
-                                 f"got shape {embeddings.shape}")
+        shape, masks, embeddings = check_track_inputs("GeometricTracker", frame, level, masks, embeddings)
         with self._lock:
             depth = frame.depth
             if depth is None and self._depth_provider is not None:

@@ -35,11 +35,11 @@ from pathlib import Path
 import numpy as np
 
 from opennerf_core.backends.base import Tracker
-from opennerf_core.backends.geometric_tracker import match_masks, paint_ids
+from opennerf_core.backends.geometric_tracker import check_track_inputs, match_masks, paint_ids
 from opennerf_core.backends.manifest import REQUIRED_SIGNATURES, Manifest, ModelDirError, load_manifest
 from opennerf_core.backends.onnx_clip import ClipDenseFeatures
 from opennerf_core.backends.onnx_runtime import OnnxModel
-from opennerf_core.types import LEVELS, Frame
+from opennerf_core.types import Frame
 
 
 @dataclass
@@ -195,18 +195,7 @@ class PropagationTracker(Tracker):
         return out, ids
 
     def track(self, frame: Frame, level: str, masks: np.ndarray, embeddings: np.ndarray) -> np.ndarray:
-        if level not in LEVELS:
-            raise ValueError(f"PropagationTracker: level must be one of {LEVELS}, got {level!r}")
-        shape = (frame.height, frame.width)
-        masks = np.asarray(masks, bool)
-        if masks.ndim != 3 or masks.shape[1:] != shape:
-            raise ValueError(f"PropagationTracker: masks must be [K, H, W] with H, W = {shape}, got {masks.shape}")
-        embeddings = np.asarray(embeddings, np.float64)
-        if len(masks) == 0:
-            embeddings = np.zeros((0, 1))
-        elif embeddings.ndim != 2 or len(embeddings) != len(masks):
-            raise ValueError(f"PropagationTracker: embeddings must be [K, D] with K = {len(masks)} masks, "
-                             f"got shape {embeddings.shape}")
+        shape, masks, embeddings = check_track_inputs("PropagationTracker", frame, level, masks, embeddings)
         with self._lock:
             keys = self.frame_keys(frame)
             grid = tuple(self.keys.grid)

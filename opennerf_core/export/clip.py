@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from opennerf_core.backends.manifest import ModelEntry, make_entry, sha256_file, update_manifest
-from opennerf_core.export.onnx_export import DEFAULT_OPSET, export_module, max_abs_difference
+from opennerf_core.export.onnx_export import DEFAULT_OPSET, checked_difference, export_module
 
 DEFAULT_MODEL = "ViT-B-32-quickgelu"
 DEFAULT_PRETRAINED = "laion400m_e32"
@@ -334,10 +334,7 @@ def export_clip(
 def _verify(verify: bool, path: Path, module, args: tuple, names: list[str]) -> float | None:
     if not verify:
         return None
-    diff = max_abs_difference(path, module, args, names)
-    if diff > VERIFY_TOLERANCE:
-        raise ClipExportError(f"{path}: onnxruntime differs from torch by {diff:.2e} (> {VERIFY_TOLERANCE:g})")
-    return diff
+    return checked_difference(path, module, args, names, VERIFY_TOLERANCE, ClipExportError)
 
 
 def _example_tokens(tok: dict[str, Any], generator):

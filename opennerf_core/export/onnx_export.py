@@ -80,3 +80,12 @@ def max_abs_difference(path: str | Path, module, args: tuple, input_names: list[
         ref = module(*args)
     refs = ref if isinstance(ref, (tuple, list)) else (ref,)
     return float(max(np.abs(g - r.detach().cpu().numpy()).max() for g, r in zip(got, refs)))
+
+
+def checked_difference(path: str | Path, module, args: tuple, input_names: list[str], tolerance: float,
+                       error: type[Exception] = ValueError) -> float:
+    """:func:`max_abs_difference`, raising ``error`` (naming the file) above ``tolerance``."""
+    diff = max_abs_difference(path, module, args, input_names)
+    if diff > tolerance:
+        raise error(f"{path}: onnxruntime differs from torch by {diff:.2e} (> {tolerance:g})")
+    return diff

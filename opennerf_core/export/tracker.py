@@ -143,9 +143,6 @@ def export_colour_keys(out_dir: str | Path, input_size: tuple[int, int] = (240, 
 def _verify(verify: bool, path: Path, module, args: tuple, names: list[str]) -> float | None:
     if not verify:
         return None
-    from opennerf_core.export.onnx_export import max_abs_difference
+    from opennerf_core.export.onnx_export import checked_difference
 
-    diff = max_abs_difference(path, module, args, names)
-    if diff > VERIFY_TOLERANCE:
-        raise TrackerExportError(f"{path}: onnxruntime differs from torch by {diff:.2e} (> {VERIFY_TOLERANCE:g})")
-    return diff
+    return checked_difference(path, module, args, names, VERIFY_TOLERANCE, TrackerExportError)

@@ -203,6 +203,9 @@ class Engine:
         self._latest_view: tuple | None = None
         self._without_depth: list[Frame] = []
         self.frames_added = 0
+        self.extra_views: list[dict] = []
+        """Views saved with the checkpoint (key "views") when not empty, e.g. replay's held-out views: dicts of
+        index, K, c2w, width, height and rgb ([H, W, 3] uint8), so `opennerf query` renders the same views."""
 
     # --- 2D knowledge ---
     @property
@@ -578,7 +581,9 @@ class Engine:
         model = self.ensure_field()
         points, colors = self.cloud.arrays()
         with self.locked():
+            extra = {"views": list(self.extra_views)} if self.extra_views else {}
             return {
+                **extra,
                 "version": CHECKPOINT_VERSION,
                 "engine_config": _config_to_dict(self.config),
                 "field": field_state(model),
@@ -618,6 +623,7 @@ class Engine:
         engine.trainer._initialised = True
         engine.cloud.set(state["cloud"]["points"], state["cloud"]["colors"])
         engine._latest_view = state.get("latest_view")
+        engine.extra_views = list(state.get("views") or [])  # optional: older checkpoints have none
         return engine
 
 

@@ -43,7 +43,13 @@ def parse_query_gt(spec: str, labels: SceneLabels) -> QuerySpec:
         if not item:
             continue
         if item.isdigit():
-            ids.append(int(item))
+            gid = int(item)
+            known_ids = set(labels.objects) | set(labels.parts)
+            if known_ids and gid not in known_ids:  # without labels in the bag, any id of the gt images is taken
+                raise ValueError(f"--query-gt {spec!r}: id {gid} is not an annotated object or part; ids: "
+                                 + ", ".join(f"{i}={labels.objects.get(i) or labels.parts[i][0]}"
+                                             for i in sorted(known_ids)))
+            ids.append(gid)
         elif item.lower() in by_name:
             ids.extend(by_name[item.lower()])
         else:
@@ -68,6 +74,55 @@ def gt_mask(frame: Frame, ids: list[int]) -> np.ndarray | None:
     if not masks:
         return None
     return np.logical_or.reduce(masks)
+
+
+def view_record(frame: Frame) -> dict:
+    """A view as :func:`render_relevancy` takes it and a checkpoint stores it (``Engine.extra_views``): index, K,
+    c2w, width, height and the recorded rgb ([H, W, 3] uint8, the overlays' background)."""
+    return {"index": int(frame.index), "K": np.asarray(frame.K, np.float64).copy(),
+            "c2w": np.asarray(frame.pose_c2w, np.float64).copy(), "width": frame.width, "height": frame.height,
+            "rgb": np.ascontiguousarray(frame.rgb, dtype=np.uint8)}
+
+
+def held_out_views(engine: Engine, frames: list[Frame]) -> list[dict]:
+    """The views :func:`evaluate` renders for ``frames`` (downscaled as training is), as :func:`view_record` dicts."""
+    return [view_record(resize_frame(f, engine.config.train_max_width)) for f in frames]
+
+
+def render_relevancy(
+    engine: Engine,
+    view: dict,
+    texts: list[str],
+    out_dir: Path | None = None,
+    level: str = "auto",
+    query_images: bool = True,
+) -> dict[str, tuple[np.ndarray, str, dict[str, Path]]]:
+    """Volume-render one view and each text's relevancy on it (level "auto": the paper's part-level rule).
+
+    With ``out_dir`` it writes ``images/viewNNNN_rgb_rendered.png`` and (``query_images``) each text's heat map and
+    overlay on the view's rgb, ``images/<text>_viewNNNN_relevancy.png`` / ``_overlay.png``. Returns text ->
+    (relevancy [H, W], level used, paths written).
+    """
+    rendered = engine.render_view(view["K"], view["c2w"], int(view["width"]), int(view["height"]))
+    index = int(view["index"])
+    images = out_dir / "images" if out_dir is not None else None
+    if images is not None:
+        write_png(images / f"view{index:04d}_rgb_rendered.png", rendered["rgb"])
+    out = {}
+    for text in texts:
+        if level == "auto":
+            rel, used = engine.view_relevancy_auto(rendered, text)
+        else:
+            rel, used = engine.view_relevancy(rendered, text, level), level
+        paths: dict[str, Path] = {}
+        if images is not None and query_images:
+            stem = f"{safe_name(text)}_view{index:04d}"
+            paths = {"relevancy": images / f"{stem}_relevancy.png", "overlay": images / f"{stem}_overlay.png"}
+            write_png(paths["relevancy"], heatmap(rel))
+            thr = float(np.median(rel) + 0.5 * (rel.max() - np.median(rel)))
+            write_png(paths["overlay"], overlay(view["rgb"], rel, threshold=thr))
+        out[text] = (rel, used, paths)
+    return out
 
 
 @dataclass
@@ -104,11 +159,11 @@ def evaluate(
 
         iterator = tqdm(frames, desc="evaluating held-out views", unit="view", dynamic_ncols=True)
     for vi, frame in enumerate(iterator):
-        rendered = engine.render_view(frame.K, frame.pose_c2w, frame.width, frame.height)
-        if out_dir is not None:
-            write_png(out_dir / "images" / f"view{frame.index:04d}_rgb_rendered.png", rendered["rgb"])
+        with_images = max_images_per_query is None or vi < max_images_per_query
+        answers = render_relevancy(engine, view_record(frame), [q.text for q in queries], out_dir,
+                                   query_images=with_images)
         for q in queries:
-            rel, level = engine.view_relevancy_auto(rendered, q.text)
+            rel, level, _paths = answers[q.text]
             levels[q.text][level] += 1
             mask = gt_mask(frame, q.gt_ids) if q.gt_ids else None
             if mask is not None:
@@ -120,11 +175,6 @@ def evaluate(
                         continue
                     sel = frame.gt_objects == gid
                     obj_scores[q.text].setdefault(int(gid), []).append(float(rel[sel].mean()))
-            if out_dir is not None and (max_images_per_query is None or vi < max_images_per_query):
-                stem = f"{safe_name(q.text)}_view{frame.index:04d}"
-                write_png(out_dir / "images" / f"{stem}_relevancy.png", heatmap(rel))
-                thr = float(np.median(rel) + 0.5 * (rel.max() - np.median(rel)))
-                write_png(out_dir / "images" / f"{stem}_overlay.png", overlay(frame.rgb, rel, threshold=thr))
     result = Evaluation()
     for q in queries:
         entry: dict = {"level": levels[q.text].most_common(1)[0][0] if levels[q.text] else "object", "kind": q.kind}

@@ -33,30 +33,43 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         raise
 
 
-def heatmap(values: np.ndarray, vmin: float | None = None, vmax: float | None = None) -> np.ndarray:
-    """[H, W] float -> [H, W, 3] uint8 heat map (NaN -> black)."""
-    v = np.asarray(values, dtype=np.float64)
-    finite = np.isfinite(v)
-    lo = float(np.min(v[finite])) if vmin is None and finite.any() else (vmin or 0.0)
-    hi = float(np.max(v[finite])) if vmax is None and finite.any() else (vmax if vmax is not None else 1.0)
-    x = np.clip((np.where(finite, v, lo) - lo) / max(hi - lo, 1e-12), 0.0, 1.0) * (len(_HEAT) - 1)
+def _heat_table(levels: int = 256) -> np.ndarray:
+    """[levels, 3] uint8: the anchor colours interpolated linearly."""
+    x = np.linspace(0.0, len(_HEAT) - 1, levels)
     i0 = np.floor(x).astype(int).clip(0, len(_HEAT) - 2)
-    frac = (x - i0)[..., None]
-    rgb = _HEAT[i0] * (1 - frac) + _HEAT[i0 + 1] * frac
+    frac = (x - i0)[:, None]
+    return (_HEAT[i0] * (1 - frac) + _HEAT[i0 + 1] * frac).astype(np.uint8)
+
+
+_HEAT_TABLE = _heat_table()
+
+
+def heatmap(values: np.ndarray, vmin: float | None = None, vmax: float | None = None) -> np.ndarray:
+    """[H, W] float -> [H, W, 3] uint8 heat map (NaN -> black), through a 256-level table (a query draws one per
+    answer, so it costs one lookup per pixel)."""
+    v = np.asarray(values, dtype=np.float32)
+    finite = np.isfinite(v)
+    any_finite = bool(finite.any())
+    lo = float(np.min(v[finite])) if vmin is None and any_finite else (vmin or 0.0)
+    hi = float(np.max(v[finite])) if vmax is None and any_finite else (vmax if vmax is not None else 1.0)
+    scale = (len(_HEAT_TABLE) - 1) / max(hi - lo, 1e-12)
+    x = np.nan_to_num((v - np.float32(lo)) * np.float32(scale), nan=0.0, posinf=0.0, neginf=0.0)
+    rgb = _HEAT_TABLE[np.rint(x.clip(0, len(_HEAT_TABLE) - 1)).astype(np.intp)]
     rgb[~finite] = 0
-    return rgb.astype(np.uint8)
+    return rgb
 
 
 def overlay(rgb: np.ndarray, values: np.ndarray, threshold: float | None = None, alpha: float = 0.6) -> np.ndarray:
     """Blend a heat map over the image where relevancy exceeds ``threshold`` (all pixels when None)."""
-    heat = heatmap(values).astype(np.float64)
-    base = np.asarray(rgb, dtype=np.float64)
+    heat = heatmap(values)
+    base = np.asarray(rgb)
     if base.shape[:2] != heat.shape[:2]:
         raise ValueError(f"overlay: image {base.shape[:2]} and relevancy {heat.shape[:2]} differ in size")
     mask = np.ones(values.shape, bool) if threshold is None else (np.nan_to_num(values, nan=-np.inf) >= threshold)
-    out = base.copy()
-    out[mask] = (1 - alpha) * base[mask] + alpha * heat[mask]
-    return out.clip(0, 255).astype(np.uint8)
+    out = np.array(base, dtype=np.uint8, copy=True)
+    blend = (1 - alpha) * base[mask].astype(np.float32) + alpha * heat[mask].astype(np.float32)
+    out[mask] = blend.clip(0, 255).astype(np.uint8)
+    return out
 
 
 def write_png(path: str | os.PathLike, image: np.ndarray) -> None:

@@ -70,32 +70,43 @@ def splat_index(
     points: np.ndarray, K: np.ndarray, c2w: np.ndarray, width: int, height: int, radius: int = 1
 ) -> tuple[np.ndarray, np.ndarray]:
     """The z-buffer of a splat: ``(pixels [M] flat indices, points [M] indices)``, the nearest point of each pixel
-    that any point's (2 radius + 1)^2 footprint reaches. It depends on the points and the view only, so one index
-    serves every query of that view (:func:`fill_splat`)."""
-    uv, z, front = project_points(points.astype(np.float64), K, c2w)
+    that any point's (2 radius + 1)^2 footprint reaches; footprint pixels farther from the centre lose to the centre
+    pixel of any point at similar depth. It depends on the points and the view only, so one index serves every query
+    of that view (:func:`fill_splat`).
+
+    Two passes instead of one over every footprint pixel (9x fewer scattered writes at radius 1): the nearest point
+    centred on each pixel of the image padded by ``radius``, then each pixel takes the nearest of its neighbours'
+    with the footprint's depth penalty. The penalty scales depth, so this picks the same point as splatting whole
+    footprints."""
+    r = int(radius)
+    uv, z, front = project_points(np.asarray(points, np.float32), K, c2w)
     u = np.floor(uv[:, 0]).astype(np.int64)
     v = np.floor(uv[:, 1]).astype(np.int64)
-    keep = front & (u >= -radius) & (u < width + radius) & (v >= -radius) & (v < height + radius)
+    keep = front & (u >= -r) & (u < width + r) & (v >= -r) & (v < height + r)
     src = np.flatnonzero(keep)
-    u, v, z = u[keep], v[keep], z[keep]
-    if u.size == 0:
+    if src.size == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    du, dv = np.meshgrid(np.arange(-radius, radius + 1), np.arange(-radius, radius + 1))
-    # Footprint pixels farther from the centre lose to the centre pixel of any point at similar depth.
-    offsets = np.stack([du.ravel(), dv.ravel()], 1)
-    penalty = (np.abs(offsets).sum(1) * 1e-3)[None, :]
-    uu = (u[:, None] + offsets[None, :, 0]).ravel()
-    vv = (v[:, None] + offsets[None, :, 1]).ravel()
-    zz = (z[:, None] + penalty * z[:, None]).ravel()
-    idx = np.repeat(src, offsets.shape[0])
-    ok = (uu >= 0) & (uu < width) & (vv >= 0) & (vv < height)
-    pix, zz, idx = vv[ok] * width + uu[ok], zz[ok], idx[ok]
-    # z-buffer in O(N): the nearest depth per pixel, then the entries that reach it (20x faster than sorting).
-    zbuf = np.full(height * width, np.inf)
-    np.minimum.at(zbuf, pix, zz)
-    win = zz == zbuf[pix]
-    owner = np.full(height * width, -1, np.int64)
-    owner[pix[win]] = idx[win]
+    wp, hp = width + 2 * r, height + 2 * r
+    pix, z = (v[keep] + r) * wp + (u[keep] + r), z[keep]
+    zbuf = np.full(hp * wp, np.inf, dtype=z.dtype)
+    np.minimum.at(zbuf, pix, z)
+    win = z == zbuf[pix]
+    centre = np.full(hp * wp, -1, np.int64)
+    centre[pix[win]] = src[win]
+    zbuf, centre = zbuf.reshape(hp, wp), centre.reshape(hp, wp)
+    best = zbuf[r : r + height, r : r + width].copy()
+    owner = centre[r : r + height, r : r + width].copy()
+    for dv in range(-r, r + 1):
+        for du in range(-r, r + 1):
+            if du == 0 and dv == 0:
+                continue
+            # Pixel (y, x) is reached by the footprint of the point centred on (y - dv, x - du).
+            ys, xs = slice(r - dv, r - dv + height), slice(r - du, r - du + width)
+            cand = zbuf[ys, xs] * zbuf.dtype.type(1.0 + 1e-3 * (abs(du) + abs(dv)))
+            closer = cand < best
+            best[closer] = cand[closer]
+            owner[closer] = centre[ys, xs][closer]
+    owner = owner.ravel()
     hit = np.flatnonzero(owner >= 0)
     return hit, owner[hit]
 

@@ -471,6 +471,15 @@ class TopicConfig:
     """Optional std_msgs/String with the SceneLabels JSON."""
     slop_s: float = 0.02
     """Largest stamp difference (seconds) between an image and the samples matched to it."""
+    explicit: frozenset[str] = frozenset()
+    """Topic fields (e.g. ``"pose_topic"``) asked for on purpose although equal to their default (a command-line
+    option given with the default name). A topic other than its default is always explicit."""
+
+    def is_explicit(self, name: str) -> bool:
+        """Whether the topic field ``name`` was asked for: then a bag without it is an error, never a fallback
+        (only default topics fall back to /tf, to ``camera_info`` beside the image, or are optional)."""
+        value = getattr(self, name)
+        return bool(value) and (name in self.explicit or value != TopicConfig.__dataclass_fields__[name].default)
 
 
 @dataclass
@@ -541,15 +550,36 @@ def _check_type(types: dict[str, str], topic: str, expected: tuple[str, ...], ro
     return actual
 
 
-def _optional(types: dict[str, str], topic: str | None, expected: tuple[str, ...], role: str, bag_topics) -> str | None:
-    if not topic or topic not in types:
+def _missing(topic: str, role: str, expected: tuple[str, ...], option: str, bag_topics, hint: str = "") -> BagError:
+    """The error for an explicitly requested topic the bag lacks: names it, the bag's topics of the expected types
+    and every topic of the bag."""
+    candidates = [t.name for t in bag_topics if t.type in expected]
+    there = ", ".join(candidates) if candidates else "none"
+    return BagError(
+        f"{role} topic {topic} is not in the bag; {role} topics there ({' or '.join(_short(e) for e in expected)}): "
+        f"{there} (choose one with {option}{hint}). The bag has:\n" + topic_listing(bag_topics)
+    )
+
+
+def _optional(types: dict[str, str], topic: str | None, expected: tuple[str, ...], role: str, bag_topics,
+              explicit: bool = False, option: str = "", hint: str = "") -> str | None:
+    """An optional stream: absent is fine for a default topic, an error for an explicitly requested one."""
+    if not topic:
+        return None
+    if topic not in types:
+        if explicit:
+            raise _missing(topic, role, expected, option or f"the {role} topic", bag_topics, hint)
         return None
     _check_type(types, topic, expected, role, bag_topics)
     return topic
 
 
 def resolve_topics(bag_topics: list[TopicInfo], config: TopicConfig | None = None) -> ResolvedTopics:
-    """Choose the topics replay reads; raises BagError listing every topic of the bag and what was expected."""
+    """Choose the topics replay reads; raises BagError listing every topic of the bag and what was expected.
+
+    Only default topics fall back (the pose topic to /tf, camera_info to the one beside the image) or are optional
+    (depth, annotations); an explicitly requested topic (:meth:`TopicConfig.is_explicit`) that the bag lacks or has
+    with another type is an error."""
     config = config or TopicConfig()
     types = {t.name: t.type for t in bag_topics}
     listing = "The bag has:\n" + topic_listing(bag_topics)
@@ -568,6 +598,8 @@ def resolve_topics(bag_topics: list[TopicInfo], config: TopicConfig | None = Non
     image_type = _check_type(types, image, IMAGE_TYPES, "image", bag_topics)
 
     camera_info = config.camera_info_topic
+    if camera_info not in types and config.is_explicit("camera_info_topic"):
+        raise _missing(camera_info, "camera_info", (CAMERA_INFO_TYPE,), "--camera-info-topic", bag_topics)
     if camera_info not in types:
         base = config.image_topic.rsplit("/", 1)[0]
         sibling = f"{base}/camera_info"
@@ -581,6 +613,9 @@ def resolve_topics(bag_topics: list[TopicInfo], config: TopicConfig | None = Non
     _check_type(types, camera_info, (CAMERA_INFO_TYPE,), "camera_info", bag_topics)
 
     pose, pose_type, tf = None, None, []
+    if config.pose_topic and config.pose_topic not in types and config.is_explicit("pose_topic"):
+        raise _missing(config.pose_topic, "pose", POSE_TYPES, "--pose-topic", bag_topics,
+                       ", or --fixed-frame F for poses from /tf")
     if config.pose_topic and config.pose_topic in types:
         pose = config.pose_topic
         pose_type = _check_type(types, pose, POSE_TYPES, "pose", bag_topics)
@@ -601,10 +636,14 @@ def resolve_topics(bag_topics: list[TopicInfo], config: TopicConfig | None = Non
         pose_type=pose_type,
         tf=tf,
         fixed_frame=config.fixed_frame,
-        depth=_optional(types, config.depth_topic, ("sensor_msgs/msg/Image",), "depth", bag_topics),
-        objects=_optional(types, config.objects_topic, ("sensor_msgs/msg/Image",), "gt objects", bag_topics),
-        parts=_optional(types, config.parts_topic, ("sensor_msgs/msg/Image",), "gt parts", bag_topics),
-        labels=_optional(types, config.labels_topic, (STRING_TYPE,), "gt labels", bag_topics),
+        depth=_optional(types, config.depth_topic, ("sensor_msgs/msg/Image",), "depth", bag_topics,
+                        config.is_explicit("depth_topic"), "--depth-topic", ", or --depth-topic '' for none"),
+        objects=_optional(types, config.objects_topic, ("sensor_msgs/msg/Image",), "gt objects", bag_topics,
+                          config.is_explicit("objects_topic")),
+        parts=_optional(types, config.parts_topic, ("sensor_msgs/msg/Image",), "gt parts", bag_topics,
+                        config.is_explicit("parts_topic")),
+        labels=_optional(types, config.labels_topic, (STRING_TYPE,), "gt labels", bag_topics,
+                         config.is_explicit("labels_topic")),
         slop_ns=int(round(config.slop_s * 1e9)),
     )
 

@@ -7,15 +7,26 @@ constant-velocity screw motion, which slerp + lerp interpolate exactly.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
+import pytest
 import yaml
 from mcap_ros2.writer import Writer
 
 import msg_adapters
 from msg_adapters import schemas
 from opennerf_core.transforms import make_transform
+
+REAL_DATA = Path(os.environ.get("OPENNERF_REAL_DATA") or Path(__file__).resolve().parents[2] / "shared/data/real")
+"""The real recordings (see its SOURCES.md): ``shared/data/real`` beside the repository, or $OPENNERF_REAL_DATA."""
+REAL_ROSBAG2 = REAL_DATA / "rosbag2"
+"""The rosbag2 recordings (cdr_test_mcap, cdr_test_sqlite3, talker_mcap)."""
+needs_real_rosbag2 = pytest.mark.skipif(
+    not REAL_ROSBAG2.is_dir(), reason=f"the real rosbag2 recordings are not at {REAL_ROSBAG2} (set OPENNERF_REAL_DATA)"
+)
+"""Marks a test that reads :data:`REAL_ROSBAG2`: skipped, naming the path, where it is absent."""
 
 OPTICAL_FRAME = "camera_optical_frame"
 K_TEST = np.array([[50.0, 0.0, 15.5], [0.0, 50.0, 11.5], [0.0, 0.0, 1.0]])

@@ -12,13 +12,13 @@ import pytest
 import yaml
 
 from ros2_opennerf.bags import BagDecodeError, BagError, open_bag
-from tests.helpers_bags import McapBag, write_metadata
+from tests.helpers_bags import REAL_ROSBAG2, McapBag, needs_real_rosbag2, write_metadata
 
-REAL = Path("/work/shared/data/real/rosbag2")
+REAL = REAL_ROSBAG2
 REAL_BAGS = ["cdr_test_mcap", "cdr_test_sqlite3", "talker_mcap"]
 REPO = Path(__file__).resolve().parents[1]
 
-needs_real = pytest.mark.skipif(not REAL.is_dir(), reason=f"{REAL} is not available")
+needs_real = needs_real_rosbag2
 
 
 def metadata_topics(bag_dir: Path) -> dict[str, tuple[str, int, str]]:

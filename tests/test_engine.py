@@ -75,6 +75,31 @@ def test_checkpoint_round_trip_answers_identically(engine, small_scene, tmp_path
     assert loaded.step_count == engine.step_count + 1
 
 
+def test_checkpoint_keeps_extra_views_and_loads_without_them(engine, small_scene, tmp_path):
+    import torch
+
+    from opennerf_core.evaluation import held_out_views
+
+    frames, labels = small_scene
+    engine.extra_views = held_out_views(engine, [frames[0], frames[8]])
+    try:
+        engine.save_checkpoint(str(tmp_path / "views.pt"))
+    finally:
+        engine.extra_views = []
+    loaded = Engine.load_checkpoint(str(tmp_path / "views.pt"), backend=make_fast_backend(labels))
+    assert [v["index"] for v in loaded.extra_views] == [0, 8]
+    view = loaded.extra_views[1]
+    np.testing.assert_array_equal(view["rgb"], frames[8].rgb)  # 80x60: below train_max_width, not resized
+    np.testing.assert_array_equal(view["c2w"], frames[8].pose_c2w)
+    assert (view["width"], view["height"]) == (frames[8].width, frames[8].height) and view["rgb"].dtype == np.uint8
+    state = torch.load(tmp_path / "views.pt", weights_only=False)
+    del state["views"]
+    torch.save(state, tmp_path / "old.pt")  # a checkpoint from before the key existed
+    assert Engine.load_checkpoint(str(tmp_path / "old.pt"), backend=make_fast_backend(labels)).extra_views == []
+    engine.save_checkpoint(str(tmp_path / "none.pt"))
+    assert "views" not in torch.load(tmp_path / "none.pt", weights_only=False)  # the node's checkpoints: unchanged
+
+
 def test_checkpoint_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="no such file"):
         Engine.load_checkpoint(str(tmp_path / "missing.pt"))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,15 +16,17 @@ from tests.helpers_bags import (
     H_TEST,
     K_TEST,
     OPTICAL_FRAME,
+    REAL_ROSBAG2,
     W_TEST,
     McapBag,
     camera_pose,
+    needs_real_rosbag2,
     pattern_image,
     rot_z,
     write_posed_bag,
 )
 
-REAL = Path("/work/shared/data/real/rosbag2")
+REAL = REAL_ROSBAG2
 MS = 1_000_000
 CAMERA = CameraModel(K=K_TEST, width=W_TEST, height=H_TEST)
 
@@ -207,6 +208,43 @@ def test_resolve_topics_fallbacks_and_errors():
         resolve_topics([image, *cam, odom, T("/camera/depth", "sensor_msgs/msg/CompressedImage")])
 
 
+def test_resolve_topics_explicit_topics_must_be_in_the_bag():
+    image, cam = T("/camera/image_raw", "sensor_msgs/msg/Image"), T("/camera/camera_info", "sensor_msgs/msg/CameraInfo")
+    tf, odom = T("/tf", "tf2_msgs/msg/TFMessage"), T("/odom", "nav_msgs/msg/Odometry")
+    bag = [image, cam, tf, odom]
+    # The default pose topic falls back to /tf and the default depth topic is optional ...
+    r = resolve_topics(bag)
+    assert (r.pose, r.tf, r.depth) == (None, ["/tf"], None)
+    # ... a topic named on purpose (other than the default, or marked explicit) must be there.
+    with pytest.raises(BagError, match=r"pose topic /camera/odom is not in the bag; pose topics there "
+                                       r"\(PoseStamped or Odometry\): /odom \(choose one with --pose-topic") as err:
+        resolve_topics(bag, TopicConfig(pose_topic="/camera/odom"))
+    assert "The bag has:\n  /camera/image_raw (sensor_msgs/msg/Image, 3 messages)" in str(err.value)
+    assert "/tf (tf2_msgs/msg/TFMessage, 3 messages)" in str(err.value)
+    with pytest.raises(BagError, match="pose topic /camera/pose is not in the bag"):
+        resolve_topics(bag, TopicConfig(explicit=frozenset({"pose_topic"})))
+    with pytest.raises(BagError, match=r"depth topic /cam/depth is not in the bag; depth topics there \(Image\): "
+                                       r"/camera/image_raw \(choose one with --depth-topic, or --depth-topic") as err:
+        resolve_topics(bag, TopicConfig(depth_topic="/cam/depth"))
+    assert "/odom (nav_msgs/msg/Odometry, 3 messages)" in str(err.value)
+    with pytest.raises(BagError, match="depth topic /camera/depth is not in the bag"):
+        resolve_topics(bag, TopicConfig(explicit=frozenset({"depth_topic"})))
+    with pytest.raises(BagError, match="camera_info topic /cam/info is not in the bag; camera_info topics there "
+                                       r"\(CameraInfo\): /camera/camera_info"):
+        resolve_topics(bag, TopicConfig(camera_info_topic="/cam/info"))
+    # Present but of another type: the type error, whether explicit or not.
+    with pytest.raises(BagError, match="pose topic /tf has type tf2_msgs/msg/TFMessage; expected"):
+        resolve_topics(bag, TopicConfig(pose_topic="/tf"))
+    with pytest.raises(BagError, match="depth topic /odom has type nav_msgs/msg/Odometry; expected"):
+        resolve_topics(bag, TopicConfig(depth_topic="/odom"))
+    # Explicit and present: used; none asked for (None / ""): no depth, poses from /tf.
+    r = resolve_topics([*bag, T("/cam/depth", "sensor_msgs/msg/Image")],
+                       TopicConfig(pose_topic="/odom", depth_topic="/cam/depth"))
+    assert (r.pose, r.pose_type, r.depth) == ("/odom", "nav_msgs/msg/Odometry", "/cam/depth")
+    r = resolve_topics(bag, TopicConfig(pose_topic="", depth_topic=None, explicit=frozenset({"pose_topic"})))
+    assert (r.pose, r.tf, r.depth) == (None, ["/tf"], None)
+
+
 # ----- BagFrameSource on generated and real bags -------------------------------------------------------------------
 
 
@@ -307,7 +345,7 @@ def test_bag_wrong_topic_type_names_it(tmp_path):
         BagFrameSource(tmp_path / "wrong.mcap")
 
 
-@pytest.mark.skipif(not REAL.is_dir(), reason=f"{REAL} is not available")
+@needs_real_rosbag2
 @pytest.mark.parametrize("name", ["cdr_test_mcap", "cdr_test_sqlite3", "talker_mcap"])
 def test_real_bags_have_no_camera_data(name):
     with pytest.raises(BagError) as err:

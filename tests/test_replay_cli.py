@@ -9,12 +9,24 @@ import numpy as np
 import pytest
 from conftest import run_cli
 
+from opennerf_core.evaluation import parse_query_gt
 from opennerf_core.outputs import read_ply
+from opennerf_core.types import SceneLabels
 from ros2_opennerf import cli
+from tests.helpers_bags import (
+    H_TEST,
+    REAL_ROSBAG2,
+    W_TEST,
+    McapBag,
+    camera_pose,
+    needs_real_rosbag2,
+    pattern_image,
+    write_posed_bag,
+)
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
-REAL_BAGS = Path("/work/shared/data/real/rosbag2")
+REAL_BAGS = REAL_ROSBAG2
 REPLAY_ITERS = "60"
 """Training steps of the end-to-end replay: enough for relevancy far above chance, few enough for a loaded CPU."""
 DEMO = {"num_frames": 24, "width": 120, "height": 90}
@@ -120,7 +132,32 @@ def test_query_command_answers_from_the_checkpoint(replay_out, tmp_path):
     for a in answers:
         assert a["level_used"] in ("object", "part") and a["num_points"] > 0
         assert Path(a["files"]["cloud"]).is_file()
-    assert (out / "mug.ply").is_file() and (out / "mug_relevancy.png").is_file()
+    assert (out / "mug.ply").is_file()
+    # The checkpoint holds replay's held-out views: the same heat maps and overlays as replay's, view by view.
+    held_out = json.loads((replay_out / "metrics.json").read_text())["run"]["held_out"]
+    replay_images = sorted(p.name for p in (replay_out / "images").glob("*") if p.name.startswith(("mug_", "view")))
+    query_images = sorted(p.name for p in (out / "images").glob("*") if not p.name.startswith("coffee"))
+    assert query_images == replay_images and len(replay_images) == 3 * held_out
+    assert len(answers[1]["files"]["overlay_views"]) == held_out
+    assert all(Path(f).is_file() for f in answers[1]["files"]["relevancy_views"])
+
+
+def test_query_command_without_stored_views_writes_one_view(replay_out, tmp_path, capsys):
+    import torch
+
+    state = torch.load(replay_out / "checkpoint.pt", map_location="cpu", weights_only=False)
+    assert len(state.pop("views")) > 0
+    old = tmp_path / "old.pt"
+    torch.save(state, old)  # as written before views were stored (and by the node)
+    proc = run_in_process(capsys, "query", str(old), "--query", "mug", "--out", str(tmp_path / "q"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (tmp_path / "q" / "mug_relevancy.png").is_file() and (tmp_path / "q" / "mug_overlay.png").is_file()
+    assert not (tmp_path / "q" / "images").exists()
+    # --no-views skips rendering the stored views: the same one-view output from the new checkpoint.
+    proc = run_in_process(capsys, "query", str(replay_out / "checkpoint.pt"), "--query", "mug", "--no-views",
+                          "--out", str(tmp_path / "q2"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (tmp_path / "q2" / "mug_overlay.png").is_file() and not (tmp_path / "q2" / "images").exists()
 
 
 def test_query_command_errors(replay_out, tmp_path, capsys):
@@ -155,6 +192,12 @@ def test_replay_without_integration_runs(demo_bag, tmp_path):
         (["--iters", "0"], "--iters 0: expected at least 1"),
         (["--iters", "many"], "invalid int value"),
         (["--image-topic", "/nope"], "image topic /nope is not in the bag"),
+        # Named topics must be there: no silent fallback to /tf, no silently missing depth.
+        (["--pose-topic", "/nope"], "pose topic /nope is not in the bag; pose topics there (PoseStamped or "
+                                    "Odometry): /camera/pose"),
+        (["--pose-topic", "/tf"], "pose topic /tf has type tf2_msgs/msg/TFMessage"),
+        (["--depth-topic", "/nope"], "depth topic /nope is not in the bag; depth topics there (Image): "),
+        (["--camera-info-topic", "/nope"], "camera_info topic /nope is not in the bag"),
     ],
 )
 def test_replay_bad_arguments(demo_bag, tmp_path, capsys, args, fragment):
@@ -163,12 +206,20 @@ def test_replay_bad_arguments(demo_bag, tmp_path, capsys, args, fragment):
     assert not (tmp_path / "checkpoint.pt").exists()
 
 
+def test_replay_of_a_bag_without_annotations_on_the_simulated_backend_says_so(tmp_path, capsys):
+    bag = tmp_path / "posed.mcap"
+    write_posed_bag(bag, n=4)
+    proc = run_in_process(capsys, "replay", str(bag), "--out", str(tmp_path / "out"), "--quiet")
+    assert_cli_error(proc, "replay", f"{bag}: simulated backend: frame 1 has no gt_objects")
+    assert "record /opennerf/gt/objects or pick a real backend" in proc.stderr
+
+
 def test_replay_missing_bag_and_no_bag(tmp_path, capsys):
     assert_cli_error(run_in_process(capsys, "replay", str(tmp_path / "nope.mcap")), "replay", "no such file")
     assert_cli_error(run_in_process(capsys, "replay"), "replay", "required: bag")
 
 
-@pytest.mark.skipif(not REAL_BAGS.is_dir(), reason="the real rosbag2 recordings are not on this machine")
+@needs_real_rosbag2
 @pytest.mark.parametrize("bag", ["talker_mcap", "cdr_test_mcap", "cdr_test_sqlite3"])
 def test_replay_on_real_bags_says_there_is_no_camera_data(bag, tmp_path, capsys):
     proc = run_in_process(capsys, "replay", str(REAL_BAGS / bag), "--out", str(tmp_path), "--quiet")
@@ -176,7 +227,7 @@ def test_replay_on_real_bags_says_there_is_no_camera_data(bag, tmp_path, capsys)
     assert "/topic" in proc.stderr or "/test_topic" in proc.stderr  # it lists what the bag has
 
 
-@pytest.mark.skipif(not REAL_BAGS.is_dir(), reason="the real rosbag2 recordings are not on this machine")
+@needs_real_rosbag2
 def test_replay_on_a_real_bag_as_a_process(tmp_path):
     proc = run_cli("replay", str(REAL_BAGS / "talker_mcap"), "--out", str(tmp_path), "--quiet")
     assert_cli_error(proc, "replay", "no camera data", "/rosout")
@@ -187,3 +238,93 @@ def test_replay_rejects_a_bad_query_gt_before_training(demo_bag, tmp_path, capsy
                           "--out", str(tmp_path), "--quiet")
     assert_cli_error(proc, "replay", "expected TEXT=ID")
     assert "trained" not in proc.stdout  # a typo must not cost a whole training run
+
+
+def test_replay_reports_dropped_frames(tmp_path, capsys):
+    """Frames without a pose are dropped, and the run says so (counts by reason) but goes on with the others."""
+    ids = np.zeros((H_TEST, W_TEST), np.uint16)
+    ids[6:18, 8:24] = 1
+    with McapBag(tmp_path / "gaps.mcap") as bag:
+        bag.string("/opennerf/gt/labels", 10**9, json.dumps({"objects": {"1": "box"}}))
+        for i in range(8):
+            stamp = 10**9 + i * 100_000_000
+            bag.camera_info("/camera/camera_info", stamp)
+            bag.image("/camera/image_raw", stamp, pattern_image(i))
+            bag.ids("/opennerf/gt/objects", stamp, ids)
+            if i < 5:  # the last 3 images have no pose
+                bag.pose_stamped("/camera/pose", stamp, camera_pose(stamp * 1e-9))
+    proc = run_in_process(capsys, "replay", str(tmp_path / "gaps.mcap"), "--iters", "1", "--query", "box",
+                          "--holdout-every", "4", "--out", str(tmp_path / "out"), "--quiet")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    warnings = [line for line in proc.stderr.splitlines() if line.startswith("opennerf replay: warning:")]
+    assert warnings == ["opennerf replay: warning: dropped 3 inputs (3 no pose: image newer than the last pose); "
+                        "8 images on /camera/image_raw gave 5 frames"], proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])["summary"]
+    assert (summary["train_frames"], summary["held_out"]) == (3, 2)
+
+
+def test_replay_compressed_bag_with_tf_poses_and_holdout_every_4(tmp_path, capsys):
+    bag = tmp_path / "compressed.mcap"
+    proc = run_in_process(capsys, "make-scene", str(bag), "--frames", "8", "--size", "64x48", "--compressed",
+                          "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    out = tmp_path / "out"
+    proc = run_in_process(capsys, "replay", str(bag), "--fixed-frame", "world", "--holdout-every", "4",
+                          "--iters", "1", "--query", "mug", "--out", str(out), "--quiet")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "every 4th frame held out" in proc.stdout
+    assert "warning" not in proc.stderr  # every JPEG frame got a pose from /tf
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])["summary"]
+    assert (summary["train_frames"], summary["held_out"]) == (6, 2)  # frames 0 and 4 held out
+    for view in ("0000", "0004"):
+        assert (out / "images" / f"mug_view{view}_relevancy.png").is_file()
+        assert (out / "images" / f"mug_view{view}_overlay.png").is_file()
+    assert not list((out / "images").glob("*_view0001_*"))
+    assert (out / "clouds" / "mug.ply").is_file() and (out / "checkpoint.pt").is_file()
+
+
+# ----- --query-gt ---------------------------------------------------------------------------------------------------
+
+LABELS = SceneLabels(objects={1: "mug", 2: "toy car", 5: "Bowl"},
+                     parts={11: ("handle", 1), 12: ("wheel", 2), 13: ("wheel", 2)})
+
+
+@pytest.mark.parametrize(
+    ("spec", "text", "ids"),
+    [
+        ("mug=1", "mug", [1]),
+        ("red things=1, 2 ,5", "red things", [1, 2, 5]),
+        ("cup handle=handle", "cup handle", [11]),
+        ("a car=toy car", "a car", [2]),
+        ("wheels=WHEEL", "wheels", [12, 13]),  # names are case-insensitive; a shared part name gives every id
+        ("car and its wheels=toy car,wheel,", "car and its wheels", [2, 12, 13]),  # empty items are skipped
+        ("bowl=bowl,13", "bowl", [5, 13]),
+        ("x=y=1", "x=y", [1]),  # the last "=" separates the text from the ids
+    ],
+)
+def test_parse_query_gt_ids_and_label_names(spec, text, ids):
+    q = parse_query_gt(spec, LABELS)
+    assert (q.text, q.gt_ids, q.kind) == (text, ids, "custom")
+
+
+def test_parse_query_gt_takes_any_id_when_the_bag_has_no_labels():
+    assert parse_query_gt("thing=99", SceneLabels()).gt_ids == [99]  # annotation images may come without labels
+
+
+@pytest.mark.parametrize(
+    ("spec", "labels", "fragment"),
+    [
+        ("mug=spoon", LABELS, "'spoon' is neither an id nor a label; labels: bowl, handle, mug, toy car, wheel"),
+        ("mug=1,cup", LABELS, "'cup' is neither an id nor a label"),
+        ("mug=spoon", SceneLabels(), "labels: none (the bag has no labels)"),
+        ("mug=-1", LABELS, "'-1' is neither an id nor a label"),
+        ("bowl=bowl,99", LABELS, "id 99 is not an annotated object or part; ids: 1=mug, 2=toy car, 5=Bowl, 11=handle"),
+        ("mug", LABELS, "expected TEXT=ID[,ID...]"),
+        (" =1", LABELS, "the query text is empty"),
+        ("mug= , ", LABELS, "no ids given"),
+    ],
+)
+def test_parse_query_gt_errors(spec, labels, fragment):
+    with pytest.raises(ValueError) as err:
+        parse_query_gt(spec, labels)
+    assert fragment in str(err.value) and repr(spec) in str(err.value)

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from opennerf_core.surface import SurfaceCloud, splat_points
+from opennerf_core.geometry import project_points
+from opennerf_core.surface import SurfaceCloud, splat_index, splat_points
 
 
 def direct_voxel_average(points, colors, voxel):
@@ -117,3 +118,38 @@ def test_a_clearly_nearer_footprint_occludes_a_farther_centre():
     near = project_to(11, 8, 1.5)
     img, _ = splat_points(np.stack([far, near]), np.array([5.0, 7.0]), np.zeros((2, 3), np.uint8), K, EYE, 40, 30)
     assert img[8, 10] == 7.0
+
+
+def footprint_splat_reference(points, K, c2w, width, height, radius):
+    """Reference: every point writes each pixel of its footprint, depth scaled by 1 + 1e-3 * (|du| + |dv|); each pixel
+    keeps the smallest -> (depth [H, W] with inf where none)."""
+    uv, z, front = project_points(np.asarray(points, np.float32), K, c2w)
+    best = np.full((height, width), np.inf)
+    for (u, v), d, ok in zip(np.floor(uv).astype(int), z, front):
+        if not ok:
+            continue
+        for dv in range(-radius, radius + 1):
+            for du in range(-radius, radius + 1):
+                x, y = u + du, v + dv
+                if 0 <= x < width and 0 <= y < height:
+                    best[y, x] = min(best[y, x], d * np.float32(1 + 1e-3 * (abs(du) + abs(dv))))
+    return best
+
+
+@pytest.mark.parametrize("radius", [0, 1, 2])
+def test_splat_index_equals_splatting_every_footprint_pixel(radius):
+    rng = np.random.default_rng(radius)
+    # Points in and around the view, some behind the camera, many per pixel so occlusion decides.
+    pts = np.stack([rng.uniform(-1.5, 1.5, 3000), rng.uniform(-1.2, 1.2, 3000), rng.uniform(-0.5, 3.0, 3000)], 1)
+    c2w = np.eye(4)
+    c2w[:3, 3] = [0.1, -0.05, -0.2]
+    pix, owner = splat_index(pts, K, c2w, 40, 30, radius)
+    ref = footprint_splat_reference(pts, K, c2w, 40, 30, radius)
+    assert np.array_equal(np.sort(pix), np.flatnonzero(np.isfinite(ref)))
+    # The owner of each pixel is a point whose footprint reaches it at the smallest scaled depth.
+    uv, z, _ = project_points(np.asarray(pts, np.float32), K, c2w)
+    u, v = np.floor(uv[owner]).astype(int).T
+    du, dv = pix % 40 - u, pix // 40 - v
+    assert np.abs(du).max() <= radius and np.abs(dv).max() <= radius
+    scaled = z[owner] * (1 + 1e-3 * (np.abs(du) + np.abs(dv))).astype(np.float32)
+    np.testing.assert_allclose(scaled, ref.ravel()[pix], rtol=1e-6)

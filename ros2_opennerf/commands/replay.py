@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -17,7 +18,8 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--pose-topic", default=None, help="PoseStamped or Odometry of the camera (default /camera/pose)")
     g.add_argument("--fixed-frame", default=None, help="take poses from /tf, expressed in this frame")
-    p.add_argument("--depth-topic", default="/camera/depth", help="depth Image topic ('' for none)")
+    p.add_argument("--depth-topic", default=None,
+                   help="depth Image topic (default /camera/depth, used when the bag has it; '' for none)")
     p.add_argument("--slop", type=float, default=0.02, help="stamp matching tolerance, seconds")
     p.add_argument("--holdout-every", type=int, default=8, help="hold out every K-th frame for evaluation")
     p.add_argument("--iters", type=int, default=None, help="training steps (default: the config's, 600)")
@@ -43,7 +45,14 @@ def add_parser(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     # Heavy imports only now: `opennerf --help` stays fast.
     from opennerf_core.engine import Engine, EngineConfig
-    from opennerf_core.evaluation import QuerySpec, default_queries, evaluate, parse_query_gt, write_query_result
+    from opennerf_core.evaluation import (
+        QuerySpec,
+        default_queries,
+        evaluate,
+        held_out_views,
+        parse_query_gt,
+        write_query_result,
+    )
     from opennerf_core.knowledge import KnowledgeConfig
     from opennerf_core.outputs import write_json
     from ros2_opennerf.bags import BagError
@@ -53,16 +62,20 @@ def run(args: argparse.Namespace) -> int:
     if args.holdout_every < 2:
         raise CliError(f"--holdout-every {args.holdout_every}: expected at least 2")
     out = Path(args.out)
+    # A topic named on the command line must be in the bag; only the defaults fall back (pose -> /tf) or are optional.
+    explicit = {name for name, value in (("pose_topic", args.pose_topic), ("depth_topic", args.depth_topic))
+                if value}
     topics = TopicConfig(
         image_topic=args.image_topic,
         camera_info_topic=args.camera_info_topic,
         pose_topic=args.pose_topic if args.fixed_frame is None else None,
         fixed_frame=args.fixed_frame,
-        depth_topic=args.depth_topic or None,
+        depth_topic=TopicConfig.depth_topic if args.depth_topic is None else (args.depth_topic or None),
         slop_s=args.slop,
+        explicit=frozenset(explicit),
     )
     if args.pose_topic is None and args.fixed_frame is None:
-        topics.pose_topic = "/camera/pose"
+        topics.pose_topic = TopicConfig.pose_topic
     config = EngineConfig(
         device=args.device, seed=args.seed, knowledge=KnowledgeConfig(integration=not args.no_integration)
     )
@@ -95,11 +108,17 @@ def run(args: argparse.Namespace) -> int:
                 held_out.append(frame)
                 continue
             engine.set_labels(source.labels)
-            engine.add_keyframe(frame)
+            try:
+                engine.add_keyframe(frame)
+            except ValueError as exc:  # the 2D backend refuses the frame: name the bag and what it lacks
+                raise CliError(f"{args.bag}: {exc}") from None
             train_frames.append(frame)
         t_2d = time.monotonic() - t0
     except (BagError, FileNotFoundError) as exc:
         raise CliError(str(exc)) from None
+    dropped = _dropped_summary(source)
+    if dropped:
+        print(f"opennerf replay: warning: {dropped}", file=sys.stderr, flush=True)
     if not train_frames:
         raise CliError(f"{args.bag}: no training frames (all {len(held_out)} frames were held out)")
     engine.set_labels(source.labels)
@@ -133,6 +152,7 @@ def run(args: argparse.Namespace) -> int:
 
     engine.finish_cloud()
     out.mkdir(parents=True, exist_ok=True)
+    engine.extra_views = held_out_views(engine, held_out)  # `opennerf query` renders the same views from it
     engine.save_checkpoint(str(out / "checkpoint.pt"))
     clouds = out / "clouds"
     for q in queries:
@@ -151,6 +171,19 @@ def run(args: argparse.Namespace) -> int:
           + (", metrics.json" if args.eval else ""))
     print(json.dumps({"summary": summary}))
     return 0
+
+
+def _dropped_summary(source) -> str:
+    """One line on what the bag's frame assembly dropped, counts by reason ("" when nothing was)."""
+    stats = source.stats
+    if not stats.dropped:
+        return ""
+    reasons = ", ".join(f"{n} {reason}" for reason, n in stats.dropped.most_common())
+    line = (f"dropped {sum(stats.dropped.values())} inputs ({reasons}); {stats.received['image']} images on "
+            f"{source.topics.image} gave {stats.emitted} frames")
+    if source.warnings:
+        line += f"; first conversion error: {source.warnings[0]}"
+    return line
 
 
 def _backend_options(specs: list[str]) -> dict:

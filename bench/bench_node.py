@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import json
 import os
 import resource
@@ -56,7 +57,7 @@ def table(title: str, rows: list[tuple[str, str]]) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--keyframes", type=int, default=300, help="keyframes for the memory figure (default 300)")
-    ap.add_argument("--queries", type=int, default=50, help="queries timed while training runs")
+    ap.add_argument("--queries", type=int, default=200, help="queries timed per case while training runs")
     ap.add_argument("--frames", type=int, default=0, help="frames in the played bag (default: --keyframes)")
     ap.add_argument("--torch-threads", type=int, default=1, help="the node's torch_threads (default 1)")
     ap.add_argument("--switch-interval-ms", type=float, default=0.5,
@@ -159,13 +160,28 @@ def main() -> int:
             assert res.success, res.message
         return times, node.engine.step_count - steps0, res
 
+    gc_pauses: list[float] = []
+    gc_started: list[float] = []
+
+    def on_gc(phase: str, info: dict) -> None:
+        if phase == "start":
+            gc_started[:] = [time.perf_counter()]
+        elif gc_started:
+            gc_pauses.append(time.perf_counter() - gc_started[0])
+
+    gc.callbacks.append(on_gc)
     same, steps_same, res = timed_queries(lambda i: frames[0].pose_c2w)
     moving, steps_moving, _ = timed_queries(lambda i: frames[(7 * i + 3) % len(frames)].pose_c2w)
+    gc.callbacks.remove(on_gc)
     rows = []
     for name, times, steps in (("one view, texts vary", same, steps_same),
                                ("a new view every query", moving, steps_moving)):
         q50, q99 = percentiles(times)
-        rows.append((f"{name}: p50 / p99", f"{q50:.1f} ms / {q99:.1f} ms ({steps} training steps meanwhile)"))
+        slowest = ", ".join(f"{t * 1e3:.0f}" for t in sorted(times)[-3:][::-1])
+        rows.append((f"{name}: p50 / p99", f"{q50:.1f} ms / {q99:.1f} ms (slowest {slowest} ms; {steps} training "
+                                           "steps meanwhile)"))
+    rows.append(("Python GC pauses while querying", f"{len(gc_pauses)}, longest "
+                                                    f"{max(gc_pauses, default=0.0) * 1e3:.1f} ms"))
     rows += [("target", "p99 <= 100 ms"), ("surface points / returned (last)",
                                            f"{len(node.engine.snapshot().points)} / {res.num_points}")]
     table("query while training (256x192 relevancy image + cloud, service round trip)", rows)

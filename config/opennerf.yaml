@@ -83,6 +83,9 @@ opennerf:
     # sys.setswitchinterval of the node's process (ms; 0 keeps Python's 5 ms): short turns let callbacks and
     # queries in between the training thread's Python work.
     python_switch_interval_ms: 0.5
+    # Niceness added to the 2D-stage and training threads (Linux; 0: none): callbacks and queries get the CPU first
+    # while those work.
+    worker_nice: 10
     # Torch intra-op threads (0 = torch's default).
     torch_threads: 0
     # Default segmentation threshold: median + r * (max - median) of the relevancy (used when a request's threshold

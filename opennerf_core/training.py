@@ -3,7 +3,7 @@ depth term when the source has depth). The embedding loss only optimises the emb
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -56,54 +56,116 @@ def huber(pred: Tensor, target: Tensor, delta: float) -> Tensor:
     return F.huber_loss(pred, target, delta=delta, reduction="mean")
 
 
+def _torch_dtype(a: np.ndarray) -> torch.dtype:
+    return torch.from_numpy(np.empty(0, a.dtype)).dtype
+
+
 class RayStore:
-    """All keyframes as stacked tensors, rebuilt lazily when keyframes are added or removed."""
+    """All keyframes as stacked tensors with room to grow: a new keyframe is written into its slot (the capacity
+    doubles when full), so adding one costs that keyframe's copy, not a re-stack of the whole training set.
+
+    On the CPU the stored keyframes' arrays become views of their slots (one copy of each array in memory);
+    on a GPU the stored keyframes keep their own host arrays.
+    """
 
     def __init__(self, levels: tuple[str, ...], device: torch.device) -> None:
         self.levels = levels
         self.device = device
         self.keyframes: list[Keyframe] = []
-        self._stacked: dict[str, Tensor] | None = None
+        self._slots: dict[str, Tensor] = {}
+
+    @staticmethod
+    def _arrays(keyframe: Keyframe) -> dict[str, np.ndarray]:
+        f, kn = keyframe.frame, keyframe.knowledge
+        out = {
+            "rgb": f.rgb,
+            "K": np.asarray(f.K, np.float32),
+            "c2w": np.asarray(f.pose_c2w, np.float32),
+            "bg": kn.background,
+            "depth": np.asarray(f.depth, np.float32) if f.depth is not None else np.full(f.rgb.shape[:2], np.nan,
+                                                                                          np.float32),
+        }
+        for level, rows in kn.rows.items():
+            out[f"rows_{level}"] = rows
+        return {k: np.ascontiguousarray(v) for k, v in out.items()}
 
     def add(self, keyframe: Keyframe) -> None:
-        if self.keyframes:
+        arrays = self._arrays(keyframe)
+        n = len(self.keyframes)
+        if n:
             ref = self.keyframes[0].frame
             if keyframe.frame.rgb.shape != ref.rgb.shape:
                 raise ValueError(
                     f"keyframe {keyframe.frame.index}: image size {keyframe.frame.rgb.shape[:2]} differs from the "
                     f"training set's {ref.rgb.shape[:2]}"
                 )
+            for key, a in arrays.items():
+                slot = self._slots.get(key)
+                if slot is None or tuple(slot.shape[1:]) != a.shape or slot.dtype != _torch_dtype(a):
+                    got = "missing" if slot is None else f"{tuple(slot.shape[1:])} {slot.dtype}"
+                    raise ValueError(f"keyframe {keyframe.frame.index}: {key} is {a.shape} {a.dtype}, expected the "
+                                     f"training set's {got}")
+            if set(arrays) != set(self._slots):
+                raise ValueError(f"keyframe {keyframe.frame.index}: levels {sorted(keyframe.knowledge.rows)} differ "
+                                 "from the training set's")
+        capacity = next(iter(self._slots.values())).shape[0] if self._slots else 0
+        if n == capacity:
+            self._grow(max(8, 2 * capacity), arrays)
+        for key, a in arrays.items():
+            slot = self._slots[key][n]
+            if slot.device.type == "cpu":
+                slot.numpy()[...] = a
+            else:  # torch wants a writable array to wrap (bag messages decode to read-only ones)
+                slot.copy_(torch.from_numpy(a if a.flags.writeable else a.copy()))
         self.keyframes.append(keyframe)
-        self._stacked = None
+        self._repoint(n)
+
+    def _grow(self, capacity: int, like: dict[str, np.ndarray]) -> None:
+        n = len(self.keyframes)
+        slots = {}
+        for key, a in like.items():
+            t = torch.empty((capacity, *a.shape), dtype=_torch_dtype(a), device=self.device)
+            if key in self._slots:
+                t[:n].copy_(self._slots[key][:n])
+            slots[key] = t
+        self._slots = slots
+        self._repoint(0)
+
+    def _repoint(self, start: int) -> None:
+        """Make the stored keyframes from ``start`` on view their slots (CPU only)."""
+        if self.device.type != "cpu":
+            return
+        view = {key: t.numpy() for key, t in self._slots.items()}
+        for i in range(start, len(self.keyframes)):
+            kf = self.keyframes[i]
+            f, kn = kf.frame, kf.knowledge
+            frame = replace(f, rgb=view["rgb"][i], depth=view["depth"][i] if f.depth is not None else None)
+            rows = {level: view[f"rows_{level}"][i] for level in kn.rows}
+            self.keyframes[i] = Keyframe(frame, replace(kn, rows=rows, background=view["bg"][i]))
 
     def remove(self, position: int) -> Keyframe:
-        kf = self.keyframes.pop(position)
-        self._stacked = None
+        n = len(self.keyframes)
+        kf = self.keyframes[position]
+        if self.device.type == "cpu":  # the slot is overwritten below: hand back a keyframe that owns its arrays
+            frame = replace(kf.frame, rgb=kf.frame.rgb.copy(),
+                            depth=kf.frame.depth.copy() if kf.frame.depth is not None else None)
+            kf = Keyframe(frame, replace(kf.knowledge, rows={lv: r.copy() for lv, r in kf.knowledge.rows.items()},
+                                         background=kf.knowledge.background.copy()))
+        for t in self._slots.values():
+            t[position : n - 1] = t[position + 1 : n].clone()
+        self.keyframes.pop(position)
+        self._repoint(position)
         return kf
 
     def __len__(self) -> int:
         return len(self.keyframes)
 
     def stacked(self) -> dict[str, Tensor]:
-        if self._stacked is None:
-            frames = [kf.frame for kf in self.keyframes]
-            dev = self.device
-            out = {
-                "rgb": torch.from_numpy(np.stack([f.rgb for f in frames])).to(dev),
-                "K": torch.from_numpy(np.stack([f.K for f in frames]).astype(np.float32)).to(dev),
-                "c2w": torch.from_numpy(np.stack([f.pose_c2w for f in frames]).astype(np.float32)).to(dev),
-                "bg": torch.from_numpy(np.stack([kf.knowledge.background for kf in self.keyframes])).to(dev),
-            }
-            depths = [
-                f.depth if f.depth is not None else np.full(f.rgb.shape[:2], np.nan, np.float32) for f in frames
-            ]
-            out["depth"] = torch.from_numpy(np.stack(depths).astype(np.float32)).to(dev)
-            for level in self.keyframes[0].knowledge.rows:
-                out[f"rows_{level}"] = torch.from_numpy(
-                    np.stack([kf.knowledge.rows[level] for kf in self.keyframes])
-                ).to(dev)
-            self._stacked = out
-        return self._stacked
+        """name -> [N, ...] views of the filled slots (valid until the next add or remove)."""
+        n = len(self.keyframes)
+        if n == 0:
+            raise RuntimeError("no keyframes stored")
+        return {key: t[:n] for key, t in self._slots.items()}
 
 
 def surface_distance(depth: Tensor, cos: Tensor) -> Tensor:

@@ -179,6 +179,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("python_switch_interval_ms", 0.5, "sys.setswitchinterval of the node's process (ms; 0 keeps Python's "
               "5 ms): short turns let callbacks and queries in between the training thread's Python work.",
               check=lambda v: 0 <= v <= 100, expected="a number of milliseconds in [0, 100]"),
+    ParamSpec("worker_nice", 10, "Niceness added to the 2D-stage and training threads (Linux; 0: none): callbacks "
+              "and queries get the CPU first while those work.",
+              check=lambda v: 0 <= v <= 19, expected="an integer in [0, 19]"),
     ParamSpec("torch_threads", 0, "Torch intra-op threads (0 = torch's default).", check=lambda v: 0 <= v <= 256,
               expected="an integer in [0, 256]"),
     # queries
@@ -728,7 +731,22 @@ class OpenNerfNode(Node):
         if labels is not None:
             self.engine.set_labels(labels)
 
+    def _lower_priority(self) -> None:
+        """Make the calling worker thread nicer by ``worker_nice`` (Linux schedules threads by their own nice value;
+        threads it starts inherit it). Measured on 2 cores with a training-like and a 2D-stage-like thread
+        running: query p50 66 -> 20 ms."""
+        nice = self._params["worker_nice"]
+        if nice <= 0 or not hasattr(os, "setpriority") or not sys.platform.startswith("linux"):
+            return
+        tid = threading.get_native_id()
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + nice)
+        except OSError as exc:
+            self.warn("worker_nice", f"worker_nice {nice}: could not lower {threading.current_thread().name}'s "
+                      f"priority ({exc}); expected a Linux thread that may raise its nice value")
+
     def _keyframe_worker(self) -> None:
+        self._lower_priority()
         while not self._stop.is_set():
             try:
                 frame = self._keyframes.get(timeout=0.1)
@@ -763,6 +781,7 @@ class OpenNerfNode(Node):
                 and (limit == 0 or self.engine.step_count < limit))
 
     def _training_worker(self) -> None:
+        self._lower_priority()
         while not self._stop.is_set():
             if not self.can_train():
                 self._stop.wait(0.05)

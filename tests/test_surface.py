@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from opennerf_core.geometry import project_points
-from opennerf_core.surface import SurfaceCloud, splat_index, splat_points
+from opennerf_core.surface import SurfaceCloud, splat_index, splat_points, voxel_groups
 
 
 def direct_voxel_average(points, colors, voxel):
@@ -153,3 +153,12 @@ def test_splat_index_equals_splatting_every_footprint_pixel(radius):
     assert np.abs(du).max() <= radius and np.abs(dv).max() <= radius
     scaled = z[owner] * (1 + 1e-3 * (np.abs(du) + np.abs(dv))).astype(np.float32)
     np.testing.assert_allclose(scaled, ref.ravel()[pix], rtol=1e-6)
+
+
+@pytest.mark.parametrize("span", [50, 1 << 20, 1 << 40])  # packed keys; at the 21-bit edge; the fallback
+def test_voxel_groups_equal_a_row_unique(span):
+    rng = np.random.default_rng(span % 97)
+    keys = rng.integers(-span, span, (2000, 3), dtype=np.int64)
+    keys = np.concatenate([keys, keys[:500]])  # repeated voxels
+    expected = np.unique(keys, axis=0, return_inverse=True)[1].reshape(-1)
+    np.testing.assert_array_equal(voxel_groups(keys), expected)

@@ -147,6 +147,49 @@ def test_ray_store_stacks_keyframes_and_rejects_other_sizes(keyframes, small_sce
         store.add(Keyframe(small, kfs[0].knowledge))
 
 
+def test_ray_store_grows_in_place_and_removes_by_shifting(keyframes):
+    """Past the first capacity (8) and after removals, the slots equal a direct stack of the remaining keyframes,
+    and the stored keyframes' arrays are their slots (one copy in memory)."""
+    import dataclasses
+
+    kfs, _ = keyframes
+    # 11 keyframes from the 6: distinct contents, so a wrong shift shows.
+    many = [Keyframe(dataclasses.replace(kf.frame, rgb=(kf.frame.rgb.astype(np.int32) + i).astype(np.uint8),
+                                         depth=None if i == 4 else kf.frame.depth), kf.knowledge)
+            for i, kf in enumerate(kfs + kfs[:5])]
+    store = RayStore(("object", "part", "background"), torch.device("cpu"))
+    for kf in many:
+        store.add(kf)
+    for pos in (3, 0, len(many) - 3):
+        removed = store.remove(pos)
+        np.testing.assert_array_equal(removed.frame.rgb, many[pos].frame.rgb)
+        del many[pos]
+
+    def check():
+        data = store.stacked()
+        assert data["rgb"].shape[0] == len(store) == len(many)
+        np.testing.assert_array_equal(data["rgb"].numpy(), np.stack([kf.frame.rgb for kf in many]))
+        for level in ("object", "part"):
+            np.testing.assert_array_equal(data[f"rows_{level}"].numpy(),
+                                          np.stack([kf.knowledge.rows[level] for kf in many]))
+        np.testing.assert_array_equal(data["bg"].numpy(), np.stack([kf.knowledge.background for kf in many]))
+        depth = data["depth"].numpy()
+        for i, kf in enumerate(many):
+            if kf.frame.depth is None:
+                assert np.isnan(depth[i]).all() and store.keyframes[i].frame.depth is None
+            else:
+                np.testing.assert_array_equal(depth[i], kf.frame.depth)
+        for i, kf in enumerate(store.keyframes):
+            np.testing.assert_array_equal(kf.frame.rgb, many[i].frame.rgb)
+            assert np.shares_memory(kf.frame.rgb, data["rgb"].numpy())
+            assert np.shares_memory(kf.knowledge.rows["object"], data["rows_object"].numpy())
+
+    check()
+    store.add(many[0])  # refills a freed slot
+    many.append(many[0])
+    check()
+
+
 def make_trainer(keyframes, **cfg):
     kfs, kb = keyframes
     model = tiny_field_config().setup(scene_box([kf.frame for kf in kfs]), HASH_DIM)

@@ -39,6 +39,16 @@ def percentiles(values) -> tuple[float, float]:
     return (float(np.percentile(a, 50)), float(np.percentile(a, 99))) if a.size else (float("nan"), float("nan"))
 
 
+def cpu_steal() -> tuple[float, float]:
+    """(total, stolen) CPU seconds of this machine so far (/proc/stat; the hypervisor's share in a VM)."""
+    try:
+        fields = [float(x) for x in open("/proc/stat").readline().split()[1:]]
+    except OSError:
+        return 0.0, 0.0
+    hz = os.sysconf("SC_CLK_TCK")
+    return sum(fields[:8]) / hz, (fields[7] if len(fields) > 7 else 0.0) / hz
+
+
 def rss_mb() -> float:
     with open("/proc/self/status") as f:
         for line in f:
@@ -150,6 +160,7 @@ def main() -> int:
 
     def timed_queries(view_of) -> tuple[list[float], int, Any]:
         times, steps0, res = [], node.engine.step_count, None
+        node.query_seconds.clear()
         for i in range(args.queries):
             req = Query.Request(text=texts[i % len(texts)], render_image=True,
                                 camera=msg_adapters.intrinsics_to_camera_info(K, 256, 192),
@@ -158,7 +169,10 @@ def main() -> int:
             res = call(client, req)
             times.append(time.perf_counter() - t0)
             assert res.success, res.message
+        inside[:] = list(node.query_seconds)
         return times, node.engine.step_count - steps0, res
+
+    inside: list[tuple[float, float]] = []
 
     gc_pauses: list[float] = []
     gc_started: list[float] = []
@@ -170,16 +184,26 @@ def main() -> int:
             gc_pauses.append(time.perf_counter() - gc_started[0])
 
     gc.callbacks.append(on_gc)
+    steal0 = cpu_steal()
     same, steps_same, res = timed_queries(lambda i: frames[0].pose_c2w)
+    inside_same = list(inside)
     moving, steps_moving, _ = timed_queries(lambda i: frames[(7 * i + 3) % len(frames)].pose_c2w)
+    inside_moving = list(inside)
     gc.callbacks.remove(on_gc)
+    steal1 = cpu_steal()
     rows = []
-    for name, times, steps in (("one view, texts vary", same, steps_same),
-                               ("a new view every query", moving, steps_moving)):
+    for name, times, steps, parts in (("one view, texts vary", same, steps_same, inside_same),
+                                      ("a new view every query", moving, steps_moving, inside_moving)):
         q50, q99 = percentiles(times)
         slowest = ", ".join(f"{t * 1e3:.0f}" for t in sorted(times)[-3:][::-1])
         rows.append((f"{name}: p50 / p99", f"{q50:.1f} ms / {q99:.1f} ms (slowest {slowest} ms; {steps} training "
                                            "steps meanwhile)"))
+        a50, a99 = percentiles(p[0] for p in parts)
+        c50, c99 = percentiles(p[1] for p in parts)
+        rows.append(("  of it: engine answer / whole callback", f"p50 {a50:.1f} / {c50:.1f} ms, p99 {a99:.1f} / "
+                                                              f"{c99:.1f} ms"))
+    total, stolen = (b - a for a, b in zip(steal0, steal1))
+    rows.append(("CPU time stolen by the hypervisor while querying", f"{100 * stolen / max(total, 1e-9):.2f} %"))
     rows.append(("Python GC pauses while querying", f"{len(gc_pauses)}, longest "
                                                     f"{max(gc_pauses, default=0.0) * 1e3:.1f} ms"))
     rows += [("target", "p99 <= 100 ms"), ("surface points / returned (last)",

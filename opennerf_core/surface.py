@@ -7,8 +7,6 @@ import threading
 
 import numpy as np
 
-from opennerf_core.geometry import project_points
-
 _KEY_BITS = 21  # per axis: voxel indices in [-2^20, 2^20) pack into one int64
 
 
@@ -92,15 +90,22 @@ def splat_index(
     with the footprint's depth penalty. The penalty scales depth, so this picks the same point as splatting whole
     footprints."""
     r = int(radius)
-    uv, z, front = project_points(np.asarray(points, np.float32), K, c2w)
-    u = np.floor(uv[:, 0]).astype(np.int64)
-    v = np.floor(uv[:, 1]).astype(np.int64)
+    # The projection in float32 columns (3x faster than geometry.project_points for a query's cloud).
+    w2c = np.linalg.inv(np.asarray(c2w, np.float64))
+    M = (np.asarray(K, np.float64) @ w2c[:3]).astype(np.float32)
+    h = np.asarray(points, np.float32) @ np.ascontiguousarray(M[:, :3].T)
+    z = h[:, 2] + M[2, 3]
+    front = z > 1e-6
+    inv = np.float32(1.0) / np.where(front, z, np.float32(1.0))
+    lim = np.float32(1 << 30)  # far outside any image, and a safe int32
+    u = np.floor(np.clip((h[:, 0] + M[0, 3]) * inv, -lim, lim)).astype(np.int32)
+    v = np.floor(np.clip((h[:, 1] + M[1, 3]) * inv, -lim, lim)).astype(np.int32)
     keep = front & (u >= -r) & (u < width + r) & (v >= -r) & (v < height + r)
     src = np.flatnonzero(keep)
     if src.size == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     wp, hp = width + 2 * r, height + 2 * r
-    pix, z = (v[keep] + r) * wp + (u[keep] + r), z[keep]
+    pix, z = (v[keep].astype(np.int64) + r) * wp + (u[keep] + r), z[keep]
     zbuf = np.full(hp * wp, np.inf, dtype=z.dtype)
     np.minimum.at(zbuf, pix, z)
     win = z == zbuf[pix]
@@ -117,8 +122,8 @@ def splat_index(
             ys, xs = slice(r - dv, r - dv + height), slice(r - du, r - du + width)
             cand = zbuf[ys, xs] * zbuf.dtype.type(1.0 + 1e-3 * (abs(du) + abs(dv)))
             closer = cand < best
-            best[closer] = cand[closer]
-            owner[closer] = centre[ys, xs][closer]
+            np.minimum(best, cand, out=best)
+            np.copyto(owner, centre[ys, xs], where=closer)
     owner = owner.ravel()
     hit = np.flatnonzero(owner >= 0)
     return hit, owner[hit]

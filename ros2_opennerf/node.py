@@ -329,6 +329,9 @@ class OpenNerfNode(Node):
         """Wall time of each image callback (for the benchmark)."""
         self.keyframe_seconds: deque[float] = deque(maxlen=10000)
         """Wall time of each keyframe's 2D stage."""
+        self.query_seconds: deque[tuple[float, float]] = deque(maxlen=10000)
+        """(answer, whole callback) wall time of each query: the engine's answer, and with the response filled and
+        published (for the benchmark)."""
         self._stop = threading.Event()
 
         self._ingest_group = MutuallyExclusiveCallbackGroup()
@@ -852,12 +855,14 @@ class OpenNerfNode(Node):
 
     def _on_query(self, request: Any, response: Any) -> Any:
         self.counters["queries"] += 1
+        t0 = time.perf_counter()
         try:
             result, step = self.answer(request)
         except ValueError as exc:
             response.success, response.message = False, str(exc)
             self.warn("query", f"query {request.text[:60]!r} refused: {exc}")
             return response
+        t_answer = time.perf_counter() - t0
         fill_response(response, result, self.fixed_frame, self.get_clock().now().nanoseconds)
         response.message = (f"{response.num_points} points at level {result.level_used} (threshold "
                             f"{result.threshold:.3f}, training step {step})")
@@ -866,6 +871,7 @@ class OpenNerfNode(Node):
             if result.image is not None:
                 self.relevancy_pub.publish(response.relevancy)
                 self.overlay_pub.publish(response.overlay)
+        self.query_seconds.append((t_answer, time.perf_counter() - t0))
         return response
 
     def _on_save(self, request: Any, response: Any) -> Any:

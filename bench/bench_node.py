@@ -2,7 +2,8 @@
 
 1. callback latency p50/p99: 640x480 rgb8 images (with camera_info, pose, depth, gt ids) at 30 Hz, played from a bag
    by `opennerf play` in another process (as a camera driver publishes), and how many of them the node received;
-2. query latency p50/p99 while training runs, for a 256x192 relevancy image and its cloud (target p99 <= 100 ms);
+2. query latency p50/p99 while training runs, for a 256x192 relevancy image and its cloud (target p99 <= 100 ms),
+   asked by a planner in another process;
 3. keyframes per second through the 2D stage (simulated backend);
 4. resident memory after N keyframes (default 300; frames are 640x480, kept at train_max_width 320).
 ROS_DOMAIN_ID 53, localhost only.
@@ -21,12 +22,11 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from tests.helpers_ros import Spinner, call, isolate_ros, wait_for  # noqa: E402
+from tests.helpers_ros import Spinner, isolate_ros, wait_for  # noqa: E402
 
 isolate_ros(53)
 
@@ -64,6 +64,40 @@ def table(title: str, rows: list[tuple[str, str]]) -> None:
         print(f"{name:<{width}}  {value}")
 
 
+TEXTS = ["mug", "bowl", "book", "traffic cone", "soccer ball", "toy car", "apple", "donut"]
+
+
+def client_main(views_file: str, queries: int) -> int:
+    """A planner in its own process: ``queries`` Query calls (texts cycle, view i from the .npz: K [3, 3] of a
+    256x192 camera and poses [M, 4, 4]); prints one JSON line with each call's round-trip seconds."""
+    import msg_adapters
+    from opennerf_interfaces.srv import Query
+
+    data = np.load(views_file)
+    K, poses = data["K"], data["poses"]
+    rclpy.init()
+    node = rclpy.create_node("bench_planner")
+    client = node.create_client(Query, "/opennerf/query")
+    if not client.wait_for_service(timeout_sec=60.0):
+        raise SystemExit("bench planner: /opennerf/query is not available")
+    camera = msg_adapters.intrinsics_to_camera_info(K, 256, 192)
+    times, last = [], None
+    for i in range(queries):
+        req = Query.Request(text=TEXTS[i % len(TEXTS)], render_image=True, camera=camera,
+                            view_pose=msg_adapters.matrix_to_pose(poses[i % len(poses)]))
+        t0 = time.perf_counter()
+        future = client.call_async(req)
+        rclpy.spin_until_future_complete(node, future, timeout_sec=60.0)
+        times.append(time.perf_counter() - t0)
+        last = future.result()
+        if last is None or not last.success:
+            raise SystemExit(f"bench planner: query {i} failed: {last.message if last else 'no response'}")
+    print(json.dumps({"times": times, "num_points": int(last.num_points)}), flush=True)
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--keyframes", type=int, default=300, help="keyframes for the memory figure (default 300)")
@@ -72,10 +106,12 @@ def main() -> int:
     ap.add_argument("--torch-threads", type=int, default=1, help="the node's torch_threads (default 1)")
     ap.add_argument("--switch-interval-ms", type=float, default=0.5,
                     help="the node's python_switch_interval_ms (default 0.5; 0: Python's 5 ms)")
+    ap.add_argument("--client", metavar="VIEWS_NPZ", help=argparse.SUPPRESS)  # the planner process (internal)
     args = ap.parse_args()
+    if args.client:
+        return client_main(args.client, args.queries)
 
     from opennerf_core.scenes import SceneConfig, generate_frames
-    from opennerf_interfaces.srv import Query
     from ros2_opennerf.bag_writer import write_scene_bag
     from ros2_opennerf.node import OpenNerfNode
 
@@ -108,8 +144,6 @@ def main() -> int:
         # One of this machine's two cores trains; the other is left to ROS, the 2D stage and queries.
         Parameter("torch_threads", value=args.torch_threads),
         Parameter("python_switch_interval_ms", value=float(args.switch_interval_ms))]))
-    harness = spinner.add(rclpy.create_node("bench_harness"))
-    client = harness.create_client(Query, "/opennerf/query")
 
     # 1 + 3: a separate process plays the bag in real time (as a camera driver would publish: its own process, so
     # the node's process holds only the node).
@@ -152,25 +186,23 @@ def main() -> int:
 
     # 2: queries while training runs.
     wait_for(lambda: node.engine.step_count > 0, 600.0, step=0.5, what="training to start")
-    import msg_adapters
     from opennerf_core.geometry import scale_intrinsics
 
     K = scale_intrinsics(frames[0].K, 256 / 640, 192 / 480)
-    texts = ["mug", "bowl", "book", "traffic cone", "soccer ball", "toy car", "apple", "donut"]
 
-    def timed_queries(view_of) -> tuple[list[float], int, Any]:
-        times, steps0, res = [], node.engine.step_count, None
+    def timed_queries(poses: np.ndarray) -> tuple[list[float], int, int]:
+        """The planner process asks; returns its round trips, the training steps meanwhile and the last size."""
+        views = Path(tmp.name) / "views.npz"
+        np.savez(views, K=K, poses=np.asarray(poses))
+        steps0 = node.engine.step_count
         node.query_seconds.clear()
-        for i in range(args.queries):
-            req = Query.Request(text=texts[i % len(texts)], render_image=True,
-                                camera=msg_adapters.intrinsics_to_camera_info(K, 256, 192),
-                                view_pose=msg_adapters.matrix_to_pose(view_of(i)))
-            t0 = time.perf_counter()
-            res = call(client, req)
-            times.append(time.perf_counter() - t0)
-            assert res.success, res.message
+        proc = subprocess.run([sys.executable, __file__, "--client", str(views), "--queries", str(args.queries)],
+                              capture_output=True, text=True, env=os.environ.copy(), check=False)
+        if proc.returncode != 0:
+            raise SystemExit(f"the planner process failed:\n{proc.stderr[-3000:]}")
+        out = json.loads(proc.stdout.strip().splitlines()[-1])
         inside[:] = list(node.query_seconds)
-        return times, node.engine.step_count - steps0, res
+        return out["times"], node.engine.step_count - steps0, out["num_points"]
 
     inside: list[tuple[float, float]] = []
 
@@ -185,19 +217,24 @@ def main() -> int:
 
     gc.callbacks.append(on_gc)
     steal0 = cpu_steal()
-    same, steps_same, res = timed_queries(lambda i: frames[0].pose_c2w)
+    s0, t_idle = node.engine.step_count, time.monotonic()
+    time.sleep(10.0)
+    idle_rate = (node.engine.step_count - s0) / (time.monotonic() - t_idle)
+    same, steps_same, _ = timed_queries(np.stack([frames[0].pose_c2w]))
     inside_same = list(inside)
-    moving, steps_moving, _ = timed_queries(lambda i: frames[(7 * i + 3) % len(frames)].pose_c2w)
+    moving, steps_moving, returned = timed_queries(
+        np.stack([frames[(7 * i + 3) % len(frames)].pose_c2w for i in range(len(frames))]))
     inside_moving = list(inside)
     gc.callbacks.remove(on_gc)
     steal1 = cpu_steal()
-    rows = []
+    rows = [("training steps per second without queries", f"{idle_rate:.2f}")]
     for name, times, steps, parts in (("one view, texts vary", same, steps_same, inside_same),
                                       ("a new view every query", moving, steps_moving, inside_moving)):
         q50, q99 = percentiles(times)
         slowest = ", ".join(f"{t * 1e3:.0f}" for t in sorted(times)[-3:][::-1])
+        rate = steps / max(sum(times), 1e-9)
         rows.append((f"{name}: p50 / p99", f"{q50:.1f} ms / {q99:.1f} ms (slowest {slowest} ms; {steps} training "
-                                           "steps meanwhile)"))
+                                           f"steps meanwhile, {rate:.2f}/s)"))
         a50, a99 = percentiles(p[0] for p in parts)
         c50, c99 = percentiles(p[1] for p in parts)
         rows.append(("  of it: engine answer / whole callback", f"p50 {a50:.1f} / {c50:.1f} ms, p99 {a99:.1f} / "
@@ -207,8 +244,8 @@ def main() -> int:
     rows.append(("Python GC pauses while querying", f"{len(gc_pauses)}, longest "
                                                     f"{max(gc_pauses, default=0.0) * 1e3:.1f} ms"))
     rows += [("target", "p99 <= 100 ms"), ("surface points / returned (last)",
-                                           f"{len(node.engine.snapshot().points)} / {res.num_points}")]
-    table("query while training (256x192 relevancy image + cloud, service round trip)", rows)
+                                           f"{len(node.engine.snapshot().points)} / {returned}")]
+    table("query while training (256x192 relevancy image + cloud, round trip from a planner process)", rows)
     spinner.shutdown()
     node.shutdown()
     rclpy.try_shutdown()

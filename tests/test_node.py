@@ -7,6 +7,9 @@ query it, feed it every kind of bad input, refuse bad parameters, and restart a 
 from __future__ import annotations
 
 import math
+import os
+import sys
+import threading
 import time
 
 import numpy as np
@@ -105,6 +108,13 @@ def test_status_reports_progress_and_query_during_training(world):
     assert s["objects_tracked"] >= 8 and math.isfinite(s["loss"])
     assert world["query_during"].success, world["query_during"].message
     assert world["during"]["training_steps"] < STEPS  # that query ran while training was under way
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are a Linux feature")
+def test_worker_threads_run_nicer_than_the_executor(world):
+    base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    workers = {w.name: os.getpriority(os.PRIO_PROCESS, w.native_id) for w in world["node"]._workers}
+    assert workers == {"opennerf-2d": min(19, base + 10), "opennerf-train": min(19, base + 10)}
 
 
 def test_sensor_subscriptions_follow_the_publishers_reliability(world):

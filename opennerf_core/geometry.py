@@ -65,18 +65,15 @@ def backproject_depth(
 def project_points(
     points: np.ndarray, K: np.ndarray, c2w: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """World points [N, 3] -> pixel (u, v) [N, 2] floats, z-depth [N], and in-front mask [N].
-
-    Computed in the points' float precision (float32 points: float32 results, 5x faster for a query's cloud)."""
-    pts = np.asarray(points)
-    dtype = pts.dtype if pts.dtype in (np.float32, np.float64) else np.float64
-    w2c = np.linalg.inv(np.asarray(c2w, np.float64))
-    P = np.ascontiguousarray((np.asarray(K, np.float64) @ w2c[:3]).T.astype(dtype))  # [4, 3]: x @ P[:3] + P[3]
-    h = pts.astype(dtype, copy=False) @ P[:3] + P[3]
-    z = h[:, 2]
+    """World points [N, 3] -> pixel (u, v) [N, 2] floats, z-depth [N], and in-front mask [N]."""
+    w2c = np.linalg.inv(c2w)
+    cam = points @ w2c[:3, :3].T + w2c[:3, 3]
+    z = cam[:, 2]
     front = z > 1e-6
-    zs = np.where(front, z, dtype.type(1.0))
-    return h[:, :2] / zs[:, None], z, front
+    zs = np.where(front, z, 1.0)
+    u = cam[:, 0] / zs * K[0, 0] + K[0, 2]
+    v = cam[:, 1] / zs * K[1, 1] + K[1, 2]
+    return np.stack([u, v], axis=-1), z, front
 
 
 def scene_box_from_points(points: np.ndarray, margin: float = 0.1, trim: float = 0.5) -> np.ndarray:

@@ -77,6 +77,23 @@ class SurfaceCloud:
             return self._points.astype(np.float32), self._colors.round().clip(0, 255).astype(np.uint8)
 
 
+def project_to_pixels(
+    points: np.ndarray, K: np.ndarray, c2w: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """World points [N, 3] -> the pixel each falls in (column u, row v: int32 floors), z-depth [N] float32 and the
+    in-front mask [N]. In float32 columns: 3x faster than ``geometry.project_points`` for a query's cloud."""
+    w2c = np.linalg.inv(np.asarray(c2w, np.float64))
+    M = (np.asarray(K, np.float64) @ w2c[:3]).astype(np.float32)
+    h = np.asarray(points, np.float32) @ np.ascontiguousarray(M[:, :3].T)
+    z = h[:, 2] + M[2, 3]
+    front = z > 1e-6
+    inv = np.float32(1.0) / np.where(front, z, np.float32(1.0))
+    lim = np.float32(1 << 30)  # far outside any image, and a safe int32
+    u = np.floor(np.clip((h[:, 0] + M[0, 3]) * inv, -lim, lim)).astype(np.int32)
+    v = np.floor(np.clip((h[:, 1] + M[1, 3]) * inv, -lim, lim)).astype(np.int32)
+    return u, v, z, front
+
+
 def splat_index(
     points: np.ndarray, K: np.ndarray, c2w: np.ndarray, width: int, height: int, radius: int = 1
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -90,16 +107,7 @@ def splat_index(
     with the footprint's depth penalty. The penalty scales depth, so this picks the same point as splatting whole
     footprints."""
     r = int(radius)
-    # The projection in float32 columns (3x faster than geometry.project_points for a query's cloud).
-    w2c = np.linalg.inv(np.asarray(c2w, np.float64))
-    M = (np.asarray(K, np.float64) @ w2c[:3]).astype(np.float32)
-    h = np.asarray(points, np.float32) @ np.ascontiguousarray(M[:, :3].T)
-    z = h[:, 2] + M[2, 3]
-    front = z > 1e-6
-    inv = np.float32(1.0) / np.where(front, z, np.float32(1.0))
-    lim = np.float32(1 << 30)  # far outside any image, and a safe int32
-    u = np.floor(np.clip((h[:, 0] + M[0, 3]) * inv, -lim, lim)).astype(np.int32)
-    v = np.floor(np.clip((h[:, 1] + M[1, 3]) * inv, -lim, lim)).astype(np.int32)
+    u, v, z, front = project_to_pixels(points, K, c2w)
     keep = front & (u >= -r) & (u < width + r) & (v >= -r) & (v < height + r)
     src = np.flatnonzero(keep)
     if src.size == 0:

@@ -3,8 +3,7 @@
 import numpy as np
 import pytest
 
-from opennerf_core.geometry import project_points
-from opennerf_core.surface import SurfaceCloud, splat_index, splat_points, voxel_groups
+from opennerf_core.surface import SurfaceCloud, project_to_pixels, splat_index, splat_points, voxel_groups
 
 
 def direct_voxel_average(points, colors, voxel):
@@ -122,10 +121,10 @@ def test_a_clearly_nearer_footprint_occludes_a_farther_centre():
 
 def footprint_splat_reference(points, K, c2w, width, height, radius):
     """Reference: every point writes each pixel of its footprint, depth scaled by 1 + 1e-3 * (|du| + |dv|); each pixel
-    keeps the smallest -> (depth [H, W] with inf where none)."""
-    uv, z, front = project_points(np.asarray(points, np.float32), K, c2w)
+    keeps the smallest -> (depth [H, W] with inf where none). The projection is the one splat_index uses."""
+    us, vs, z, front = project_to_pixels(points, K, c2w)
     best = np.full((height, width), np.inf)
-    for (u, v), d, ok in zip(np.floor(uv).astype(int), z, front):
+    for u, v, d, ok in zip(us.astype(int), vs.astype(int), z, front):
         if not ok:
             continue
         for dv in range(-radius, radius + 1):
@@ -147,8 +146,8 @@ def test_splat_index_equals_splatting_every_footprint_pixel(radius):
     ref = footprint_splat_reference(pts, K, c2w, 40, 30, radius)
     assert np.array_equal(np.sort(pix), np.flatnonzero(np.isfinite(ref)))
     # The owner of each pixel is a point whose footprint reaches it at the smallest scaled depth.
-    uv, z, _ = project_points(np.asarray(pts, np.float32), K, c2w)
-    u, v = np.floor(uv[owner]).astype(int).T
+    us, vs, z, _ = project_to_pixels(pts, K, c2w)
+    u, v = us[owner].astype(int), vs[owner].astype(int)
     du, dv = pix % 40 - u, pix // 40 - v
     assert np.abs(du).max() <= radius and np.abs(dv).max() <= radius
     scaled = z[owner] * (1 + 1e-3 * (np.abs(du) + np.abs(dv))).astype(np.float32)
@@ -162,3 +161,24 @@ def test_voxel_groups_equal_a_row_unique(span):
     keys = np.concatenate([keys, keys[:500]])  # repeated voxels
     expected = np.unique(keys, axis=0, return_inverse=True)[1].reshape(-1)
     np.testing.assert_array_equal(voxel_groups(keys), expected)
+
+
+def test_project_to_pixels_agrees_with_the_float64_projection():
+    from opennerf_core.geometry import project_points
+
+    rng = np.random.default_rng(3)
+    pts = np.stack([rng.uniform(-2, 2, 5000), rng.uniform(-2, 2, 5000), rng.uniform(-1, 4, 5000)], 1)
+    c2w = np.eye(4)
+    c2w[:3, 3] = [0.3, -0.1, -0.5]
+    u, v, z, front = project_to_pixels(pts, K, c2w)
+    uv, z64, front64 = project_points(pts, K, c2w)
+    assert np.array_equal(front, front64)
+    np.testing.assert_allclose(z, z64, rtol=1e-5, atol=1e-5)
+    # The same pixel, except within float32 rounding of a pixel border.
+    # (Far off the image, at depths under a few cm, float32 rounding moves the pixel: any such pixel is dropped.)
+    margin = 1e-3 + 1e-6 * np.abs(uv)
+    clear = (front64 & (z64 > 0.05) & np.all(np.abs(uv - np.round(uv)) > margin, axis=1)
+             & np.all(np.abs(uv) < 1e4, axis=1))
+    assert clear.sum() > 3000
+    np.testing.assert_array_equal(u[clear], np.floor(uv[clear, 0]))
+    np.testing.assert_array_equal(v[clear], np.floor(uv[clear, 1]))

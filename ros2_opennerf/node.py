@@ -736,8 +736,7 @@ class OpenNerfNode(Node):
 
     def _lower_priority(self) -> None:
         """Make the calling worker thread nicer by ``worker_nice`` (Linux schedules threads by their own nice value;
-        threads it starts inherit it). Measured on 2 cores with a training-like and a 2D-stage-like thread
-        running: query p50 66 -> 20 ms."""
+        threads it starts inherit it), so that on a small CPU the executor's callbacks and queries run first."""
         nice = self._params["worker_nice"]
         if nice <= 0 or not hasattr(os, "setpriority") or not sys.platform.startswith("linux"):
             return

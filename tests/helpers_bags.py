@@ -19,8 +19,17 @@ import msg_adapters
 from msg_adapters import schemas
 from opennerf_core.transforms import make_transform
 
-REAL_DATA = Path(os.environ.get("OPENNERF_REAL_DATA") or Path(__file__).resolve().parents[2] / "shared/data/real")
-"""The real recordings (see its SOURCES.md): ``shared/data/real`` beside the repository, or $OPENNERF_REAL_DATA."""
+
+def _real_data() -> Path:
+    if os.environ.get("OPENNERF_REAL_DATA"):
+        return Path(os.environ["OPENNERF_REAL_DATA"])
+    candidates = [Path(__file__).resolve().parents[2] / "shared/data/real", Path("/work/shared/data/real")]
+    return next((c for c in candidates if c.is_dir()), candidates[0])
+
+
+REAL_DATA = _real_data()
+"""The real recordings (see its SOURCES.md): $OPENNERF_REAL_DATA, else ``shared/data/real`` beside the repository,
+else the workplace's /work/shared/data/real (a clone elsewhere, as CI may make)."""
 REAL_ROSBAG2 = REAL_DATA / "rosbag2"
 """The rosbag2 recordings (cdr_test_mcap, cdr_test_sqlite3, talker_mcap)."""
 needs_real_rosbag2 = pytest.mark.skipif(

@@ -190,8 +190,9 @@ def main() -> int:
 
     K = scale_intrinsics(frames[0].K, 256 / 640, 192 / 480)
 
-    def timed_queries(poses: np.ndarray) -> tuple[list[float], int, int]:
-        """The planner process asks; returns its round trips, the training steps meanwhile and the last size."""
+    def timed_queries(poses: np.ndarray) -> tuple[list[float], int, int, list[tuple[float, float]]]:
+        """The planner process asks; returns its round trips, the training steps meanwhile, the last cloud's size
+        and the node's (answer, callback) seconds of each query."""
         views = Path(tmp.name) / "views.npz"
         np.savez(views, K=K, poses=np.asarray(poses))
         steps0 = node.engine.step_count
@@ -201,11 +202,11 @@ def main() -> int:
         if proc.returncode != 0:
             raise SystemExit(f"the planner process failed:\n{proc.stderr[-3000:]}")
         out = json.loads(proc.stdout.strip().splitlines()[-1])
-        inside[:] = list(node.query_seconds)
-        return out["times"], node.engine.step_count - steps0, out["num_points"]
+        return out["times"], node.engine.step_count - steps0, out["num_points"], list(node.query_seconds)
 
-    inside: list[tuple[float, float]] = []
-
+    s0, t_idle = node.engine.step_count, time.monotonic()
+    time.sleep(10.0)
+    idle_rate = (node.engine.step_count - s0) / (time.monotonic() - t_idle)
     gc_pauses: list[float] = []
     gc_started: list[float] = []
 
@@ -217,14 +218,9 @@ def main() -> int:
 
     gc.callbacks.append(on_gc)
     steal0 = cpu_steal()
-    s0, t_idle = node.engine.step_count, time.monotonic()
-    time.sleep(10.0)
-    idle_rate = (node.engine.step_count - s0) / (time.monotonic() - t_idle)
-    same, steps_same, _ = timed_queries(np.stack([frames[0].pose_c2w]))
-    inside_same = list(inside)
-    moving, steps_moving, returned = timed_queries(
+    same, steps_same, _, inside_same = timed_queries(np.stack([frames[0].pose_c2w]))
+    moving, steps_moving, returned, inside_moving = timed_queries(
         np.stack([frames[(7 * i + 3) % len(frames)].pose_c2w for i in range(len(frames))]))
-    inside_moving = list(inside)
     gc.callbacks.remove(on_gc)
     steal1 = cpu_steal()
     rows = [("training steps per second without queries", f"{idle_rate:.2f}")]

@@ -12,6 +12,7 @@ import numpy as np
 from opennerf_core.engine import Engine, QueryResult, resize_frame
 from opennerf_core.metrics import mean_metrics, segmentation_metrics
 from opennerf_core.outputs import heatmap, overlay, safe_name, write_ply, write_png
+from opennerf_core.query import decomposition_threshold
 from opennerf_core.types import Frame, SceneLabels
 
 
@@ -119,7 +120,7 @@ def render_relevancy(
             stem = f"{safe_name(text)}_view{index:04d}"
             paths = {"relevancy": images / f"{stem}_relevancy.png", "overlay": images / f"{stem}_overlay.png"}
             write_png(paths["relevancy"], heatmap(rel))
-            thr = float(np.median(rel) + 0.5 * (rel.max() - np.median(rel)))
+            thr = decomposition_threshold(rel, 0.5)  # the overlay marks the upper half of the range
             write_png(paths["overlay"], overlay(view["rgb"], rel, threshold=thr))
         out[text] = (rel, used, paths)
     return out

@@ -146,12 +146,23 @@ class QueryResult:
     """[N, 3] uint8"""
     relevancy: np.ndarray
     """[N] relevancy of the segmented points"""
-    box: OrientedBox
+    box: OrientedBox | None
+    """oriented box of ``points``; None when nothing was found"""
     centroid: np.ndarray
     image: np.ndarray | None = None
     """[H, W] float32 relevancy of the requested view (NaN where nothing was seen)"""
     view_rgb: np.ndarray | None = None
     """[H, W, 3] uint8 colours of the same view"""
+    found: bool = True
+    """Whether the queried object is in the map (``score >= found_threshold``); when False, ``points`` is empty and
+    ``box`` is None. ``success`` of a service answer keeps meaning "answered"."""
+    score: float = float("nan")
+    """The answer's score: the calibrated relevancy of the best instance, the number the found threshold is
+    compared with."""
+    candidate_centroids: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    """[K, 3] centroids of the other instances above the found threshold (best first; the answer excluded)"""
+    candidate_scores: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.float32))
+    """[K] their scores"""
 
 
 @dataclass

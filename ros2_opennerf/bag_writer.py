@@ -235,6 +235,11 @@ def _compression() -> CompressionType:
 class _Rosbag2McapWriter:
     """Channels and CDR encoders on top of mcap's Writer, with rosbag2's channel metadata."""
 
+    topics: dict[str, tuple[str, str]] = TOPICS
+    """key -> (topic, type) of the channels this writer can create (a subclass writes other topics)."""
+    latched: frozenset[str] | set[str] = _LATCHED
+    """Keys offered with transient-local durability."""
+
     def __init__(self, stream: IO[bytes]) -> None:
         # mcap_ros2's public Writer cannot attach channel metadata (offered_qos_profiles), so this drives mcap's
         # Writer directly and uses the encoder factory that mcap_ros2's Writer itself uses.
@@ -254,14 +259,14 @@ class _Rosbag2McapWriter:
         self.end_ns: int | None = None
 
     def _channel(self, key: str) -> int:
-        topic, type_name = TOPICS[key]
+        topic, type_name = self.topics[key]
         if topic in self._channels:
             return self._channels[topic]
         if type_name not in self._schemas:
             text = ros2msg_schema(type_name)
             self._schemas[type_name] = self._writer.register_schema(type_name, SchemaEncoding.ROS2, text.encode())
             self._encoders[type_name] = self._serialize_dynamic(type_name, text)[type_name]
-        qos = qos_profile_yaml(key in _LATCHED)
+        qos = qos_profile_yaml(key in self.latched)
         self._channels[topic] = self._writer.register_channel(
             topic=topic,
             message_encoding=MessageEncoding.CDR,
@@ -273,7 +278,7 @@ class _Rosbag2McapWriter:
 
     def write(self, key: str, message: dict, log_time_ns: int) -> None:
         channel = self._channel(key)
-        topic, type_name = TOPICS[key]
+        topic, type_name = self.topics[key]
         data = self._encoders[type_name](message)
         self._sequence[topic] += 1
         self._writer.add_message(

@@ -59,14 +59,17 @@ class SceneLabels:
     """object id -> name"""
     parts: dict[int, tuple[str, int]] = field(default_factory=dict)
     """part id -> (name, id of the object it belongs to)"""
+    aliases: dict[int, list[str]] = field(default_factory=dict)
+    """object or part id -> other phrasings (a second name, a short description) for paraphrase queries"""
 
     def to_json(self) -> str:
-        return json.dumps(
-            {
-                "objects": {str(k): v for k, v in sorted(self.objects.items())},
-                "parts": {str(k): {"name": n, "object": o} for k, (n, o) in sorted(self.parts.items())},
-            }
-        )
+        data = {
+            "objects": {str(k): v for k, v in sorted(self.objects.items())},
+            "parts": {str(k): {"name": n, "object": o} for k, (n, o) in sorted(self.parts.items())},
+        }
+        if self.aliases:
+            data["aliases"] = {str(k): list(v) for k, v in sorted(self.aliases.items())}
+        return json.dumps(data)
 
     @classmethod
     def from_json(cls, text: str) -> SceneLabels:
@@ -86,11 +89,17 @@ class SceneLabels:
         clash = set(objects) & set(parts)
         if clash:
             raise ValueError(f"/opennerf/gt/labels: ids {sorted(clash)} name both an object and a part")
-        return cls(objects=objects, parts=parts)
+        aliases = {}
+        for k, v in (data.get("aliases") or {}).items():
+            if not isinstance(v, list) or not all(isinstance(a, str) for a in v):
+                raise ValueError(f"/opennerf/gt/labels: aliases of {k} must be a list of strings, got {v!r}")
+            aliases[int(k)] = list(v)
+        return cls(objects=objects, parts=parts, aliases=aliases)
 
     def merge(self, other: SceneLabels) -> None:
         self.objects.update(other.objects)
         self.parts.update(other.parts)
+        self.aliases.update(other.aliases)
 
     def name_of(self, gid: int) -> str | None:
         if gid in self.objects:

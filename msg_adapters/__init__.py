@@ -5,15 +5,24 @@ and the ``*_dict`` variants build plain dicts for mcap_ros2's writer. Schemas fo
 """
 
 from msg_adapters.camera import (
+    DISTORTION_MODELS,
     CameraModel,
+    RectificationMaps,
     camera_info_to_intrinsics,
     distort_points,
     intrinsics_to_camera_info,
     intrinsics_to_camera_info_dict,
+    rectification_maps,
     undistort_image,
     undistort_points,
 )
-from msg_adapters.errors import UnknownMessageTypeError, UnsupportedEncodingError
+from msg_adapters.errors import (
+    CameraModelError,
+    InvalidCalibrationError,
+    UnknownMessageTypeError,
+    UnsupportedDistortionModelError,
+    UnsupportedEncodingError,
+)
 from msg_adapters.images import (
     compressed_to_numpy,
     image_to_numpy,
@@ -47,9 +56,14 @@ from msg_adapters.poses import (
 from msg_adapters.schemas import ros2msg_schema
 
 __all__ = [
+    "DISTORTION_MODELS",
     "CameraModel",
+    "CameraModelError",
+    "InvalidCalibrationError",
+    "RectificationMaps",
     "StampedTransform",
     "UnknownMessageTypeError",
+    "UnsupportedDistortionModelError",
     "UnsupportedEncodingError",
     "camera_info_to_intrinsics",
     "compressed_to_numpy",
@@ -75,6 +89,7 @@ __all__ = [
     "pointcloud2_to_structured",
     "pose_stamped_to_matrix",
     "pose_to_matrix",
+    "rectification_maps",
     "ros2msg_schema",
     "stamp_to_ns",
     "tf_message_to_transforms",

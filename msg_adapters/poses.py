@@ -9,8 +9,7 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 import numpy as np
-
-from opennerf_core.transforms import make_transform, matrix_to_quaternion, quaternion_to_matrix
+from scipy.spatial.transform import Rotation
 
 
 class StampedTransform(NamedTuple):
@@ -53,17 +52,31 @@ def fill_header(header: Any, stamp_ns: int = 0, frame_id: str = "") -> Any:
 
 
 def _quaternion(q: Any, what: str) -> np.ndarray:
+    """geometry_msgs/Quaternion -> [3, 3] rotation (normalised); NaN or zero norm -> ValueError naming ``what``."""
     values = np.array([float(q.x), float(q.y), float(q.z), float(q.w)])
-    try:
-        return quaternion_to_matrix(values)
-    except ValueError:
-        raise ValueError(f"{what}: quaternion (x, y, z, w) = {values.tolist()} is NaN or zero-norm") from None
+    norm = float(np.linalg.norm(values))
+    if not np.isfinite(norm) or norm < 1e-12:
+        raise ValueError(f"{what}: quaternion (x, y, z, w) = {values.tolist()} is NaN or zero-norm")
+    return Rotation.from_quat(values / norm).as_matrix()
+
+
+def _transform(R: np.ndarray, t: Any) -> np.ndarray:
+    """[4, 4] from a rotation and a geometry_msgs Point / Vector3."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = [float(t.x), float(t.y), float(t.z)]
+    return T
+
+
+def _matrix_to_quaternion(T: np.ndarray) -> np.ndarray:
+    """[4, 4] or [3, 3] rotation -> [4] unit quaternion (x, y, z, w) with w >= 0."""
+    q = Rotation.from_matrix(np.asarray(T, dtype=np.float64)[:3, :3]).as_quat()
+    return -q if q[3] < 0 else q
 
 
 def pose_to_matrix(pose: Any) -> np.ndarray:
     """geometry_msgs/Pose -> [4, 4]."""
-    p = pose.position
-    return make_transform(_quaternion(pose.orientation, "pose.orientation"), [p.x, p.y, p.z])
+    return _transform(_quaternion(pose.orientation, "pose.orientation"), pose.position)
 
 
 def pose_stamped_to_matrix(msg: Any) -> np.ndarray:
@@ -74,8 +87,7 @@ def pose_stamped_to_matrix(msg: Any) -> np.ndarray:
 def transform_to_matrix(transform: Any) -> np.ndarray:
     """geometry_msgs/Transform or TransformStamped -> [4, 4]."""
     tf = transform.transform if hasattr(transform, "transform") else transform
-    t = tf.translation
-    return make_transform(_quaternion(tf.rotation, "transform.rotation"), [t.x, t.y, t.z])
+    return _transform(_quaternion(tf.rotation, "transform.rotation"), tf.translation)
 
 
 def odometry_to_matrix(msg: Any) -> np.ndarray:
@@ -113,7 +125,7 @@ def _check_matrix(T: np.ndarray) -> np.ndarray:
 def matrix_to_pose_dict(T: np.ndarray) -> dict:
     """[4, 4] -> geometry_msgs/Pose as a dict for mcap_ros2's writer."""
     T = _check_matrix(T)
-    x, y, z, w = matrix_to_quaternion(T).tolist()
+    x, y, z, w = _matrix_to_quaternion(T).tolist()
     px, py, pz = T[:3, 3].tolist()
     return {"position": {"x": px, "y": py, "z": pz}, "orientation": {"x": x, "y": y, "z": z, "w": w}}
 

@@ -1,4 +1,5 @@
-"""Rigid transforms in pure numpy: quaternions, checks, slerp, and a small TF tree (``TransformBuffer``).
+"""Rigid transforms: quaternions and slerp (scipy's ``Rotation`` / ``Slerp``), checks, and a small TF tree
+(``TransformBuffer``).
 
 Conventions: quaternions are ``(x, y, z, w)`` like ROS; a transform ``T_a_b`` ([4, 4] float64) maps points
 expressed in frame ``b`` to frame ``a`` (``p_a = T_a_b @ p_b``), i.e. it is the pose of ``b`` in ``a`` — the same
@@ -11,6 +12,7 @@ import bisect
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
 
 
 def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -21,14 +23,7 @@ def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
     norm = float(np.linalg.norm(q))
     if not np.isfinite(norm) or norm < 1e-12:
         raise ValueError(f"quaternion (x, y, z, w) = {q.tolist()}: expected a finite, non-zero quaternion")
-    x, y, z, w = q / norm
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    return Rotation.from_quat(q / norm).as_matrix()
 
 
 def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
@@ -38,22 +33,7 @@ def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
         R = R[:3, :3]
     if R.shape != (3, 3):
         raise ValueError(f"rotation: expected shape (3, 3) or (4, 4), got {R.shape}")
-    # Shepperd's method: branch on the largest of (trace, diagonal) to stay away from dividing by ~0.
-    trace = R[0, 0] + R[1, 1] + R[2, 2]
-    if trace > max(R[0, 0], R[1, 1], R[2, 2]):
-        s = 2.0 * np.sqrt(max(trace + 1.0, 0.0))
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
-    elif R[0, 0] >= R[1, 1] and R[0, 0] >= R[2, 2]:
-        s = 2.0 * np.sqrt(max(1.0 + R[0, 0] - R[1, 1] - R[2, 2], 0.0))
-        q = [0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
-    elif R[1, 1] >= R[2, 2]:
-        s = 2.0 * np.sqrt(max(1.0 + R[1, 1] - R[0, 0] - R[2, 2], 0.0))
-        q = [(R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
-    else:
-        s = 2.0 * np.sqrt(max(1.0 + R[2, 2] - R[0, 0] - R[1, 1], 0.0))
-        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s, (R[1, 0] - R[0, 1]) / s]
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
+    q = Rotation.from_matrix(R).as_quat()
     return -q if q[3] < 0 else q
 
 
@@ -90,25 +70,18 @@ def is_rigid(T: np.ndarray, tol: float = 1e-6) -> bool:
 
 
 def slerp_quaternion(q0: np.ndarray, q1: np.ndarray, alpha: float) -> np.ndarray:
-    """Spherical interpolation between unit quaternions (x, y, z, w), the short way round; alpha in [0, 1]."""
-    q0 = np.asarray(q0, dtype=np.float64) / np.linalg.norm(q0)
-    q1 = np.asarray(q1, dtype=np.float64) / np.linalg.norm(q1)
-    dot = float(np.dot(q0, q1))
-    if dot < 0.0:  # q and -q are the same rotation; flip to take the shorter arc
-        q1, dot = -q1, -dot
-    if dot > 0.9995:  # nearly parallel: sin(theta) ~ 0, linear interpolation is exact enough
-        q = q0 + alpha * (q1 - q0)
-        return q / np.linalg.norm(q)
-    theta = np.arccos(min(dot, 1.0))
-    s = np.sin(theta)
-    return (np.sin((1.0 - alpha) * theta) / s) * q0 + (np.sin(alpha * theta) / s) * q1
+    """Spherical interpolation between quaternions (x, y, z, w), the short way round; alpha in [0, 1]."""
+    rotations = Rotation.from_quat(np.stack([np.asarray(q0, np.float64), np.asarray(q1, np.float64)]))
+    q = Slerp([0.0, 1.0], rotations)([float(alpha)]).as_quat()[0]
+    # Keep the hemisphere of q0 (scipy may return either sign of the same rotation).
+    return -q if np.dot(q, q0) < 0 else q
 
 
 def interpolate_pose(T0: np.ndarray, T1: np.ndarray, alpha: float) -> np.ndarray:
     """[4, 4] pose between T0 (alpha=0) and T1 (alpha=1): slerp of the rotation, lerp of the translation."""
-    q = slerp_quaternion(matrix_to_quaternion(T0), matrix_to_quaternion(T1), alpha)
-    t = (1.0 - alpha) * np.asarray(T0)[:3, 3] + alpha * np.asarray(T1)[:3, 3]
-    return make_transform(quaternion_to_matrix(q), t)
+    T0, T1 = np.asarray(T0, np.float64), np.asarray(T1, np.float64)
+    R = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]])))([float(alpha)]).as_matrix()[0]
+    return make_transform(R, (1.0 - alpha) * T0[:3, 3] + alpha * T1[:3, 3])
 
 
 @dataclass

@@ -238,8 +238,32 @@ def test_undistort_nearest_keeps_values_and_zero_d_is_identity():
     assert out is rgb
     with pytest.raises(ValueError, match="does not match"):
         ma.undistort_image(rgb[:10], model)
-    with pytest.raises(ValueError, match="not supported"):
-        ma.undistort_image(rgb, ma.CameraModel(K=K, width=128, height=96, distortion_model="equidistant", D=D))
+
+
+def test_bad_calibrations_are_named_errors():
+    d = ma.intrinsics_to_camera_info_dict(K, 128, 96, D)
+    with pytest.raises(ma.UnsupportedDistortionModelError, match="'fov' is not supported; supported: plumb_bob, "
+                                                                 "rational_polynomial, equidistant"):
+        ma.camera_info_to_intrinsics(via_mcap("sensor_msgs/msg/CameraInfo", {**d, "distortion_model": "fov"}))
+    # An all-zero D names no distortion: any model name is fine then (uncalibrated simulators publish "").
+    assert not ma.camera_info_to_intrinsics(
+        via_mcap("sensor_msgs/msg/CameraInfo", {**d, "distortion_model": "", "d": []})).needs_rectification
+    bad = {
+        "d": {"d": [float("nan"), 0, 0, 0, 0]},  # today's black image
+        "d ": {"d": [0.1, float("inf"), 0, 0, 0]},
+        "k": {"k": [120.0, 0, 63.5, 0, -118.0, 47.0, 0, 0, 1]},
+        "p": {"p": [float("nan")] + [0.0] * 11},
+    }
+    for field, change in bad.items():
+        with pytest.raises(ma.InvalidCalibrationError, match=f"CameraInfo {field.strip()}:"):
+            ma.camera_info_to_intrinsics(via_mcap("sensor_msgs/msg/CameraInfo", {**d, **change}))
+    with pytest.raises(ma.InvalidCalibrationError, match="'equidistant' has 4 coefficients, got 5"):
+        ma.CameraModel(K=K, width=128, height=96, distortion_model="equidistant", D=D)
+    with pytest.raises(ma.InvalidCalibrationError, match="'rational_polynomial' has 8 coefficients, got 5"):
+        ma.CameraModel(K=K, width=128, height=96, distortion_model="rational_polynomial", D=D)
+    with pytest.raises(ma.InvalidCalibrationError, match="CameraInfo r: expected a rotation"):
+        ma.CameraModel(K=K, width=128, height=96, D=D, R=np.diag([1.0, 1.0, -1.0]))
+    assert issubclass(ma.CameraModelError, ValueError)
 
 
 # --- poses -----------------------------------------------------------------------------------------------------
@@ -397,3 +421,18 @@ def test_rosbags_decoded_messages_work_too():
         serialize_message(ma.intrinsics_to_camera_info(K, 128, 96, D)), "sensor_msgs/msg/CameraInfo"
     )
     np.testing.assert_array_equal(ma.camera_info_to_intrinsics(info).D, D)
+
+
+def test_msg_adapters_is_a_leaf_library():
+    """Importing every msg_adapters module pulls in no opennerf_core or ros2_opennerf module."""
+    import subprocess
+    import sys
+
+    code = (
+        "import importlib, pkgutil, sys, msg_adapters\n"
+        "for info in pkgutil.walk_packages(msg_adapters.__path__, 'msg_adapters.'):\n"
+        "    importlib.import_module(info.name)\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('opennerf_core', 'ros2_opennerf')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout

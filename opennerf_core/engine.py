@@ -14,7 +14,6 @@ training for longer than its copy.
 from __future__ import annotations
 
 import dataclasses
-import io
 import threading
 import time
 from collections import OrderedDict
@@ -36,7 +35,6 @@ from opennerf_core.geometry import (
     scene_box_from_points,
 )
 from opennerf_core.knowledge import KeyframeKnowledge, KnowledgeBase, KnowledgeConfig, extract_knowledge
-from opennerf_core.outputs import atomic_write_bytes
 from opennerf_core.query import (
     DEFAULT_NEGATIVES,
     OrientedBox,
@@ -51,7 +49,8 @@ from opennerf_core.surface import SurfaceCloud, fill_splat, splat_index
 from opennerf_core.training import Keyframe, RayStore, Trainer, TrainerConfig
 from opennerf_core.types import Frame, SceneLabels
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+"""Schema of :meth:`Engine.save_checkpoint` (2: safetensors + JSON; 1 was a torch pickle, now refused)."""
 SPLAT_CACHE_VIEWS = 8
 """Views whose splat z-buffer the engine keeps (per cloud version)."""
 
@@ -592,9 +591,8 @@ class Engine:
         model = self.ensure_field()
         points, colors = self.cloud.arrays()
         with self.locked():
-            extra = {"views": list(self.extra_views)} if self.extra_views else {}
             return {
-                **extra,
+                "views": list(self.extra_views),
                 "version": CHECKPOINT_VERSION,
                 "engine_config": _config_to_dict(self.config),
                 "field": field_state(model),
@@ -606,35 +604,54 @@ class Engine:
             }
 
     def save_checkpoint(self, path: str) -> None:
-        """Write the field, the fused table and the surface cloud atomically (temp file + rename)."""
-        buf = io.BytesIO()
-        torch.save(self.state_dict(), buf)
-        atomic_write_bytes(path, buf.getvalue())
+        """Write the field, the fused table and the surface cloud as one safetensors file (arrays as tensors, the
+        rest as JSON in its header; :mod:`opennerf_core.checkpoint`), atomically: temp file, fsync, rename, fsync of
+        the directory. A writer killed at any moment leaves the previous file at ``path`` intact."""
+        from opennerf_core.checkpoint import write_checkpoint
+
+        write_checkpoint(path, self.state_dict(), CHECKPOINT_VERSION)
 
     @classmethod
     def load_checkpoint(
         cls, path: str, config_overrides: dict | None = None, backend: Backend2D | None = None
     ) -> Engine:
-        """Rebuild an engine that answers queries at once (training can continue with new keyframes)."""
+        """Rebuild an engine that answers queries at once (training can continue with new keyframes).
+
+        Nothing in the file is executed: it is read as safetensors and validated (every key, shape and dtype against
+        the config it carries) before anything is built. Raises
+        :class:`~opennerf_core.checkpoint.CheckpointError` (a ValueError naming the file and the key; a missing file
+        is a ``CheckpointNotFoundError``, also a FileNotFoundError; an old ``.pt`` a ``LegacyCheckpointError`` that
+        says how to regenerate it).
+        """
+        from opennerf_core.checkpoint import CheckpointError, read_engine_checkpoint
+
+        state = read_engine_checkpoint(path, CHECKPOINT_VERSION)
+        where = f"checkpoint {path}"
+        # The state is validated; what remains are values of the right types that the builders may still refuse
+        # (a device name, a labels text): their errors become the checkpoint's.
         try:
-            state = torch.load(path, map_location="cpu", weights_only=False)
-        except FileNotFoundError:
-            raise FileNotFoundError(f"checkpoint {path}: no such file") from None
-        except Exception as exc:  # noqa: BLE001 - any unpickling failure means "not a checkpoint"
-            raise ValueError(f"checkpoint {path}: not a ros2-opennerf checkpoint ({exc})") from None
-        if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
-            raise ValueError(f"checkpoint {path}: expected version {CHECKPOINT_VERSION}, got {state.get('version')!r}")
-        config = _config_from_dict(state["engine_config"], config_overrides or {})
-        engine = cls(config, backend=backend)
-        engine.labels = SceneLabels.from_json(state["labels"])
-        engine.kb.load_state_dict(state["knowledge"])
-        engine.model = field_from_state(state["field"], engine.device)
+            config = _config_from_dict(state["engine_config"], config_overrides or {})
+            engine = cls(config, backend=backend)
+        except (ValueError, TypeError, RuntimeError) as exc:
+            raise CheckpointError(f"{where}: engine_config: {exc}") from None
+        try:
+            engine.labels = SceneLabels.from_json(state["labels"])
+        except (ValueError, TypeError, AttributeError) as exc:
+            raise CheckpointError(f"{where}: labels: {exc}") from None
+        try:
+            engine.kb.load_state_dict(state["knowledge"])
+            engine.model = field_from_state(state["field"], engine.device)
+        except (ValueError, RuntimeError) as exc:
+            raise CheckpointError(f"{where}: {exc}") from None
+        if backend is not None and backend.embedding_dim != engine.model.embedding_dim:
+            raise CheckpointError(f"{where}: the field's embeddings have {engine.model.embedding_dim} dimensions, "
+                                  f"the backend's {backend.embedding_dim}")
         engine.trainer = Trainer(engine.model, engine.kb, engine.store, config.trainer, seed=config.seed)
         engine.trainer.step_count = int(state["step"])
         engine.trainer._initialised = True
         engine.cloud.set(state["cloud"]["points"], state["cloud"]["colors"])
-        engine._latest_view = state.get("latest_view")
-        engine.extra_views = list(state.get("views") or [])  # optional: older checkpoints have none
+        engine._latest_view = state["latest_view"]
+        engine.extra_views = list(state["views"])
         return engine
 
 

@@ -98,15 +98,19 @@ class KnowledgeBase:
         return len(ids)
 
     def state_dict(self) -> dict:
-        return {
-            "table": self.table.state_dict(),
-            "keys": {lv: list(map(int, ks)) for lv, ks in self._keys.items()},
-            "next_untracked": int(self._next_untracked),
-        }
+        """Arrays (the table's sums) and JSON values (level names, counters, row keys): what a checkpoint stores."""
+        table = self.table.state_dict()
+        # The table's npz form keeps its names in a string array; a checkpoint holds names as JSON.
+        table.update(dim=int(table["dim"]), version=int(table["version"]),
+                     levels=[str(lv) for lv in np.asarray(table["levels"]).reshape(-1).tolist()])
+        with self._lock:
+            keys = {lv: list(map(int, ks)) for lv, ks in self._keys.items()}
+            next_untracked = int(self._next_untracked)
+        return {"table": table, "keys": keys, "next_untracked": next_untracked}
 
     def load_state_dict(self, state: dict) -> None:
         self.table = FusedTable.from_state_dict(state["table"])
-        self._keys = {lv: list(ks) for lv, ks in state["keys"].items()}
+        self._keys = {lv: [int(k) for k in ks] for lv, ks in state["keys"].items()}
         self._rows = {lv: {k: i for i, k in enumerate(ks) if i > 0} for lv, ks in self._keys.items()}
         self._next_untracked = int(state["next_untracked"])
 

@@ -32,4 +32,4 @@ echo "== comparison =="
 python -m ros2_opennerf.reporting "$OUT/with_integration/metrics.json" "$OUT/without_integration/metrics.json"
 echo
 echo "Relevancy heat maps and overlays: $OUT/*/images/   segmented clouds (PLY): $OUT/*/clouds/"
-echo "Checkpoints: $OUT/*/checkpoint.pt   (opennerf query $OUT/with_integration/checkpoint.pt --query 'coffee cup')"
+echo "Checkpoints: $OUT/*/checkpoint.safetensors   (opennerf query $OUT/with_integration/checkpoint.safetensors --query 'coffee cup')"

@@ -18,7 +18,8 @@ from ros2_opennerf.cli import CliError
 
 
 def add_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("checkpoint", help="checkpoint.pt written by `opennerf replay` or the node")
+    p.add_argument("checkpoint", help="checkpoint.safetensors written by `opennerf replay` or the node's "
+                   "~/save_checkpoint (an old checkpoint.pt is refused: regenerate it)")
     p.add_argument("--query", action="append", required=True, metavar="TEXT", help="a query (repeatable)")
     p.add_argument("--level", default="auto", choices=["auto", "object", "part", "background"])
     p.add_argument("--threshold", type=float, default=0.0, help="absolute relevancy threshold (<= 0: relative)")

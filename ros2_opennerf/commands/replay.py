@@ -44,6 +44,7 @@ def add_parser(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     # Heavy imports only now: `opennerf --help` stays fast.
+    from opennerf_core.checkpoint import CHECKPOINT_FILENAME
     from opennerf_core.engine import Engine, EngineConfig
     from opennerf_core.evaluation import (
         QuerySpec,
@@ -153,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
     engine.finish_cloud()
     out.mkdir(parents=True, exist_ok=True)
     engine.extra_views = held_out_views(engine, held_out)  # `opennerf query` renders the same views from it
-    engine.save_checkpoint(str(out / "checkpoint.pt"))
+    engine.save_checkpoint(str(out / CHECKPOINT_FILENAME))
     clouds = out / "clouds"
     for q in queries:
         result = engine.query(q.text)
@@ -167,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
         print_metrics_table(evaluation.per_query, evaluation.mean, title=f"held-out views, {mode}")
     else:
         print("no held-out frames: nothing to evaluate")
-    print(f"wrote {out}/: checkpoint.pt, clouds/*.ply, images/*_relevancy.png and *_overlay.png"
+    print(f"wrote {out}/: {CHECKPOINT_FILENAME}, clouds/*.ply, images/*_relevancy.png and *_overlay.png"
           + (", metrics.json" if args.eval else ""))
     print(json.dumps({"summary": summary}))
     return 0

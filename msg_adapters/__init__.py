@@ -13,6 +13,7 @@ from msg_adapters.camera import (
     intrinsics_to_camera_info,
     intrinsics_to_camera_info_dict,
     rectification_maps,
+    undistort_depth,
     undistort_image,
     undistort_points,
 )
@@ -94,6 +95,7 @@ __all__ = [
     "stamp_to_ns",
     "tf_message_to_transforms",
     "transform_to_matrix",
+    "undistort_depth",
     "undistort_image",
     "undistort_points",
 ]

@@ -159,6 +159,9 @@ class RectificationMaps(NamedTuple):
     """[H, W, 2] int16 fixed-point map (cv2.convertMaps): image_proc's fast bilinear remap."""
     fixed_frac: np.ndarray
     """[H, W] uint16 interpolation-table index of the fixed-point map."""
+    depth_scale: np.ndarray | None
+    """[H, W] float32 rectified z over raw z of the point each rectified pixel sees (None when R is the identity:
+    both cameras share the optical axis, so z-depth is unchanged)."""
 
 
 _MAPS: OrderedDict[tuple, RectificationMaps] = OrderedDict()
@@ -188,7 +191,13 @@ def rectification_maps(model: CameraModel) -> RectificationMaps:
         map_x, map_y = cv2.initUndistortRectifyMap(model.K, _cv_distortion(model), model.R, model.new_K, size,
                                                    cv2.CV_32FC1)
     fixed_xy, fixed_frac = cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
-    maps = RectificationMaps(map_x, map_y, fixed_xy, fixed_frac)
+    depth_scale = None
+    if not np.allclose(model.R, np.eye(3), rtol=0, atol=1e-12):
+        # A rectified pixel's ray r (z = 1 in the rectified frame) is R^T r in the raw frame: z_rect = z_raw / (R^T r)_z
+        v, u = np.mgrid[0 : model.height, 0 : model.width].astype(np.float64)
+        rays = np.stack([u, v, np.ones_like(u)], axis=-1) @ np.linalg.inv(model.new_K).T
+        depth_scale = (1.0 / (rays @ model.R)[..., 2]).astype(np.float32)
+    maps = RectificationMaps(map_x, map_y, fixed_xy, fixed_frac, depth_scale)
     with _MAPS_LOCK:
         _MAPS[key] = maps
         while len(_MAPS) > _MAPS_SIZE:
@@ -235,6 +244,19 @@ def undistort_image(
                         borderValue=border)
     out = out.reshape(image.shape)  # cv2 drops a trailing channel axis of 1
     return (out.view(np.bool_) if is_bool else out), model.new_K
+
+
+def undistort_depth(depth: np.ndarray, model: CameraModel) -> np.ndarray:
+    """Raw depth image [H, W] (uint16 millimetres or float metres, 0/NaN invalid) -> the rectified image's depth:
+    nearest-neighbour remap, and z re-measured along the rectified optical axis when R rotates the camera."""
+    out, _ = undistort_image(depth, model, interpolation="nearest")
+    scale = rectification_maps(model).depth_scale if model.needs_rectification else None
+    if scale is None:
+        return out
+    if out.dtype.kind == "f":
+        return (out * scale).astype(out.dtype)
+    info = np.iinfo(out.dtype)
+    return np.clip(np.rint(out * scale.astype(np.float64)), info.min, info.max).astype(out.dtype)
 
 
 def _points(uv: np.ndarray) -> np.ndarray:

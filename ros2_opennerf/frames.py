@@ -424,11 +424,13 @@ class FrameAssembler:
                 sizes = f"{name} {arr.shape[1]}x{arr.shape[0]}, image {W}x{H}"
                 return f"{name} size differs from the image", f"{at}: {sizes}"
         rgb, K = image.rgb, camera.K.copy()
-        if camera.is_distorted:
+        if camera.needs_rectification:
+            pose = np.asarray(pose) @ camera.raw_T_rectified  # the rectified image's camera is rotated by R
             try:
                 rgb, K = msg_adapters.undistort_image(rgb, camera)
                 optional = {
-                    k: None if v is None else msg_adapters.undistort_image(v, camera, interpolation="nearest")[0]
+                    k: None if v is None else msg_adapters.undistort_depth(v, camera) if k == "depth"
+                    else msg_adapters.undistort_image(v, camera, interpolation="nearest")[0]
                     for k, v in optional.items()
                 }
             except ValueError as exc:

@@ -1,5 +1,10 @@
 """Pinhole camera geometry in the optical convention (x right, y down, z forward): rays, back-projection,
-projection, scene boxes and the cameras' common focus."""
+projection, scene boxes and the cameras' common focus.
+
+Pixel convention (ROS / OpenCV, as in CameraInfo's K): a pixel's centre is at integer coordinates, u = column index,
+v = row index; pixel (u, v) covers [u - 0.5, u + 0.5) x [v - 0.5, v + 0.5), and (cx, cy) is where the optical axis
+meets the image.
+"""
 
 from __future__ import annotations
 
@@ -9,18 +14,18 @@ from torch import Tensor
 
 
 def pixel_rays(K: Tensor, c2w: Tensor, u: Tensor, v: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Rays through pixel centres.
+    """Rays through image points.
 
-    K [B, 3, 3] or [3, 3], c2w [B, 4, 4] or [4, 4] (per ray or shared), u, v [B] pixel columns/rows (integers or
-    floats; +0.5 is added for the centre). Returns origins [B, 3], unit directions [B, 3] and ``cos`` [B], the cosine
-    between each ray and the optical axis (z-depth = t * cos).
+    K [B, 3, 3] or [3, 3], c2w [B, 4, 4] or [4, 4] (per ray or shared), u, v [B] pixel columns/rows (integers are
+    pixel centres; floats any point of the image). Returns origins [B, 3], unit directions [B, 3] and ``cos`` [B], the
+    cosine between each ray and the optical axis (z-depth = t * cos).
     """
     if K.dim() == 2:
         K = K.expand(u.shape[0], 3, 3)
     if c2w.dim() == 2:
         c2w = c2w.expand(u.shape[0], 4, 4)
-    x = (u.to(K.dtype) + 0.5 - K[:, 0, 2]) / K[:, 0, 0]
-    y = (v.to(K.dtype) + 0.5 - K[:, 1, 2]) / K[:, 1, 1]
+    y = (v.to(K.dtype) - K[:, 1, 2]) / K[:, 1, 1]
+    x = (u.to(K.dtype) - K[:, 0, 2] - K[:, 0, 1] * y) / K[:, 0, 0]
     d_cam = torch.stack([x, y, torch.ones_like(x)], dim=-1)  # [B, 3]
     d_cam = d_cam / d_cam.norm(dim=-1, keepdim=True)
     dirs = torch.einsum("bij,bj->bi", c2w[:, :3, :3], d_cam)
@@ -36,12 +41,15 @@ def image_rays(K: np.ndarray, c2w: np.ndarray, width: int, height: int) -> tuple
 
 
 def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    """Intrinsics of the same camera resampled by (sx, sy) (pixel-centre convention)."""
+    """Intrinsics of the same camera resampled by (sx, sy) (an image resized from W x H to W sx x H sy).
+
+    The image's edges stay put, pixel centres at integers move: u -> (u + 0.5) sx - 0.5, so
+    cx' = (cx + 0.5) sx - 0.5 (the mapping cv2.resize samples with)."""
     out = np.array(K, dtype=np.float64, copy=True)
-    out[0, 0] *= sx
-    out[0, 2] = (out[0, 2]) * sx
+    out[0, :2] *= sx  # fx and skew
+    out[0, 2] = (out[0, 2] + 0.5) * sx - 0.5
     out[1, 1] *= sy
-    out[1, 2] = (out[1, 2]) * sy
+    out[1, 2] = (out[1, 2] + 0.5) * sy - 0.5
     return out
 
 
@@ -55,9 +63,9 @@ def backproject_depth(
     z = depth[vv, uu].astype(np.float64)
     ok = np.isfinite(z) & (z > 0)
     vv, uu, z = vv[ok], uu[ok], z[ok]
-    x = (uu + 0.5 - K[0, 2]) / K[0, 0] * z
-    y = (vv + 0.5 - K[1, 2]) / K[1, 1] * z
-    cam = np.stack([x, y, z], axis=-1)
+    yn = (vv - K[1, 2]) / K[1, 1]  # pixel centres are at integer coordinates
+    x = (uu - K[0, 2] - K[0, 1] * yn) / K[0, 0] * z
+    cam = np.stack([x, yn * z, z], axis=-1)
     world = cam @ c2w[:3, :3].T + c2w[:3, 3]
     return world, np.stack([vv, uu], axis=-1)
 
@@ -65,13 +73,15 @@ def backproject_depth(
 def project_points(
     points: np.ndarray, K: np.ndarray, c2w: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """World points [N, 3] -> pixel (u, v) [N, 2] floats, z-depth [N], and in-front mask [N]."""
+    """World points [N, 3] -> pixel (u, v) [N, 2] floats, z-depth [N], and in-front mask [N].
+
+    Pixel centres are at integer coordinates: ``np.rint(uv)`` is the pixel a point falls in."""
     w2c = np.linalg.inv(c2w)
     cam = points @ w2c[:3, :3].T + w2c[:3, 3]
     z = cam[:, 2]
     front = z > 1e-6
     zs = np.where(front, z, 1.0)
-    u = cam[:, 0] / zs * K[0, 0] + K[0, 2]
+    u = cam[:, 0] / zs * K[0, 0] + cam[:, 1] / zs * K[0, 1] + K[0, 2]
     v = cam[:, 1] / zs * K[1, 1] + K[1, 2]
     return np.stack([u, v], axis=-1), z, front
 

@@ -80,10 +80,13 @@ class SurfaceCloud:
 def project_to_pixels(
     points: np.ndarray, K: np.ndarray, c2w: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """World points [N, 3] -> the pixel each falls in (column u, row v: int32 floors), z-depth [N] float32 and the
-    in-front mask [N]. In float32 columns: 3x faster than ``geometry.project_points`` for a query's cloud."""
+    """World points [N, 3] -> the pixel each falls in (column u, row v, int32: the pixel whose centre, at integer
+    coordinates, is nearest), z-depth [N] float32 and the in-front mask [N]. In float32 columns: 3x faster than
+    ``geometry.project_points`` for a query's cloud."""
     w2c = np.linalg.inv(np.asarray(c2w, np.float64))
-    M = (np.asarray(K, np.float64) @ w2c[:3]).astype(np.float32)
+    M = np.asarray(K, np.float64) @ w2c[:3]
+    M[:2] += 0.5 * M[2]  # floor(u + 0.5): rows u z + z / 2, so the floors below round to the nearest centre
+    M = M.astype(np.float32)
     h = np.asarray(points, np.float32) @ np.ascontiguousarray(M[:, :3].T)
     z = h[:, 2] + M[2, 3]
     front = z > 1e-6

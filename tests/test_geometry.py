@@ -48,12 +48,12 @@ def test_pixel_rays_are_unit_and_pass_through_pixel_centres():
     t = 2.0 / cos
     pts = (o + d * t[:, None]).numpy()
     uv, z, front = project_points(pts, K, T)
-    np.testing.assert_allclose(uv, np.stack([u.numpy() + 0.5, v.numpy() + 0.5], 1), atol=1e-9)
+    np.testing.assert_allclose(uv, np.stack([u.numpy(), v.numpy()], 1), atol=1e-9)  # centres at integers
     np.testing.assert_allclose(z, 2.0, atol=1e-9)
     assert front.all()
     np.testing.assert_allclose(o.numpy(), np.tile(T[:3, 3], (4, 1)))
-    # The optical convention: z forward, x right, y down.
-    _, d0, c0 = pixel_rays(torch.tensor(K), torch.tensor(np.eye(4)), torch.tensor([31]), torch.tensor([23]))
+    # The optical convention: z forward, x right, y down; the principal point (cx, cy) is on the optical axis.
+    _, d0, c0 = pixel_rays(torch.tensor(K), torch.tensor(np.eye(4)), torch.tensor([31.5]), torch.tensor([23.5]))
     np.testing.assert_allclose(d0.numpy()[0], [0, 0, 1], atol=1e-12)
     assert float(c0[0]) == pytest.approx(1.0)
 
@@ -73,7 +73,7 @@ def test_backproject_then_project_returns_the_pixels():
     pts, pix = backproject_depth(depth, K, T)
     assert pts.shape == (H * W - 2, 3) and pix.shape == (H * W - 2, 2)
     uv, z, front = project_points(pts, K, T)
-    np.testing.assert_allclose(uv, pix[:, ::-1] + 0.5, atol=1e-6)
+    np.testing.assert_allclose(uv, pix[:, ::-1], atol=1e-6)
     np.testing.assert_allclose(z, depth[pix[:, 0], pix[:, 1]], rtol=1e-6)
     assert front.all()
     pts2, pix2 = backproject_depth(depth, K, T, stride=4)
@@ -87,11 +87,26 @@ def test_project_points_behind_the_camera():
 
 def test_scale_intrinsics_keeps_rays_of_corresponding_pixels():
     K2 = scale_intrinsics(K, 0.5, 0.5)
-    assert K2[0, 0] == pytest.approx(30.0) and K2[1, 2] == pytest.approx(11.75)
+    # Centres at integers: the image's edges stay put, so cy' = (cy + 0.5) / 2 - 0.5.
+    assert K2[0, 0] == pytest.approx(30.0) and K2[1, 2] == pytest.approx(11.5) and K2[0, 2] == pytest.approx(15.5)
     # The centre of half-resolution pixel (u, v) is the corner shared by full-resolution pixels 2u, 2u+1.
     _, d_half, _ = pixel_rays(torch.tensor(K2), torch.tensor(np.eye(4)), torch.tensor([3.0]), torch.tensor([4.0]))
     _, d_full, _ = pixel_rays(torch.tensor(K), torch.tensor(np.eye(4)), torch.tensor([6.5]), torch.tensor([8.5]))
     torch.testing.assert_close(d_half, d_full)
+
+
+def test_skew_is_honoured_by_rays_projection_and_scaling():
+    Ks = K.copy()
+    Ks[0, 1] = 4.0
+    T = pose(4)
+    u, v = torch.tensor([3.0, 40.0, 60.0]), torch.tensor([2.0, 30.0, 45.0])
+    o, d, cos = pixel_rays(torch.tensor(Ks), torch.tensor(T), u, v)
+    uv, _, _ = project_points((o + d * (1.5 / cos)[:, None]).numpy(), Ks, T)
+    np.testing.assert_allclose(uv, np.stack([u.numpy(), v.numpy()], 1), atol=1e-9)
+    depth = np.full((H, W), 1.5, np.float32)
+    pts, pix = backproject_depth(depth, Ks, T, stride=8)
+    np.testing.assert_allclose(project_points(pts, Ks, T)[0], pix[:, ::-1], atol=1e-9)
+    assert scale_intrinsics(Ks, 0.5, 0.25)[0, 1] == pytest.approx(2.0)
 
 
 def test_scene_box_from_points():

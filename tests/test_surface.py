@@ -69,7 +69,7 @@ EYE = np.eye(4)  # camera at the origin looking along +z
 
 def project_to(u, v, z):
     """A world point (camera = world here) that projects to pixel centre (u, v) at depth z."""
-    return np.array([(u + 0.5 - K[0, 2]) / K[0, 0] * z, (v + 0.5 - K[1, 2]) / K[1, 1] * z, z])
+    return np.array([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z])  # centres at integers
 
 
 def test_splat_keeps_the_nearest_point():
@@ -174,11 +174,12 @@ def test_project_to_pixels_agrees_with_the_float64_projection():
     uv, z64, front64 = project_points(pts, K, c2w)
     assert np.array_equal(front, front64)
     np.testing.assert_allclose(z, z64, rtol=1e-5, atol=1e-5)
-    # The same pixel, except within float32 rounding of a pixel border.
-    # (Far off the image, at depths under a few cm, float32 rounding moves the pixel: any such pixel is dropped.)
+    # The pixel whose centre (at integer coordinates) is nearest, except within float32 rounding of a pixel border
+    # (borders at half-integers). Far off the image, at depths under a few cm, float32 rounding moves the pixel: any
+    # such pixel is dropped.
     margin = 1e-3 + 1e-6 * np.abs(uv)
-    clear = (front64 & (z64 > 0.05) & np.all(np.abs(uv - np.round(uv)) > margin, axis=1)
+    clear = (front64 & (z64 > 0.05) & np.all(np.abs(uv + 0.5 - np.round(uv + 0.5)) > margin, axis=1)
              & np.all(np.abs(uv) < 1e4, axis=1))
     assert clear.sum() > 3000
-    np.testing.assert_array_equal(u[clear], np.floor(uv[clear, 0]))
-    np.testing.assert_array_equal(v[clear], np.floor(uv[clear, 1]))
+    np.testing.assert_array_equal(u[clear], np.floor(uv[clear, 0] + 0.5))
+    np.testing.assert_array_equal(v[clear], np.floor(uv[clear, 1] + 0.5))

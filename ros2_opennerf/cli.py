@@ -14,6 +14,7 @@ SUBCOMMANDS = {
     "play": ("ros2_opennerf.commands.play", "publish a bag's topics to drive the live node"),
     "ask": ("ros2_opennerf.commands.ask", "call the node's query service"),
     "models": ("ros2_opennerf.commands.models", "export and check the real foundation models (ONNX)"),
+    "view": ("ros2_opennerf.viewer.command", "web viewer of a checkpoint or the live node (viser)"),
 }
 
 

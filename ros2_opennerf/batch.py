@@ -1,0 +1,472 @@
+"""Many sources, one ``opennerf replay`` each, as Ray tasks: on a local Ray (the default) or a cluster by address.
+
+Layout of the output directory ``DIR``:
+
+- ``DIR/<name>/``: one source's results exactly as replay writes them (checkpoint.safetensors, clouds/, images/,
+  metrics.json with ``--eval``), plus ``replay.log`` (replay's output) and ``batch.json``, the marker of a complete
+  source: its record, written last (temporary file + rename) into the job's temporary directory, which is then
+  renamed to ``DIR/<name>/``. A directory without the marker is never taken as done.
+- ``DIR/summary.json``: every source's record (status, frames, training time, query answers, metrics), rewritten
+  atomically after each source finishes, so an interrupted run leaves a true summary behind.
+- ``DIR/.batch/``: the jobs' temporary directories (``<name>.<token>.partial``), the last failed attempt's log of each
+  failed source (``<name>.failed.log``) and the lock that keeps two drivers off one ``DIR``.
+
+A task is a plain function (:func:`run_replay_job`): it reads its source by path (shared storage on a cluster),
+writes under a temporary name, renames when complete and returns a small record. The driver (:func:`run_batch`)
+skips complete sources, keeps at most as many jobs in flight as the cluster has room for, retries a failed source
+and reports it with its error without stopping the others.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import fcntl
+import json
+import logging
+import math
+import os
+import shutil
+import socket
+import sys
+import time
+import traceback
+import uuid
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+MARKER = "batch.json"
+"""The record of a complete source, in its result directory; written last."""
+LOG_NAME = "replay.log"
+"""Replay's standard output and error, in the result directory."""
+WORK_DIR = ".batch"
+"""Temporary job directories, failed attempts' logs and the driver's lock, under the output directory."""
+SUMMARY = "summary.json"
+"""Every source's record, under the output directory."""
+SOURCE_SUFFIXES = (".mcap", ".db3")
+"""File suffixes left out of a source's result-directory name (``run1.mcap`` -> ``run1``)."""
+LOCAL_OBJECT_STORE_BYTES = 128 * 1024**2
+"""Object store of the local Ray: records are a few kB; Ray's default (30% of RAM) is a lot on a shared machine."""
+
+
+class BatchError(ValueError):
+    """A batch the user can fix: clashing source names, a missing source, a cluster too small for one job."""
+
+
+@dataclass
+class Job:
+    """One source and the directory name its results land in."""
+
+    source: str
+    """absolute path of the source (a bag file, a rosbag2 directory or an image folder)"""
+    name: str
+    """its result directory under the output directory"""
+
+
+@dataclass
+class BatchConfig:
+    """How to run the replays; the replay options themselves are replay's own parsed options."""
+
+    out_dir: Path
+    """output directory: DIR/<name>/ per source, DIR/summary.json"""
+    replay_options: dict = field(default_factory=dict)
+    """replay's parsed options (argparse dest -> value), the source and output directory left out"""
+    source_option: str = "bag"
+    """the dest of replay's source argument"""
+    address: str | None = None
+    """a running Ray cluster to join ("auto" or HOST:PORT); None starts a local Ray on this machine"""
+    num_cpus: int | None = None
+    """CPUs of the local Ray (None: all of this machine's); only without ``address``"""
+    cpus_per_job: float = 1.0
+    """CPUs Ray reserves per replay; also its torch / OpenMP threads (at least one)"""
+    gpus_per_job: float = 0.0
+    """GPUs Ray reserves per replay (fractions share a GPU)"""
+    retries: int = 1
+    """attempts after a source's first failure before it is reported as failed"""
+    progress: bool = True
+    """one progress bar over the sources on standard error"""
+
+
+def source_name(source: str | os.PathLike) -> str:
+    """The result-directory name of a source: a directory's name, a bag file's name without its suffix."""
+    path = Path(source)
+    name = path.name
+    if path.suffix.lower() in SOURCE_SUFFIXES and not path.is_dir():
+        name = path.stem
+    if not name or name in (".", ".."):
+        name = Path(os.path.abspath(source)).name
+    return name
+
+
+def plan_jobs(sources: list[str], check_exist: bool = True) -> list[Job]:
+    """Absolute paths and result names of ``sources``; a missing source (when checked) or two sources that would
+    write the same result directory are a :class:`BatchError`."""
+    jobs: list[Job] = []
+    by_name: dict[str, str] = {}
+    for source in sources:
+        path = os.path.abspath(source)
+        if check_exist and not os.path.exists(path):
+            raise BatchError(f"{source}: no such file or directory (expected a bag, a rosbag2 directory or an image "
+                             "folder)")
+        name = source_name(path)
+        if name.startswith(".") or name == SUMMARY:
+            raise BatchError(f"{source}: its result name {name!r} is reserved; rename the source")
+        if name in by_name:
+            if by_name[name] == path:
+                continue  # the same source named twice runs once
+            raise BatchError(f"{by_name[name]} and {source} would both write DIR/{name}/; rename one of them")
+        by_name[name] = path
+        jobs.append(Job(path, name))
+    return jobs
+
+
+def read_marker(result_dir: Path) -> dict | None:
+    """The record of a complete source, or None when ``result_dir`` holds no (readable) marker."""
+    try:
+        record = json.loads((result_dir / MARKER).read_text())
+    except (OSError, ValueError):
+        return None
+    return record if isinstance(record, dict) and record.get("status") == "done" else None
+
+
+def set_threads(threads: int) -> None:
+    """One process's compute threads: OpenMP/MKL for libraries loaded later, torch's intra-op pool now."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = str(threads)
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def threads_for(cpus_per_job: float) -> int:
+    """Threads of a job that Ray gives ``cpus_per_job`` CPUs (fractions share a core: one thread)."""
+    return max(1, int(math.floor(cpus_per_job)))
+
+
+def run_replay_job(job: Job, out_dir: str, replay_options: dict, source_option: str = "bag", threads: int = 1,
+                   attempt: int = 1) -> dict:
+    """Replay one source into ``out_dir/<name>/`` and return its record; never raises for a failed replay.
+
+    The Ray task of :func:`run_batch` (and a plain function: the benchmark runs it in-process too). Replay runs in
+    this process with its own parsed options; its output goes to ``replay.log``. The results are written into
+    ``out_dir/.batch/<name>.<token>.partial/``, the marker last, and the directory is renamed to ``out_dir/<name>/``
+    only when complete.
+    """
+    from opennerf_core.outputs import write_json
+    from ros2_opennerf.cli import CliError
+    from ros2_opennerf.commands import replay
+
+    started = time.monotonic()
+    set_threads(threads)
+    out = Path(out_dir)
+    work = out / WORK_DIR
+    tmp = work / f"{job.name}.{uuid.uuid4().hex[:12]}.partial"
+    tmp.mkdir(parents=True)
+    log_path = tmp / LOG_NAME
+    args = argparse.Namespace(**replay_options)
+    setattr(args, source_option, job.source)
+    args.out = str(tmp)
+    args.quiet = True
+    record = {"name": job.name, "source": job.source, "attempts": attempt, "host": socket.gethostname(),
+              "threads": threads}
+    error = None
+    try:
+        with open(log_path, "w") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+            try:
+                rc = replay.run(args)
+                if rc:
+                    error = f"replay exited with status {rc}"
+            except CliError as exc:  # the user-facing error replay would have printed
+                error = str(exc)
+                print(f"opennerf replay: error: {exc}", file=log)
+            except Exception as exc:  # a bug or an unforeseen input: the traceback goes to the log
+                error = f"{type(exc).__name__}: {exc}".splitlines()[0]
+                traceback.print_exc(file=log)
+    except BaseException:  # interrupted (Ray's cancel, Ctrl-C): leave nothing half-written behind
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    record["wall_seconds"] = round(time.monotonic() - started, 1)
+    if error is not None:
+        failed_log = work / f"{job.name}.failed.log"
+        os.replace(log_path, failed_log)
+        shutil.rmtree(tmp, ignore_errors=True)
+        return {**record, "status": "failed", "error": error, "log": str(failed_log)}
+    record.update(read_replay_results(tmp, log_path.read_text(errors="replace")))
+    final = out / job.name
+    record.update(status="done", error=None, out=str(final), log=str(final / LOG_NAME))
+    write_json(tmp / MARKER, record)
+    _publish(tmp, final, work)
+    return record
+
+
+def _publish(tmp: Path, final: Path, work: Path) -> None:
+    """Rename a complete job directory to its final name; a directory there without a marker is moved aside."""
+    if final.exists() and read_marker(final) is None:
+        stale = work / f"{final.name}.{uuid.uuid4().hex[:12]}.stale"
+        os.rename(final, stale)
+        shutil.rmtree(stale, ignore_errors=True)
+    try:
+        os.rename(tmp, final)
+    except OSError:
+        if read_marker(final) is None:
+            raise
+        shutil.rmtree(tmp, ignore_errors=True)  # an earlier attempt finished first: keep its results
+
+
+def read_replay_results(run_dir: Path, replay_output: str) -> dict:
+    """Frames, steps, training time, query answers and (with --eval) metrics from what replay wrote.
+
+    Replay prints one JSON line ``{"summary": {...}}`` last; ``metrics.json`` holds the metrics and ``answers.json``
+    each query's answer (``{"answers": {TEXT: {"found", "score", ...}}}``). ``found`` / ``score`` are taken from
+    the first of metrics.json's queries, answers.json, and ``"answers"`` / ``"queries"`` of replay's JSON line that
+    has them (a dict keyed by text or a list of objects with ``text``); a query none of them answers has both null.
+    """
+    line = _last_json_line(replay_output)
+    summary = line.get("summary", {}) if isinstance(line.get("summary"), dict) else {}
+    out: dict = {
+        "frames": {"train": summary.get("train_frames"), "held_out": summary.get("held_out")},
+        "steps": summary.get("steps"),
+        "train_seconds": summary.get("train_seconds"),
+        "queries": {},
+        "metrics": None,
+    }
+    metrics = _read_json(run_dir / "metrics.json")
+    answer_sources = [_read_json(run_dir / "answers.json"), line.get("answers"), line.get("queries")]
+    if isinstance(metrics, dict):
+        per_query = metrics.get("queries", {}) if isinstance(metrics.get("queries"), dict) else {}
+        out["metrics"] = {
+            "mean": metrics.get("mean"),
+            "queries": {text: {k: m.get(k) for k in ("auprc", "fpr95", "auroc", "level") if k in m}
+                        for text, m in per_query.items() if isinstance(m, dict)},
+        }
+        answer_sources.insert(0, per_query)
+    for answers in answer_sources:
+        for text, answer in _answers_by_text(answers):
+            entry = out["queries"].setdefault(text, {"found": None, "score": None})
+            for key in ("found", "score"):
+                if entry[key] is None and answer.get(key) is not None:
+                    entry[key] = answer[key]
+    return out
+
+
+def _answers_by_text(answers) -> list[tuple[str, dict]]:
+    """(text, answer) pairs of ``{TEXT: {...}}``, ``[{"text": TEXT, ...}]`` or either under ``"answers"``."""
+    if isinstance(answers, dict) and isinstance(answers.get("answers"), (dict, list)):
+        answers = answers["answers"]
+    if isinstance(answers, dict):
+        pairs = answers.items()
+    elif isinstance(answers, list):
+        pairs = [(item.get("text", item.get("query")), item) for item in answers if isinstance(item, dict)]
+    else:
+        return []
+    return [(text, answer) for text, answer in pairs if isinstance(text, str) and isinstance(answer, dict)]
+
+
+def _last_json_line(text: str) -> dict:
+    for line in reversed(text.splitlines()):
+        line = line.strip()
+        if line.startswith("{") and line.endswith("}"):
+            try:
+                value = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(value, dict):
+                return value
+    return {}
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+@contextlib.contextmanager
+def locked_out_dir(out_dir: Path):
+    """Hold ``out_dir``'s lock: a second driver on the same directory is a :class:`BatchError`."""
+    work = out_dir / WORK_DIR
+    work.mkdir(parents=True, exist_ok=True)
+    with open(work / "lock", "w") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise BatchError(f"{out_dir}: another `opennerf batch` is writing there (lock {work / 'lock'})") from None
+        yield
+
+
+def start_ray(address: str | None = None, num_cpus: int | None = None) -> None:
+    """Join the cluster at ``address``, or start a local Ray on this machine: ``num_cpus`` CPUs, no dashboard, no
+    usage statistics, every server on 127.0.0.1 only."""
+    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
+    if address is None:
+        # Read when ray is imported: the node's IP is then the loopback address and its gRPC servers bind to it.
+        if "ray" in sys.modules and not os.environ.get("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER") == "0":
+            raise RuntimeError("start_ray(): a local Ray must be started before anything imports ray, so that it "
+                               "listens on 127.0.0.1 only")
+        os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+    import ray
+
+    kwargs = {"logging_level": logging.ERROR, "log_to_driver": False}
+    if address is None:
+        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False,
+                 object_store_memory=LOCAL_OBJECT_STORE_BYTES, **kwargs)
+        node_ip = ray.util.get_node_ip_address()
+        if node_ip != "127.0.0.1":
+            ray.shutdown()
+            raise RuntimeError(f"the local Ray took the address {node_ip}, not 127.0.0.1")
+    else:
+        try:
+            ray.init(address=address, **kwargs)
+        except ConnectionError as exc:
+            raise BatchError(f"--address {address}: no Ray cluster answered ({exc})") from None
+
+
+def job_slots(cpus_per_job: float, gpus_per_job: float) -> int:
+    """How many jobs the connected Ray cluster can run at once; a cluster too small for one is a BatchError."""
+    import ray
+
+    resources = ray.cluster_resources()
+    slots = int(resources.get("CPU", 0) // cpus_per_job) if cpus_per_job > 0 else 1 << 30
+    if gpus_per_job > 0:
+        slots = min(slots, int(resources.get("GPU", 0) // gpus_per_job))
+    if slots < 1:
+        raise BatchError(f"one job needs {cpus_per_job:g} CPUs and {gpus_per_job:g} GPUs; the Ray cluster has "
+                         f"{resources.get('CPU', 0):g} CPUs and {resources.get('GPU', 0):g} GPUs")
+    return slots
+
+
+@dataclass
+class BatchResult:
+    """What a run did: every source's record, in the order given."""
+
+    records: list[dict]
+    counts: dict[str, int] = dataclasses.field(default_factory=dict)
+    """status -> number of sources: done (this run), skipped (done earlier), failed, interrupted"""
+
+
+def write_summary(out_dir: Path, jobs: list[Job], records: dict[str, dict], config: BatchConfig) -> BatchResult:
+    """``DIR/summary.json`` (atomically) from the records so far; a source without one is ``pending``."""
+    from opennerf_core.outputs import write_json
+
+    ordered = [records.get(job.name, {"name": job.name, "source": job.source, "status": "pending"}) for job in jobs]
+    counts: dict[str, int] = {}
+    for record in ordered:
+        counts[record["status"]] = counts.get(record["status"], 0) + 1
+    write_json(out_dir / SUMMARY, {"out": str(out_dir), "counts": counts, "sources": ordered,
+                                   "replay_options": _jsonable(config.replay_options)})
+    return BatchResult(ordered, counts)
+
+
+def _jsonable(options: dict) -> dict:
+    return {k: v if isinstance(v, (str, int, float, bool, type(None), list)) else str(v) for k, v in options.items()}
+
+
+def run_batch(jobs: list[Job], config: BatchConfig, log=print) -> BatchResult:
+    """Run every incomplete job on Ray (a local one, or ``config.address``); returns when all are done or failed.
+
+    A complete source (its marker present) is skipped without starting Ray. A failed attempt (replay's error, or
+    its worker died) is retried up to ``config.retries`` times. KeyboardInterrupt cancels the jobs in flight, writes
+    the summary (those jobs ``interrupted``) and propagates: the same call later finishes the rest.
+    """
+    out = Path(config.out_dir).absolute()
+    records: dict[str, dict] = {}
+    todo: list[Job] = []
+    with locked_out_dir(out):
+        for job in jobs:
+            done = read_marker(out / job.name)
+            if done is not None:
+                records[job.name] = {**done, "status": "skipped"}
+            else:
+                todo.append(job)
+        _remove_partials(out)
+        result = write_summary(out, jobs, records, config)
+        if not todo:
+            return result
+        start_ray(config.address, config.num_cpus)
+        try:
+            return _drive(todo, jobs, records, out, config, log)
+        finally:
+            import ray
+
+            ray.shutdown()
+            _remove_partials(out)
+
+
+def _drive(todo: list[Job], jobs: list[Job], records: dict[str, dict], out: Path, config: BatchConfig,
+           log) -> BatchResult:
+    import ray
+    from tqdm.auto import tqdm
+
+    threads = threads_for(config.cpus_per_job)
+    threads_env = {var: str(threads) for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    # A fresh worker per job (max_calls=1): torch's threads are set before its first use and nothing one replay
+    # leaves in memory reaches the next. Retries are the driver's, for replay errors and dead workers alike.
+    task = ray.remote(
+        num_cpus=config.cpus_per_job, num_gpus=config.gpus_per_job, max_calls=1, max_retries=0,
+        runtime_env={"env_vars": threads_env},
+    )(run_replay_job)
+    queue = deque((job, 1) for job in todo)
+    in_flight: dict = {}
+    skipped = sum(r["status"] == "skipped" for r in records.values())
+    bar = tqdm(total=len(jobs), initial=skipped, desc="sources", unit="source", disable=not config.progress,
+               dynamic_ncols=True, file=sys.stderr)
+    write = bar.write if config.progress else log
+
+    shown = [""]
+
+    def show() -> None:
+        failed = sum(r["status"] == "failed" for r in records.values())
+        done = sum(r["status"] in ("done", "skipped") for r in records.values())
+        counts = f"running {len(in_flight)}, done {done}, failed {failed}"
+        if counts != shown[0]:  # redraw on change only: a log file gets one line per change, not one per second
+            shown[0] = counts
+            bar.set_postfix_str(counts, refresh=True)
+
+    try:
+        while queue or in_flight:
+            slots = job_slots(config.cpus_per_job, config.gpus_per_job)  # again each time: a cluster may grow
+            while queue and len(in_flight) < slots:
+                job, attempt = queue.popleft()
+                ref = task.remote(job, str(out), config.replay_options, config.source_option, threads, attempt)
+                in_flight[ref] = (job, attempt)
+            show()
+            ready, _ = ray.wait(list(in_flight), num_returns=1, timeout=1.0)
+            for ref in ready:
+                job, attempt = in_flight.pop(ref)
+                try:
+                    record = ray.get(ref)
+                except ray.exceptions.RayError as exc:  # the worker died (killed, out of memory) or Ray failed it
+                    message = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+                    record = {"name": job.name, "source": job.source, "attempts": attempt, "status": "failed",
+                              "error": f"{type(exc).__name__}: {message}"[:500]}
+                if record["status"] == "failed" and attempt <= config.retries:
+                    write(f"{job.name}: attempt {attempt} failed ({record['error']}); trying again")
+                    queue.append((job, attempt + 1))
+                    continue
+                records[job.name] = record
+                write_summary(out, jobs, records, config)
+                bar.update(1)
+                if record["status"] == "done":
+                    write(f"{job.name}: done in {record.get('wall_seconds', 0):.0f} s -> {record['out']}")
+                else:
+                    write(f"{job.name}: failed after {attempt} attempts: {record['error']}")
+        show()
+    except KeyboardInterrupt:
+        for ref, (job, attempt) in in_flight.items():
+            ray.cancel(ref, force=True)
+            records[job.name] = {"name": job.name, "source": job.source, "attempts": attempt,
+                                 "status": "interrupted"}
+        write_summary(out, jobs, records, config)
+        raise
+    finally:
+        bar.close()
+    return write_summary(out, jobs, records, config)
+
+
+def _remove_partials(out: Path) -> None:
+    """Temporary job directories a killed run left (only while holding the lock: no job of ours is writing)."""
+    for path in (out / WORK_DIR).glob("*.partial"):
+        shutil.rmtree(path, ignore_errors=True)

@@ -11,6 +11,7 @@ SUBCOMMANDS = {
     "inspect": ("ros2_opennerf.commands.inspect", "list a bag's topics and what the pipeline can use"),
     "replay": ("ros2_opennerf.commands.replay", "train on a bag and answer queries, with metrics"),
     "query": ("ros2_opennerf.commands.query", "answer queries from a saved checkpoint"),
+    "batch": ("ros2_opennerf.commands.batch", "replay many bags on Ray (local or a cluster), resumable"),
     "play": ("ros2_opennerf.commands.play", "publish a bag's topics to drive the live node"),
     "ask": ("ros2_opennerf.commands.ask", "call the node's query service"),
     "models": ("ros2_opennerf.commands.models", "export and check the real foundation models (ONNX)"),

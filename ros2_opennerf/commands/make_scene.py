@@ -8,6 +8,8 @@ import time
 
 from ros2_opennerf.cli import CliError
 
+LAYOUTS = ("table", "explore")
+"""opennerf_core.scene.config.LAYOUTS, spelled out so that `--help` needs no numpy (a test keeps them equal)."""
 MIN_FRAMES = 2
 """Fewest frames: /tf interpolation and the pipeline need at least two views."""
 MIN_SIZE = (32, 24)
@@ -32,7 +34,13 @@ def parse_size(text: str) -> tuple[int, int]:
 def add_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out", metavar="OUT", help="output: a .mcap file, or any other path for a rosbag2 directory")
     parser.add_argument("--seed", type=int, default=0, help="scene layout and camera path seed (default 0)")
-    parser.add_argument("--frames", type=int, default=72, help=f"number of frames, >= {MIN_FRAMES} (default 72)")
+    parser.add_argument("--layout", choices=LAYOUTS, default="table",
+                        help="table: the demo, one table seen all round; explore: a room with a table and a desk 4.5 m "
+                        "apart, the camera walks from one to the other (default table)")
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="explore only: copies of the table and desk along a corridor, 9 m apart (default 1)")
+    parser.add_argument("--frames", type=int, default=None,
+                        help=f"number of frames, >= {MIN_FRAMES} (default 72; explore: 120 per copy)")
     parser.add_argument("--size", default="200x150", help="image size WIDTHxHEIGHT (default 200x150)")
     parser.add_argument("--rate", type=float, default=10.0, help="image rate in Hz (default 10)")
     parser.add_argument(
@@ -42,6 +50,10 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.repeat < 1 or (args.repeat > 1 and args.layout != "explore"):
+        raise CliError(f"--repeat {args.repeat}: must be >= 1, and 1 unless --layout explore")
+    if args.frames is None:
+        args.frames = 120 * args.repeat if args.layout == "explore" else 72
     if args.frames < MIN_FRAMES:
         raise CliError(f"--frames {args.frames}: must be >= {MIN_FRAMES}")
     if not args.rate > 0:
@@ -52,7 +64,8 @@ def run(args: argparse.Namespace) -> int:
     from opennerf_core.scenes import SceneConfig, generate_frames
     from ros2_opennerf.bag_writer import write_scene_bag
 
-    config = SceneConfig(seed=args.seed, num_frames=args.frames, width=width, height=height, rate_hz=args.rate)
+    config = SceneConfig(seed=args.seed, layout=args.layout, repeat=args.repeat, num_frames=args.frames, width=width,
+                         height=height, rate_hz=args.rate)
     started = time.perf_counter()
     try:
         frames, labels = generate_frames(config)
@@ -71,7 +84,8 @@ def run(args: argparse.Namespace) -> int:
 
     span = (summary.end_ns - summary.start_ns) / 1e9
     print(
-        f"wrote {summary.path} ({summary.num_frames} frames {width}x{height}, seed {args.seed}, "
+        f"wrote {summary.path} ({summary.num_frames} frames {width}x{height}, layout {args.layout} x{args.repeat}, "
+        f"seed {args.seed}, "
         f"{summary.message_count} messages over {span:.2f} s of bag time) in {seconds:.1f} s"
     )
     if summary.mcap_path != summary.path:

@@ -31,10 +31,10 @@ from opennerf_core.geometry import (
     image_rays,
     optical_axes_focus,
     pixel_rays,
-    scale_intrinsics,
     scene_box_from_points,
 )
-from opennerf_core.knowledge import KeyframeKnowledge, KnowledgeBase, KnowledgeConfig, extract_knowledge
+from opennerf_core.imaging import resize_frame as resize_frame  # moved there; evaluation and tests import it here
+from opennerf_core.knowledge import KeyframeKnowledge, KnowledgeBase, KnowledgeConfig, prepare_keyframe
 from opennerf_core.query import (
     DEFAULT_NEGATIVES,
     OrientedBox,
@@ -75,6 +75,9 @@ class EngineConfig:
     """"auto" (CUDA when available), "cpu" or "cuda[:N]"."""
     train_max_width: int = 320
     """Keyframes wider than this are downscaled for training and the 2D stage's maps."""
+    knowledge_max_width: int = 640
+    """The 2D stage (proposals, masks, crops, tracking) sees keyframes at up to this width (the camera's own when
+    narrower), independent of ``train_max_width``; its maps are then resampled to the training resolution."""
     scene_box: tuple[float, ...] | None = None
     """Fixed scene box (xmin, ymin, zmin, xmax, ymax, zmax) in the fixed frame; None: bound the first keyframes."""
     max_depth: float = 20.0
@@ -107,28 +110,6 @@ def resolve_device(name: str) -> torch.device:
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {name!r} requested but CUDA is not available; use 'auto' or 'cpu'")
     return dev
-
-
-def resize_frame(frame: Frame, max_width: int) -> Frame:
-    """Downscale a frame (area for RGB, nearest for depth and ids) so that its width is at most ``max_width``."""
-    if frame.width <= max_width:
-        return frame
-    s = max_width / frame.width
-    new_w, new_h = max_width, max(1, int(round(frame.height * s)))
-    from PIL import Image
-
-    rgb = np.asarray(Image.fromarray(frame.rgb).resize((new_w, new_h), Image.BILINEAR))
-    rows = (np.arange(new_h) + 0.5) * frame.height / new_h
-    cols = (np.arange(new_w) + 0.5) * frame.width / new_w
-    ri, ci = rows.astype(int).clip(0, frame.height - 1), cols.astype(int).clip(0, frame.width - 1)
-
-    def nearest(a: np.ndarray | None) -> np.ndarray | None:
-        return None if a is None else np.ascontiguousarray(a[ri][:, ci])
-
-    return dataclasses.replace(
-        frame, rgb=rgb, K=scale_intrinsics(frame.K, new_w / frame.width, new_h / frame.height),
-        depth=nearest(frame.depth), gt_objects=nearest(frame.gt_objects), gt_parts=nearest(frame.gt_parts),
-    )
 
 
 @dataclass
@@ -244,8 +225,8 @@ class Engine:
 
     def add_keyframe(self, frame: Frame) -> KeyframeKnowledge:
         """Run the 2D stage on a keyframe and add it to the training set (and its depth to the surface cloud)."""
-        frame = resize_frame(frame, self.config.train_max_width)
-        knowledge = extract_knowledge(frame, self.backend, self.kb)
+        frame, knowledge = prepare_keyframe(frame, self.backend, self.kb, self.config.knowledge_max_width,
+                                            self.config.train_max_width)
         with self.locked():
             self.store.add(Keyframe(frame, knowledge))
             if frame.depth is not None:

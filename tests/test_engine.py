@@ -235,7 +235,8 @@ def test_resize_frame(small_scene):
     f = frames[0]
     small = resize_frame(f, 40)
     assert small.rgb.shape == (30, 40, 3) and small.depth.shape == (30, 40)
-    assert small.K[0, 0] == pytest.approx(f.K[0, 0] / 2) and small.K[0, 2] == pytest.approx(f.K[0, 2] / 2)
+    # Pixel centres at integers: the image's edges stay put, so cx' = (cx + 0.5) / 2 - 0.5.
+    assert small.K[0, 0] == pytest.approx(f.K[0, 0] / 2) and small.K[0, 2] == pytest.approx((f.K[0, 2] + 0.5) / 2 - 0.5)
     assert set(np.unique(small.gt_objects)) <= set(np.unique(f.gt_objects))  # nearest: no blended ids
     assert resize_frame(f, 80) is f
 

@@ -2,9 +2,9 @@
 
 - :class:`OwlDetectorProposer`: the open-vocabulary detector of :mod:`opennerf_core.export.proposer` (OWLv2 or
   OWL-ViT). One image-graph run per frame; each level scores its own vocabulary against it (object level with no
-  vocabulary = OWLv2's class-agnostic objectness). Score threshold and NMS in numpy.
+  vocabulary = OWLv2's class-agnostic objectness). Score threshold in numpy, NMS through OpenCV.
 - :class:`SamGridProposer`: SAM's automatic point-grid mode (as ``SamAutomaticMaskGenerator``, one crop): a grid of
-  single-point prompts, filtered by predicted IoU and stability, boxes from the masks, numpy NMS. Per point, the
+  single-point prompts, filtered by predicted IoU and stability, boxes from the masks, OpenCV NMS. Per point, the
   largest of SAM's three multimask outputs is the object-level candidate and the two smaller ones part-level.
   It needs no model besides SAM, so it is the fallback when a models directory has no detector.
 
@@ -21,6 +21,8 @@ import numpy as np
 from opennerf_core.backends.base import RegionProposer
 from opennerf_core.backends.manifest import TensorSpec, load_manifest, register_required_signature
 from opennerf_core.backends.onnx_runtime import OnnxModel
+from opennerf_core.imaging import box_area, nms
+from opennerf_core.imaging import box_iou as box_iou  # re-exported: the proposer's tests and users import it here
 from opennerf_core.types import LEVELS, Frame
 
 register_required_signature(
@@ -38,35 +40,6 @@ register_required_signature(
 
 
 # ---------------------------------------------------------------------------------------------------- box helpers
-def box_area(boxes: np.ndarray) -> np.ndarray:
-    """``boxes`` [N, 4] x0, y0, x1, y1 -> [N] areas (0 for degenerate boxes)."""
-    return np.clip(boxes[:, 2] - boxes[:, 0], 0, None) * np.clip(boxes[:, 3] - boxes[:, 1], 0, None)
-
-
-def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pairwise IoU of ``a`` [N, 4] and ``b`` [M, 4] -> [N, M]."""
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.prod(np.clip(rb - lt, 0, None), axis=-1)
-    union = box_area(a)[:, None] + box_area(b)[None, :] - inter
-    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
-
-
-def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
-    """Greedy non-maximum suppression: indices [K] of kept boxes, highest score first (torchvision's ``nms``)."""
-    order = np.argsort(-np.asarray(scores), kind="stable")
-    boxes = np.asarray(boxes, dtype=np.float64)
-    keep = []
-    while len(order):
-        i = order[0]
-        keep.append(i)
-        if len(order) == 1:
-            break
-        rest = order[1:]
-        order = rest[box_iou(boxes[i:i + 1], boxes[rest])[0] <= iou_threshold]
-    return np.array(keep, dtype=np.int64)
-
-
 def masks_to_boxes(masks: np.ndarray) -> np.ndarray:
     """``masks`` [N, H, W] bool -> [N, 4] float32 x0, y0, x1, y1 with x1, y1 exclusive (zeros for empty masks)."""
     out = np.zeros((len(masks), 4), np.float32)

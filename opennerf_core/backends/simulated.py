@@ -39,6 +39,7 @@ from opennerf_core.backends.base import (
     TextEncoder,
     Tracker,
 )
+from opennerf_core.imaging import box_iou
 from opennerf_core.types import LEVELS, Frame, SceneLabels
 
 BACKEND_NAME = "simulated"
@@ -504,19 +505,6 @@ class SimulatedRegionProposer(_Component, RegionProposer):
         return out.astype(np.float32)
 
 
-def _box_iou(boxes: np.ndarray, others: np.ndarray) -> np.ndarray:
-    """``[K, 4]`` x ``[R, 4]`` -> ``[K, R]`` IoU of axis-aligned boxes."""
-    x0 = np.maximum(boxes[:, None, 0], others[None, :, 0])
-    y0 = np.maximum(boxes[:, None, 1], others[None, :, 1])
-    x1 = np.minimum(boxes[:, None, 2], others[None, :, 2])
-    y1 = np.minimum(boxes[:, None, 3], others[None, :, 3])
-    inter = np.clip(x1 - x0, 0, None) * np.clip(y1 - y0, 0, None)
-    area_a = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
-    area_b = (others[:, 2] - others[:, 0]) * (others[:, 3] - others[:, 1])
-    union = area_a[:, None] + area_b[None, :] - inter
-    return np.divide(inter, union, out=np.zeros_like(inter, dtype=np.float64), where=union > 0)
-
-
 def _check_masks(frame_shape: tuple[int, int], masks: np.ndarray, who: str) -> np.ndarray:
     masks = np.asarray(masks)
     if masks.ndim != 3 or masks.shape[1:] != frame_shape:
@@ -541,7 +529,7 @@ class SimulatedMaskGenerator(_Component, MaskGenerator):
         regions = sorted(info.regions.values(), key=lambda r: (-r.area, r.id))
         if not regions or boxes.shape[0] == 0:
             return out
-        iou = _box_iou(boxes, np.asarray([r.box for r in regions], np.float64))  # [K, R]
+        iou = box_iou(boxes, np.asarray([r.box for r in regions], np.float64))  # [K, R]
         best = np.argmax(iou, axis=1)
         for k, (box, j) in enumerate(zip(boxes, best)):
             if iou[k, j] < cfg.min_fit_iou or iou[k, j] <= 0:

@@ -48,7 +48,15 @@ class BagFrameSource:
             fixed_frame=self.topics.fixed_frame,
             # Streams the bag has messages on are waited for from the first image on (they may be logged later).
             expected_streams=tuple(name for name, topic in streams if topic and counts.get(topic, 0) > 0),
+            pose_mode=self._pose_mode(),
+            camera_optional=self.topics.camera_info is None,
         )
+
+    def _pose_mode(self) -> str:
+        """Poses from images: the bag's poses, where it has any, only as a reference ("optional")."""
+        if not self.config.poses_from_images:
+            return "required"
+        return "optional" if self.topics.pose or self.topics.tf else "none"
 
     @property
     def stats(self) -> FrameStats:

@@ -34,6 +34,9 @@ class TopicConfig:
     """Optional std_msgs/String with the SceneLabels JSON."""
     slop_s: float = 0.02
     """Largest stamp difference (seconds) between an image and the samples matched to it."""
+    poses_from_images: bool = False
+    """Poses will come from structure from motion (``--poses colmap``): a bag without a pose topic, /tf or
+    camera_info is fine; when it has them, its poses are read as a reference (metric scale, ATE) only."""
     explicit: frozenset[str] = frozenset()
     """Topic fields (e.g. ``"pose_topic"``) asked for on purpose although equal to their default (a command-line
     option given with the default name). A topic other than its default is always explicit."""
@@ -51,7 +54,8 @@ class ResolvedTopics:
 
     image: str
     image_type: str
-    camera_info: str
+    camera_info: str | None
+    """None: the bag has none (only with ``TopicConfig.poses_from_images``)."""
     pose: str | None
     pose_type: str | None
     tf: list[str]
@@ -64,7 +68,9 @@ class ResolvedTopics:
 
     def roles(self) -> dict[str, str]:
         """topic -> role ("image", "camera_info", "pose", "tf", "depth", "gt objects", "gt parts", "gt labels")."""
-        out = {self.image: "image", self.camera_info: "camera_info"}
+        out = {self.image: "image"}
+        if self.camera_info:
+            out[self.camera_info] = "camera_info"
         if self.pose:
             out[self.pose] = "pose"
         for t in self.tf:
@@ -80,9 +86,12 @@ class ResolvedTopics:
 
     def describe(self) -> str:
         """One line: what replay reads, e.g. "image /camera/image_raw (Image), pose /camera/pose (PoseStamped)"."""
-        parts = [f"image {self.image} ({_short(self.image_type)})", f"camera_info {self.camera_info}"]
+        parts = [f"image {self.image} ({_short(self.image_type)})",
+                 f"camera_info {self.camera_info}" if self.camera_info else "no camera_info"]
         if self.pose:
             parts.append(f"pose {self.pose} ({_short(self.pose_type or '')})")
+        elif not self.tf:
+            parts.append("no pose")
         else:
             parts.append(f"pose from {' + '.join(self.tf)} (fixed frame {self.fixed_frame or 'the tf root'})")
         for label, topic in (("depth", self.depth), ("gt objects", self.objects), ("gt parts", self.parts),
@@ -168,12 +177,15 @@ def resolve_topics(bag_topics: list[TopicInfo], config: TopicConfig | None = Non
         sibling = f"{base}/camera_info"
         if sibling in types:
             camera_info = sibling
+        elif config.poses_from_images:
+            camera_info = None  # structure from motion estimates the intrinsics
         else:
             raise BagError(
                 f"no camera_info: expected a sensor_msgs/CameraInfo topic {config.camera_info_topic} (or {sibling}) "
                 f"for image topic {image}. {listing}"
             )
-    _check_type(types, camera_info, (CAMERA_INFO_TYPE,), "camera_info", bag_topics)
+    if camera_info is not None:
+        _check_type(types, camera_info, (CAMERA_INFO_TYPE,), "camera_info", bag_topics)
 
     pose, pose_type, tf = None, None, []
     if config.pose_topic and config.pose_topic not in types and config.is_explicit("pose_topic"):
@@ -187,7 +199,7 @@ def resolve_topics(bag_topics: list[TopicInfo], config: TopicConfig | None = Non
             if name in types:
                 _check_type(types, name, (TF_TYPE,), "tf", bag_topics)
                 tf.append(name)
-        if "/tf" not in tf and "/tf_static" not in tf:
+        if "/tf" not in tf and "/tf_static" not in tf and not config.poses_from_images:
             wanted = f"{config.pose_topic} (PoseStamped or Odometry) nor " if config.pose_topic else ""
             raise BagError(f"no pose: the bag has neither {wanted}/tf (tf2_msgs/TFMessage). {listing}")
 

@@ -28,6 +28,9 @@ from opennerf_core.types import Frame
 ANNOTATION_KINDS = ("objects", "parts")
 """Ground-truth id image streams (``/opennerf/gt/objects``, ``/opennerf/gt/parts``)."""
 
+UNKNOWN_POSE = np.full((4, 4), np.nan)
+"""The pose of a frame whose pose is not known yet (``pose_mode`` optional / none); frames get a copy."""
+
 def depth_to_metres(depth: np.ndarray) -> np.ndarray:
     """Depth image -> [H, W] float32 metres: uint16 is millimetres (REP 118's 16UC1), floats are already metres."""
     depth = np.asarray(depth)
@@ -137,6 +140,8 @@ class FrameAssembler:
         max_wait_ns: int = 1_000_000_000,
         max_poses: int = 100_000,
         expected_streams: tuple[str, ...] = (),
+        pose_mode: str = "required",
+        camera_optional: bool = False,
     ) -> None:
         if slop_ns < 0 or max_pending < 1 or max_pose_gap_ns < 0 or max_wait_ns < 0:
             raise ValueError(
@@ -157,6 +162,14 @@ class FrameAssembler:
         if unknown:
             raise ValueError(f"expected_streams: {sorted(unknown)} unknown; expected depth, objects or parts")
         self.expected_streams = tuple(expected_streams)
+        if pose_mode not in ("required", "optional", "none"):
+            raise ValueError(f"pose_mode {pose_mode!r}: expected required, optional or none")
+        self.pose_mode = pose_mode
+        """"required": an image without a pose is dropped; "optional": such an image becomes a frame with a NaN
+        pose (poses come later, e.g. from structure from motion, and the stream's poses are a reference); "none":
+        no pose is waited for, every frame has a NaN pose."""
+        self.camera_optional = bool(camera_optional)
+        """No camera_info stream: frames get a NaN ``K`` (intrinsics come later, e.g. from structure from motion)."""
         """Optional streams ("depth", "objects", "parts") an image waits for even before their first message."""
         self._ready: list[Frame] = []  # decided early because the queue overflowed
         self._images: list[_PendingImage] = []  # sorted by stamp
@@ -318,13 +331,15 @@ class FrameAssembler:
         stamp = image.stamp_ns
         at = f"image at {stamp} ns"
         camera = self._camera_for(stamp)
-        if camera is None:
+        if camera is None and not self.camera_optional:
             return ("no camera_info", at) if decided else None
-        pose = self._pose_for(image, decided)
+        pose = UNKNOWN_POSE if self.pose_mode == "none" else self._pose_for(image, decided)
         if pose is None:
             return None
         if isinstance(pose, tuple):
-            return pose
+            if self.pose_mode != "optional":
+                return pose
+            pose = UNKNOWN_POSE
         optional: dict[str, np.ndarray | None] = {}
         for name, series in (("depth", self._depth), *self._annotations.items()):
             if not len(series) and name not in self.expected_streams:
@@ -401,21 +416,22 @@ class FrameAssembler:
             )
 
     def _build(
-        self, image: _PendingImage, camera: CameraModel, pose: np.ndarray, optional: dict[str, np.ndarray | None]
+        self, image: _PendingImage, camera: CameraModel | None, pose: np.ndarray,
+        optional: dict[str, np.ndarray | None],
     ) -> Frame | tuple[str, str]:
         at = f"image at {image.stamp_ns} ns"
         H, W = image.rgb.shape[:2]
-        if (camera.width, camera.height) != (W, H):
+        if camera is not None and (camera.width, camera.height) != (W, H):
             sizes = f"image {W}x{H}, camera_info {camera.width}x{camera.height}"
             return "image size differs from camera_info", f"{at}: {sizes}"
-        if not is_rigid(pose, tol=1e-4):
+        if pose is not UNKNOWN_POSE and not is_rigid(pose, tol=1e-4):
             return "invalid pose", f"{at}: interpolated pose is not rigid"
         for name, arr in optional.items():
             if arr is not None and arr.shape != (H, W):
                 sizes = f"{name} {arr.shape[1]}x{arr.shape[0]}, image {W}x{H}"
                 return f"{name} size differs from the image", f"{at}: {sizes}"
-        rgb, K = image.rgb, camera.K.copy()
-        if camera.needs_rectification:
+        rgb, K = image.rgb, (np.full((3, 3), np.nan) if camera is None else camera.K.copy())
+        if camera is not None and camera.needs_rectification:
             pose = np.asarray(pose) @ camera.raw_T_rectified  # the rectified image's camera is rotated by R
             try:
                 rgb, K = msg_adapters.undistort_image(rgb, camera)

@@ -1,0 +1,66 @@
+"""Conversions between the project's conventions and COLMAP's.
+
+Pixels: the project (ROS / OpenCV, as in ``K``) puts pixel centres at integer coordinates; COLMAP puts them at
+``+0.5`` (the top-left pixel's centre is (0.5, 0.5)). So ``cx_colmap = cx + 0.5``, ``cy_colmap = cy + 0.5`` and a
+COLMAP keypoint ``(u, v)`` is the project's ``(u - 0.5, v - 0.5)``. Focal lengths are the same.
+
+Poses: COLMAP stores ``cam_from_world`` (world-to-camera) of a camera frame with x right, y down, z forward, which is
+the optical frame of REP 103; the project uses camera(optical)-to-world ``pose_c2w``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+COLMAP_PIXEL_OFFSET = 0.5
+"""COLMAP's pixel-centre coordinate minus the project's (OpenCV's)."""
+
+
+def K_to_colmap_params(K: np.ndarray, model: str = "PINHOLE") -> list[float]:
+    """Project ``K`` [3, 3] -> COLMAP camera parameters of ``model`` (PINHOLE: fx, fy, cx, cy; SIMPLE_PINHOLE:
+    f, cx, cy with f the mean of fx and fy), principal point shifted by +0.5."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(f"K: expected a finite [3, 3] pinhole matrix with positive focal lengths, got {K!r}")
+    cx, cy = K[0, 2] + COLMAP_PIXEL_OFFSET, K[1, 2] + COLMAP_PIXEL_OFFSET
+    if model == "PINHOLE":
+        return [float(K[0, 0]), float(K[1, 1]), float(cx), float(cy)]
+    if model == "SIMPLE_PINHOLE":
+        return [float(0.5 * (K[0, 0] + K[1, 1])), float(cx), float(cy)]
+    raise ValueError(f"camera model {model!r}: expected PINHOLE or SIMPLE_PINHOLE (frames are undistorted pinhole)")
+
+
+def colmap_camera_to_K(camera) -> np.ndarray:
+    """A pycolmap ``Camera`` (a pinhole model) -> the project's ``K`` [3, 3] (principal point shifted by -0.5)."""
+    if camera.model_name not in ("PINHOLE", "SIMPLE_PINHOLE"):
+        raise ValueError(
+            f"COLMAP camera {camera.camera_id}: model {camera.model_name}; expected PINHOLE or SIMPLE_PINHOLE "
+            "(undistort the model first, e.g. with `colmap image_undistorter`)"
+        )
+    return np.array(
+        [
+            [camera.focal_length_x, 0.0, camera.principal_point_x - COLMAP_PIXEL_OFFSET],
+            [0.0, camera.focal_length_y, camera.principal_point_y - COLMAP_PIXEL_OFFSET],
+            [0.0, 0.0, 1.0],
+        ]
+    )
+
+
+def cam_from_world_to_c2w(cam_from_world) -> np.ndarray:
+    """A pycolmap ``Rigid3d`` world-to-camera -> [4, 4] camera(optical)-to-world."""
+    w2c = np.eye(4)
+    w2c[:3, :] = np.asarray(cam_from_world.matrix(), dtype=np.float64)
+    return np.linalg.inv(w2c)
+
+
+def c2w_to_cam_from_world(pose_c2w: np.ndarray):
+    """[4, 4] camera(optical)-to-world -> a pycolmap ``Rigid3d`` world-to-camera."""
+    import pycolmap
+
+    w2c = np.linalg.inv(np.asarray(pose_c2w, dtype=np.float64))
+    return pycolmap.Rigid3d(w2c[:3, :])
+
+
+def keypoints_from_colmap(uv_colmap: np.ndarray) -> np.ndarray:
+    """[N, 2] COLMAP image coordinates -> the project's pixel coordinates."""
+    return np.asarray(uv_colmap, dtype=np.float64) - COLMAP_PIXEL_OFFSET

@@ -1,0 +1,168 @@
+"""Structure from motion: poses (and a camera, when none is given) from images alone, with pycolmap."""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from opennerf_core.sfm.conventions import cam_from_world_to_c2w, colmap_camera_to_K
+from opennerf_core.sfm.errors import SfmError, TooFewRegisteredError
+from opennerf_core.sfm.features import ImageInput, _quiet_colmap, extract_features, match_features, prepare_images
+from opennerf_core.sfm.options import SfmOptions
+from opennerf_core.sfm.points import TriangulatedPoints, points_of_reconstruction
+
+
+@dataclass
+class SfmResult:
+    """Poses of the registered images (in the model's arbitrary frame and scale) and the sparse model."""
+
+    names: list[str]
+    """Image name in the model, per input image (input order)."""
+    registered: np.ndarray
+    """[N] bool: the input image is in the model."""
+    poses_c2w: np.ndarray
+    """[N, 4, 4] camera(optical)-to-world per input image; NaN where not registered."""
+    K: np.ndarray
+    """[N, 3, 3] intrinsics per input image (the given ones, or the refined shared camera), project convention."""
+    points: TriangulatedPoints
+    """The model's 3D points with their observations."""
+    model_dir: Path | None
+    """Where the model was written (COLMAP binary: cameras.bin, images.bin, points3D.bin, ...)."""
+    matching: str
+    """"exhaustive" or "sequential+loops" / "sequential"."""
+    timings: dict[str, float] = field(default_factory=dict)
+    """stage (extraction, matching, mapping) -> seconds."""
+    reconstruction: object = None
+    """The pycolmap Reconstruction."""
+
+    @property
+    def dropped(self) -> list[int]:
+        """Input indices of the images that did not register."""
+        return [int(i) for i in np.flatnonzero(~self.registered)]
+
+    def dropped_warning(self) -> str:
+        """One line naming how many and which images did not register ("" when all did)."""
+        if not len(self.dropped):
+            return ""
+        which = ", ".join(self.names[i] for i in self.dropped[:20]) + (" ..." if len(self.dropped) > 20 else "")
+        return (f"{len(self.dropped)} of {len(self.names)} images did not register in the SfM model and are dropped: "
+                f"{which}")
+
+
+def run_sfm(
+    images: Sequence[ImageInput],
+    cameras: np.ndarray | Sequence[np.ndarray] | None = None,
+    options: SfmOptions | None = None,
+    workdir: str | Path | None = None,
+    names: Sequence[str] | None = None,
+    progress: bool = True,
+    model_dir: str | Path | None = None,
+) -> SfmResult:
+    """Incremental structure from motion over ``images`` (arrays [H, W, 3] uint8 RGB, or image paths, in sequence
+    order).
+
+    ``cameras``: None (one shared pinhole camera, focal length refined by the mapper), one K [3, 3] for all images or
+    one per image [N, 3, 3] (held fixed). ``workdir`` keeps the database and the images COLMAP read (a temporary
+    folder when None); the model is written to ``model_dir`` when given. ``names`` are the images' names in the
+    model (default: ``frame_NNNNNN.png`` for arrays, ``NNNNNN_<file name>`` for paths). Images that do not register
+    are marked in
+    :attr:`SfmResult.registered`; fewer than ``options.min_registered`` is a :class:`TooFewRegisteredError`.
+    """
+    import pycolmap
+    from tqdm.auto import tqdm
+
+    options = options or SfmOptions()
+    options.validate()
+    _quiet_colmap()
+    with tempfile.TemporaryDirectory(prefix="opennerf_sfm_") as tmp:
+        work = Path(workdir) if workdir is not None else Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        database = work / "database.db"
+        if database.exists():
+            database.unlink()  # features of another run must not mix in
+        prepared = prepare_images(images, work, names)
+        n = len(prepared.names)
+        if n < options.min_registered:
+            raise TooFewRegisteredError(f"{n} images given; structure from motion needs at least "
+                                        f"{options.min_registered}")
+        extract_features(prepared, database, cameras, options, progress)
+        matching = match_features(prepared, database, options, work, progress)
+
+        fixed = cameras is not None
+        pipeline = pycolmap.IncrementalPipelineOptions()
+        pipeline.num_threads = options.num_threads
+        pipeline.random_seed = options.seed
+        pipeline.extract_colors = True
+        pipeline.ba_refine_focal_length = not fixed
+        pipeline.ba_refine_principal_point = False
+        pipeline.ba_refine_extra_params = False
+        pipeline.mapper.abs_pose_refine_focal_length = not fixed
+        pipeline.mapper.abs_pose_refine_extra_params = False
+        pipeline.min_model_size = options.min_registered
+        pipeline.mapper.init_min_num_inliers = options.init_min_num_inliers
+        pipeline.mapper.abs_pose_min_num_inliers = options.abs_pose_min_num_inliers
+        max_error = options.error_threshold_px(max(max(s) for s in prepared.sizes))
+        pipeline.mapper.init_max_error = max_error
+        pipeline.mapper.abs_pose_max_error = 3.0 * max_error
+        pipeline.mapper.filter_max_reproj_error = max_error
+        pipeline.triangulation.merge_max_reproj_error = max_error
+        pipeline.triangulation.complete_max_reproj_error = max_error
+        pycolmap.set_random_seed(options.seed)
+        t0 = time.monotonic()
+        bar = tqdm(total=n, desc="SfM 3/3 mapping (registered)", unit="image", disable=not progress,
+                   dynamic_ncols=True)
+        sparse = work / "sparse"
+        sparse.mkdir(exist_ok=True)
+        models = pycolmap.incremental_mapping(
+            database, prepared.image_dir, sparse, options=pipeline,
+            initial_image_pair_callback=lambda: bar.update(2), next_image_callback=lambda: bar.update(1),
+        )
+        bar.close()
+        _quiet_colmap()
+        mapping_s = time.monotonic() - t0
+        if not models:
+            raise TooFewRegisteredError(
+                f"structure from motion found no model in {n} images (too few matches: images need overlap and "
+                "texture)")
+        reconstruction = max(models.values(), key=lambda r: r.num_reg_images())
+        result = _result(reconstruction, prepared.names, matching, {**prepared.timings, "mapping": mapping_s})
+        if int(result.registered.sum()) < options.min_registered:
+            raise TooFewRegisteredError(
+                f"only {int(result.registered.sum())} of {n} images registered; structure from motion needs at "
+                f"least {options.min_registered}")
+        if model_dir is not None:
+            result.model_dir = Path(model_dir)
+            result.model_dir.mkdir(parents=True, exist_ok=True)
+            reconstruction.write(result.model_dir)
+        return result
+
+
+def _result(reconstruction, names: list[str], matching: str, timings: dict[str, float]) -> SfmResult:
+    n = len(names)
+    registered = np.zeros(n, dtype=bool)
+    poses = np.full((n, 4, 4), np.nan)
+    Ks = np.full((n, 3, 3), np.nan)
+    by_name = {im.name: im for im in reconstruction.images.values()}
+    for i, name in enumerate(names):
+        image = by_name.get(name)
+        if image is None:
+            continue
+        Ks[i] = colmap_camera_to_K(reconstruction.camera(image.camera_id))
+        if image.has_pose:
+            registered[i] = True
+            poses[i] = cam_from_world_to_c2w(image.cam_from_world())
+    if not registered.any():
+        raise SfmError("the SfM model registered none of the given images")
+    # Images outside the model still get the shared camera (same size), so callers can build frames for them.
+    shared = Ks[registered][0]
+    Ks[np.isnan(Ks[:, 0, 0])] = shared
+    return SfmResult(
+        names=list(names), registered=registered, poses_c2w=poses, K=Ks,
+        points=points_of_reconstruction(reconstruction, names), model_dir=None, matching=matching,
+        timings=timings, reconstruction=reconstruction,
+    )

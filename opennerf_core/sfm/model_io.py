@@ -1,0 +1,66 @@
+"""Reading COLMAP models (``sparse/0``, binary or text) into the project's conventions."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from opennerf_core.sfm.conventions import cam_from_world_to_c2w, colmap_camera_to_K
+from opennerf_core.sfm.errors import SfmError
+
+MODEL_FILES = ("cameras.bin", "images.bin", "points3D.bin")
+MODEL_TEXT_FILES = ("cameras.txt", "images.txt", "points3D.txt")
+
+
+@dataclass
+class ModelImage:
+    """One registered image of a COLMAP model."""
+
+    name: str
+    """The image's name in the model (its path below the model's image folder)."""
+    K: np.ndarray
+    """[3, 3] intrinsics, project pixel convention."""
+    pose_c2w: np.ndarray
+    """[4, 4] camera(optical)-to-world."""
+    size: tuple[int, int]
+    """(width, height) of the camera."""
+
+
+def find_model_dir(path: str | Path) -> Path:
+    """The folder holding a COLMAP model at or below ``path``: ``path`` itself, ``path/colmap``, ``path/sparse/0``
+    or ``path/sparse``; raises SfmError naming what was looked for."""
+    path = Path(path)
+    for candidate in (path, path / "colmap", path / "sparse" / "0", path / "sparse", path / "colmap" / "sparse" / "0"):
+        if all((candidate / f).is_file() for f in MODEL_FILES) or all(
+            (candidate / f).is_file() for f in MODEL_TEXT_FILES
+        ):
+            return candidate
+    raise SfmError(f"{path}: no COLMAP model (expected cameras, images and points3D .bin or .txt in {path}, "
+                   f"{path}/colmap, {path}/sparse/0 or {path}/sparse)")
+
+
+def read_model(path: str | Path):
+    """A pycolmap Reconstruction from the model at or below ``path`` (see :func:`find_model_dir`)."""
+    import pycolmap
+
+    model_dir = find_model_dir(path)
+    try:
+        return pycolmap.Reconstruction(model_dir)
+    except Exception as exc:  # pycolmap raises plain RuntimeErrors for corrupt files
+        raise SfmError(f"{model_dir}: cannot read the COLMAP model ({exc})") from None
+
+
+def registered_images(reconstruction) -> dict[str, ModelImage]:
+    """name -> :class:`ModelImage` for every image of ``reconstruction`` that has a pose."""
+    out = {}
+    for image in reconstruction.images.values():
+        if not image.has_pose:
+            continue
+        camera = reconstruction.camera(image.camera_id)
+        out[image.name] = ModelImage(
+            name=image.name, K=colmap_camera_to_K(camera), pose_c2w=cam_from_world_to_c2w(image.cam_from_world()),
+            size=(int(camera.width), int(camera.height)),
+        )
+    return out

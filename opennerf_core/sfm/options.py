@@ -1,0 +1,74 @@
+"""Options of structure from motion (one dataclass; pycolmap's own option objects are built from it)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class SfmOptions:
+    """How :func:`opennerf_core.sfm.run_sfm` and :func:`triangulate_with_poses` run pycolmap."""
+
+    sfm_max_size: int = 1024
+    """Images are downscaled so that their longer side is at most this many pixels for feature extraction
+    (COLMAP scales the keypoints back, so cameras and points stay in full-resolution pixels)."""
+    max_num_features: int = 8192
+    """SIFT features kept per image."""
+    matching: str = "auto"
+    """"sequential" (video-like sequences: each image with its next ones, plus loop detection), "exhaustive" (every
+    pair) or "auto": exhaustive up to ``exhaustive_max_images`` images, sequential above."""
+    exhaustive_max_images: int = 100
+    """``matching="auto"``: up to this many images every pair is matched; above it, sequential matching."""
+    quadratic_overlap: bool = False
+    """Sequential matching: also match images 2^k apart (COLMAP's default); off because on a camera orbit the images
+    half a turn apart match repeated texture seen from the other side and fold the model."""
+    sequential_overlap: int = 10
+    """Sequential matching: each image is matched with this many following images (and quadratically further)."""
+    loop_detection: bool = True
+    """Sequential matching: also match each ``loop_detection_period``-th image with its most similar images found
+    by a vocabulary tree (built from the sequence's own features when ``vocab_tree_path`` is empty)."""
+    loop_detection_period: int = 10
+    """Sequential matching: every this many images, look for loop closures."""
+    vocab_tree_path: str = ""
+    """A COLMAP vocabulary tree file for loop detection; empty = build one from this sequence's descriptors."""
+    camera_model: str = "SIMPLE_PINHOLE"
+    """Camera model when no intrinsics are given (one shared camera, focal length refined): SIMPLE_PINHOLE or
+    PINHOLE. Frames are pinhole images, so no distortion model is estimated."""
+    init_min_num_inliers: int = 30
+    """Inlier matches the mapper's first image pair needs (COLMAP's default, 100, suits megapixel images; small
+    images such as 200x150 have only ~200 SIFT features each)."""
+    abs_pose_min_num_inliers: int = 15
+    """Inlier 2D-3D matches an image needs to register (COLMAP's default: 30)."""
+    max_error_px: float = 0.0
+    """RANSAC and reprojection-error thresholds (pixels at the matching resolution): two-view verification, the
+    first pair, registration (x3) and point filtering. 0 = automatic: COLMAP's 4 px for 1000-pixel images, scaled
+    with the image size and clamped to [1, 4] (4 px on a 200x150 image lets wrong matches on repeated texture in)."""
+    min_registered: int = 3
+    """Fewer registered frames than this is an error (:class:`TooFewRegisteredError`)."""
+    num_threads: int = -1
+    """Threads of extraction, matching and mapping (-1 = all cores)."""
+    seed: int = 0
+    """Random seed of COLMAP's RANSAC and mapper (repeatable runs)."""
+    extraction_chunk: int = 8
+    """Images per feature-extraction call (the progress bar advances per chunk)."""
+
+    def error_threshold_px(self, max_side: int) -> float:
+        """:attr:`max_error_px`, or its automatic value for images whose longer side is ``max_side`` pixels."""
+        if self.max_error_px > 0:
+            return float(self.max_error_px)
+        return float(min(4.0, max(1.0, 4.0 * min(max_side, self.sfm_max_size) / 1000.0)))
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first field out of range."""
+        if self.sfm_max_size < 64:
+            raise ValueError(f"sfm_max_size must be at least 64 pixels, got {self.sfm_max_size}")
+        if self.max_num_features < 64:
+            raise ValueError(f"max_num_features must be at least 64, got {self.max_num_features}")
+        if self.camera_model not in ("SIMPLE_PINHOLE", "PINHOLE"):
+            raise ValueError(f"camera_model {self.camera_model!r}: expected SIMPLE_PINHOLE or PINHOLE")
+        if self.min_registered < 2:
+            raise ValueError(f"min_registered must be at least 2, got {self.min_registered}")
+        if self.matching not in ("auto", "sequential", "exhaustive"):
+            raise ValueError(f"matching {self.matching!r}: expected auto, sequential or exhaustive")
+        if self.sequential_overlap < 1 or self.loop_detection_period < 1 or self.extraction_chunk < 1:
+            raise ValueError("sequential_overlap, loop_detection_period and extraction_chunk must be at least 1")

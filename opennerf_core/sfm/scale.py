@@ -1,0 +1,60 @@
+"""Metric scale of an SfM model: from sensor depth (robust median ratio) or from a metric trajectory."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from opennerf_core.sfm.alignment import umeyama
+from opennerf_core.sfm.errors import SfmError
+from opennerf_core.sfm.points import TriangulatedPoints
+
+
+def scale_from_depth(
+    tri: TriangulatedPoints,
+    poses_c2w: np.ndarray,
+    depths: Sequence[np.ndarray | None],
+    min_samples: int = 20,
+) -> tuple[float, int]:
+    """Median of sensor depth / model depth over every observed point (the sensor depth at the observed pixel,
+    metres; 0 / NaN invalid). Returns ``(scale, number of ratios)``: model units x scale = metres.
+
+    The median ignores outliers (depth edges, wrong matches); raises SfmError when fewer than ``min_samples``
+    observations have a valid sensor depth."""
+    poses = np.asarray(poses_c2w, dtype=np.float64).reshape(-1, 4, 4)
+    ratios = []
+    for i, (uv, index) in enumerate(tri.observations):
+        depth = depths[i] if i < len(depths) else None
+        if depth is None or not len(index) or not np.all(np.isfinite(poses[i])):
+            continue
+        H, W = depth.shape
+        w2c = np.linalg.inv(poses[i])
+        z = (tri.points[index] @ w2c[:3, :3].T + w2c[:3, 3])[:, 2]
+        u = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, W - 1)
+        v = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, H - 1)
+        d = depth[v, u].astype(np.float64)
+        ok = np.isfinite(d) & (d > 0) & (z > 0)
+        ratios.append(d[ok] / z[ok])
+    r = np.concatenate(ratios) if ratios else np.zeros(0)
+    if len(r) < min_samples:
+        raise SfmError(f"scale from depth: only {len(r)} observed points have a valid sensor depth; expected at "
+                       f"least {min_samples}")
+    return float(np.median(r)), int(len(r))
+
+
+def scale_from_reference(estimate_c2w: np.ndarray, reference_c2w: np.ndarray) -> float:
+    """Scale that maps the model's camera centres onto a metric trajectory of the same frames (odometry, TF): the
+    Umeyama similarity's scale; the ratio of path lengths when the centres lie on a line."""
+    est = np.asarray(estimate_c2w, dtype=np.float64).reshape(-1, 4, 4)[:, :3, 3]
+    ref = np.asarray(reference_c2w, dtype=np.float64).reshape(-1, 4, 4)[:, :3, 3]
+    if len(est) != len(ref) or len(est) < 2:
+        raise SfmError(f"scale from a trajectory: need at least 2 matching poses, got {len(est)} and {len(ref)}")
+    try:
+        return umeyama(est, ref, with_scale=True)[0]
+    except ValueError:
+        path_est = np.linalg.norm(np.diff(est, axis=0), axis=1).sum()
+        path_ref = np.linalg.norm(np.diff(ref, axis=0), axis=1).sum()
+        if path_est <= 0:
+            raise SfmError("scale from a trajectory: the model's cameras do not move") from None
+        return float(path_ref / path_est)

@@ -1,0 +1,88 @@
+"""``opennerf poses SOURCE --out DIR``: camera poses from images alone (structure from motion with pycolmap)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from ros2_opennerf.cli import CliError
+
+
+def add_sfm_arguments(p: argparse.ArgumentParser) -> None:
+    """The structure-from-motion options shared by ``poses`` and ``replay``."""
+    p.add_argument("--sfm-max-size", type=int, default=1024, metavar="PIXELS",
+                   help="downscale images to this longer side for feature extraction and matching (default 1024)")
+    p.add_argument("--sfm-matching", choices=("auto", "sequential", "exhaustive"), default="auto",
+                   help="auto: every pair up to 100 images, else sequential with loop detection (default)")
+
+
+def sfm_options(args: argparse.Namespace):
+    from opennerf_core.sfm import SfmOptions
+
+    options = SfmOptions(sfm_max_size=args.sfm_max_size, matching=args.sfm_matching)
+    try:
+        options.validate()
+    except ValueError as exc:
+        raise CliError(f"--sfm-max-size / --sfm-matching: {exc}") from None
+    return options
+
+
+def add_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("source", help="a bag (.mcap, .db3, rosbag2 folder), a folder of images (directly or in images/, "
+                   "optional depth/), a folder with transforms.json, or a COLMAP model folder")
+    p.add_argument("--out", required=True, help="output folder: trajectory.tum and the model in colmap/")
+    add_sfm_arguments(p)
+    p.add_argument("--image-topic", default="/camera/image_raw", help="bag: Image or CompressedImage topic")
+    p.add_argument("--camera-info-topic", default="/camera/camera_info",
+                   help="bag: CameraInfo topic (optional: without it one shared camera is estimated)")
+    p.add_argument("--depth-topic", default=None, help="bag: depth topic for metric scale (default /camera/depth)")
+    p.add_argument("--max-frames", type=int, default=None, help="use at most this many frames")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    from opennerf_core.sfm import SfmError, trajectory_extent, write_tum
+    from ros2_opennerf.bags import BagError
+    from ros2_opennerf.frames import TopicConfig
+    from ros2_opennerf.sources import SourceError
+    from ros2_opennerf.sources.load import load_frames, posed_by_sfm
+
+    out = Path(args.out)
+    options = sfm_options(args)
+    depth_topic = TopicConfig.depth_topic if args.depth_topic is None else (args.depth_topic or None)
+    topics = TopicConfig(image_topic=args.image_topic, camera_info_topic=args.camera_info_topic,
+                         depth_topic=depth_topic)
+    try:
+        loaded = load_frames(args.source, topics, max_frames=args.max_frames)
+        print(f"poses {args.source}: {len(loaded.frames)} frames ({loaded.kind}), structure from motion with "
+              f"pycolmap (SIFT at <= {options.sfm_max_size} px)", flush=True)
+        posed = posed_by_sfm(loaded, options, workdir=out / "sfm_work", model_dir=out / "colmap",
+                             progress=not args.quiet)
+    except (SfmError, SourceError, BagError, FileNotFoundError) as exc:
+        raise CliError(f"{args.source}: {exc}") from None
+    if posed.warning:
+        print(f"opennerf poses: warning: {posed.warning}", file=sys.stderr, flush=True)
+    frames = posed.frames
+    tum = write_tum(out / "trajectory.tum", [f.stamp_ns * 1e-9 for f in frames], [f.pose_c2w for f in frames])
+    timings = posed.sfm.timings
+    n = len(loaded.frames)
+    per_frame = ", ".join(f"{k} {1000 * v / n:.0f} ms" for k, v in timings.items())
+    print(f"registered {len(frames)} of {n} frames ({posed.sfm.matching} matching, {len(posed.sfm.points)} points); "
+          f"per frame: {per_frame}")
+    print(posed.scale_line())
+    summary = {"source": str(args.source), "frames": n, "registered": len(frames), "dropped": posed.dropped,
+               "matching": posed.sfm.matching, "points": len(posed.sfm.points), "scale_source": posed.scale_source,
+               "scale": posed.scale, "timings_s": {k: round(v, 3) for k, v in timings.items()}}
+    if posed.alignment is not None:
+        a = posed.alignment
+        extent = trajectory_extent([f.pose_c2w for f in loaded.frames])
+        print(f"against the source's own poses ({loaded.poses_from}): ATE {a.ate_rmse:.4f} after Sim(3) alignment "
+              f"({100 * a.ate_rmse / max(extent, 1e-12):.2f}% of the trajectory extent {extent:.3f}), max rotation "
+              f"error {a.rotation_errors_deg.max():.2f} deg, Sim(3) scale {a.scale:.4f}")
+        summary.update(ate_rmse=a.ate_rmse, extent=extent, rotation_error_max_deg=float(a.rotation_errors_deg.max()),
+                       sim3_scale=a.scale)
+    (out / "poses.json").write_text(json.dumps(summary, indent=1) + "\n")
+    print(f"wrote {tum}, {posed.sfm.model_dir}/ (COLMAP binary model), {out / 'poses.json'}")
+    return 0

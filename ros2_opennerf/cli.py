@@ -10,6 +10,7 @@ SUBCOMMANDS = {
     "make-scene": ("ros2_opennerf.commands.make_scene", "render the procedural demo scene into a rosbag2 MCAP"),
     "inspect": ("ros2_opennerf.commands.inspect", "list a bag's topics and what the pipeline can use"),
     "replay": ("ros2_opennerf.commands.replay", "train on a bag and answer queries, with metrics"),
+    "poses": ("ros2_opennerf.commands.poses", "camera poses from images alone (structure from motion, pycolmap)"),
     "query": ("ros2_opennerf.commands.query", "answer queries from a saved checkpoint"),
     "batch": ("ros2_opennerf.commands.batch", "replay many bags on Ray (local or a cluster), resumable"),
     "play": ("ros2_opennerf.commands.play", "publish a bag's topics to drive the live node"),

@@ -19,7 +19,7 @@ RESIZE_KINDS = ("area", "nearest", "linear")
 """How :func:`resize_image` resamples: area averaging (colour, embedding grids), nearest (ids, depth: values are
 never blended) or bilinear."""
 
-_CV_CHANNELS = 128  # cv2's Python binding takes at most this many channels per call
+_CV_CHANNELS = {"nearest": 128, "area": 4, "linear": 4}  # most channels one cv2.resize call takes (binding / C++)
 _NEAREST_DTYPES = (np.uint8, np.int8, np.uint16, np.int16, np.int32, np.float32, np.float64)
 _AREA_DTYPES = (np.uint8, np.uint16, np.int16, np.float32, np.float64)
 
@@ -55,9 +55,10 @@ def resize_image(image: np.ndarray, width: int, height: int, kind: str = "area")
             raise ValueError(f"image: dtype {image.dtype} cannot be resized by {kind}; expected one of {names}")
         flag = cv2.INTER_AREA if kind == "area" else cv2.INTER_LINEAR
     src = np.ascontiguousarray(image)
-    if src.ndim == 3 and src.shape[2] > _CV_CHANNELS:
-        parts = [cv2.resize(np.ascontiguousarray(src[..., c:c + _CV_CHANNELS]), (width, height), interpolation=flag)
-                 for c in range(0, src.shape[2], _CV_CHANNELS)]
+    step = _CV_CHANNELS[kind]
+    if src.ndim == 3 and src.shape[2] > step:
+        parts = [cv2.resize(np.ascontiguousarray(src[..., c:c + step]), (width, height), interpolation=flag)
+                 for c in range(0, src.shape[2], step)]
         return np.concatenate([p.reshape(height, width, -1) for p in parts], axis=2)
     out = cv2.resize(src, (width, height), interpolation=flag)
     return out.reshape((height, width) + image.shape[2:])  # cv2 drops a trailing channel axis of 1

@@ -258,3 +258,83 @@ def test_scene_integration_shares_rows_across_views_and_its_absence_does_not(sma
         checked += 1
     assert checked >= 3
     assert kb2.tracked_objects() > kb.tracked_objects()
+
+
+# --- knowledge at camera resolution ---
+
+def recording(backend):
+    """Wrap the proposer so the test sees the frame sizes the 2D stage ran on."""
+    seen = []
+    propose = backend.proposer.propose
+
+    def spy(frame, level):
+        seen.append((frame.width, frame.height))
+        return propose(frame, level)
+
+    backend.proposer.propose = spy
+    return seen
+
+
+@pytest.mark.parametrize("knowledge_max_width", [80, 60])
+def test_prepare_keyframe_runs_the_2d_stage_at_camera_resolution(small_scene, knowledge_max_width):
+    from opennerf_core.imaging import resize_frame, resize_image
+    from opennerf_core.knowledge import prepare_keyframe
+
+    frames, labels = small_scene
+    backend = make_fast_backend(labels, clean=True)
+    seen = recording(backend)
+    kb = KnowledgeBase(KnowledgeConfig())
+    f = frames[2]  # 80x60
+    train, kn = prepare_keyframe(f, backend, kb, knowledge_max_width=knowledge_max_width, train_max_width=40)
+    assert set(seen) == {(knowledge_max_width, knowledge_max_width * 3 // 4)}  # 2D stage: camera res (or the cap)
+    expected = resize_frame(f, 40)
+    np.testing.assert_array_equal(train.rgb, expected.rgb)
+    np.testing.assert_array_equal(train.K, expected.K)
+    assert all(r.shape == (30, 40) and r.dtype == np.int32 for r in kn.rows.values())
+    assert kn.background.shape[:2] == backend.pixel_features.grid_shape(30, 40)
+    assert kn.background.dtype == np.float16
+    norms = np.linalg.norm(kn.background.astype(np.float32), axis=-1)
+    np.testing.assert_allclose(norms[norms > 0], 1.0, atol=2e-3)
+    # Resampled ids stay ids: each object's training pixels point at its (clean-tracker) row.
+    checked = 0
+    for oid in np.unique(train.gt_objects):
+        px = interior(train.gt_objects == oid)
+        if oid == 0 or px.sum() < 15:
+            continue
+        rows, counts = np.unique(kn.rows["object"][px], return_counts=True)
+        assert rows[np.argmax(counts)] == kb.row_for("object", int(oid))
+        checked += 1
+    assert checked >= 3
+    # The maps are the knowledge-resolution maps, nearest-resampled.
+    seen_frame = resize_frame(f, knowledge_max_width)
+    kb2 = KnowledgeBase(KnowledgeConfig())
+    full = extract_knowledge(seen_frame, make_fast_backend(labels, clean=True), kb2)
+    np.testing.assert_array_equal(kn.rows["object"], resize_image(full.rows["object"], 40, 30, "nearest"))
+
+
+def test_prepare_keyframe_keeps_a_frame_narrower_than_both_widths(small_scene):
+    from opennerf_core.knowledge import prepare_keyframe
+
+    frames, labels = small_scene
+    backend = make_fast_backend(labels, clean=True)
+    f = frames[0]
+    train, kn = prepare_keyframe(f, backend, KnowledgeBase(KnowledgeConfig()), 640, 320)
+    assert train is f and kn.rows["object"].shape == (60, 80)
+    with pytest.raises(ValueError, match="knowledge_max_width"):
+        prepare_keyframe(f, backend, KnowledgeBase(KnowledgeConfig()), 0, 320)
+
+
+def test_engine_add_keyframe_uses_knowledge_max_width(small_scene):
+    from conftest import tiny_field_config
+
+    from opennerf_core.engine import Engine, EngineConfig
+
+    frames, labels = small_scene
+    backend = make_fast_backend(labels)
+    seen = recording(backend)
+    engine = Engine(EngineConfig(field=tiny_field_config(), device="cpu", train_max_width=40,
+                                 knowledge_max_width=80), backend=backend)
+    engine.set_labels(labels)
+    kn = engine.add_keyframe(frames[1])
+    assert set(seen) == {(80, 60)}
+    assert engine.store.keyframes[0].frame.width == 40 and kn.rows["object"].shape == (30, 40)

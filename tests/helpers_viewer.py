@@ -30,6 +30,6 @@ def small_checkpoint_engine(small_scene, directory: Path):
     """:func:`small_engine` saved with ``Engine.save_checkpoint`` and loaded back with ``Engine.load_checkpoint``."""
     from opennerf_core.engine import Engine
 
-    path = Path(directory) / "checkpoint.pt"
+    path = Path(directory) / "checkpoint.safetensors"
     small_engine(small_scene).save_checkpoint(str(path))
     return Engine.load_checkpoint(str(path), backend=make_fast_backend(small_scene[1])), path

@@ -52,13 +52,22 @@ def test_an_answer_highlights_its_points_by_relevancy_with_its_box_and_label(app
 def test_queries_stack_in_their_own_colours_and_are_removed_again(app):
     app._jobs.put(("clear",))
     first = app.ask("table", "object", 0.0)
-    second = app.ask("floor", "auto", 0.0)
+    second = app.ask("book", "auto", 0.0)
     assert first.color != second.color
     assert set(app.shown) >= {first.answer_id, second.answer_id}
     app._remove(first.answer_id)
     assert first.answer_id not in app.shown and second.answer_id in app.shown
     names = {h.name for h in second.handles}
     assert f"/answers/{second.answer_id}/points" in names
+
+
+def test_not_found_shows_its_score_and_no_points_or_box(app):
+    expected = app.source.engine.query("spaceship", render_image=False)
+    assert not expected.found  # the tiny field's hash embedding of this text matches nothing
+    shown = app.ask("spaceship", "auto", 0.0)
+    assert [h.name for h in shown.handles] == [f"/answers/{shown.answer_id}/label"]
+    assert shown.handles[0].text == f"spaceship: not found (score {expected.score:.2f})"
+    assert "not found" in app.status.content
 
 
 def test_a_refused_query_is_shown_and_draws_nothing(app):

@@ -234,8 +234,10 @@ class ViewerApp:
         radius = float(np.percentile(np.linalg.norm(state.points - center, axis=1), 90)) or 1.0
         self._scale = radius
         direction = np.array([1.0, -1.0, 0.8])
-        if views:
-            direction = np.asarray(views[0].c2w[:3, 3], np.float64) - center
+        if views:  # the first keyframe's side of the map, turned 40 degrees so that its frustum is not in the way
+            d = np.asarray(views[0].c2w[:3, 3], np.float64) - center
+            c, s = math.cos(math.radians(40)), math.sin(math.radians(40))
+            direction = np.array([c * d[0] - s * d[1], s * d[0] + c * d[1], max(d[2], 0.5 * np.linalg.norm(d[:2]))])
         direction /= max(np.linalg.norm(direction), 1e-9)
         self.server.initial_camera.look_at = center
         self.server.initial_camera.position = center + direction * 2.6 * radius

@@ -135,3 +135,43 @@ def test_onnx_backend_on_exported_clip_and_mobile_sam(exported, tmp_path, capsys
     assert backend.pixel_features.extract(frame).shape == (2, 3, 32)
     assert backend.text_encoder.encode_text(["a mug"]).shape == (1, 32)
     assert backend.proposer.propose(frame, "object").shape[1] == 4
+
+
+def test_check_lists_the_file_and_the_expected_and_actual_sha256(exported, tmp_path, capsys):
+    from opennerf_core.backends.manifest import sha256_file
+
+    models = _copy(exported, tmp_path / "m")
+    expected = json.loads((models / "manifest.json").read_text())["models"]["clip_text"]["sha256"]
+    data = bytearray((models / "clip_text.onnx").read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one flipped byte inside the weights
+    (models / "clip_text.onnx").write_bytes(bytes(data))
+    actual = sha256_file(models / "clip_text.onnx")
+    assert main(["models", "check", str(models)]) == 2
+    out = capsys.readouterr().out
+    assert f"{models / 'clip_text.onnx'}: sha256 differs from the manifest (expected {expected}, actual {actual}" in out
+
+
+def test_sessions_are_created_only_after_the_checksum_matches(exported, tmp_path, monkeypatch):
+    """Every onnxruntime session of a models directory goes through create_session, which checks the manifest's
+    sha256 first: a changed file is refused by name and onnxruntime never sees it."""
+    import onnxruntime
+
+    from opennerf_core.backends.manifest import ModelChecksumError, verify_checksums
+    from opennerf_core.backends.manifest import load_manifest as load
+    from opennerf_core.backends.onnx_clip import ClipTextEncoder
+
+    models = _copy(exported, tmp_path / "m")
+    sessions = []
+    real = onnxruntime.InferenceSession
+    monkeypatch.setattr(onnxruntime, "InferenceSession", lambda *a, **k: sessions.append(a[0]) or real(*a, **k))
+    assert ClipTextEncoder(load(models)).encode_text(["a mug"]).shape == (1, 32)  # intact: loads
+    assert sessions == [str(models / "clip_text.onnx")]
+    with open(models / "clip_text.onnx", "ab") as fh:
+        fh.write(b"\0")
+    sessions.clear()
+    with pytest.raises(ModelChecksumError, match=r"not loading clip_text.onnx: .*clip_text.onnx: sha256 differs "
+                                                 r"from the manifest \(expected [0-9a-f]{64}, actual [0-9a-f]{64}"):
+        ClipTextEncoder(load(models)).encode_text(["a mug"])
+    assert sessions == []
+    with pytest.raises(ModelChecksumError, match="1 file"):
+        verify_checksums(load(models))  # what make_backend("onnx") checks before it builds anything

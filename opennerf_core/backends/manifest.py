@@ -37,6 +37,11 @@ class ModelDirError(ValueError):
     """A models directory, its manifest or one of its files is missing or wrong; the message names which."""
 
 
+class ModelChecksumError(ModelDirError):
+    """Files of a models directory differ from the manifest's sha256 (or are missing); the message lists each file
+    with the expected and the actual checksum."""
+
+
 @dataclass(frozen=True)
 class TensorSpec:
     """Name, shape and element type of one model input or output."""
@@ -245,6 +250,66 @@ def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
     return digest.hexdigest()
 
 
+_HASHED: dict[tuple[str, int, int, int], str] = {}
+"""sha256 of files hashed in this process, by (path, inode, size, mtime): a backend built twice hashes once."""
+
+
+def sha256_file_cached(path: Path) -> str:
+    """:func:`sha256_file`, remembered while the file's inode, size and modification time stay the same."""
+    st = Path(path).stat()
+    key = (str(Path(path).resolve()), st.st_ino, st.st_size, st.st_mtime_ns)
+    digest = _HASHED.get(key)
+    if digest is None:
+        digest = _HASHED[key] = sha256_file(Path(path))
+    return digest
+
+
+def checksum_problem(path: Path, expected: str, what: str) -> str | None:
+    """None when ``path`` exists and hashes to ``expected`` (an empty ``expected``: no checksum recorded), else a
+    line naming the file, the expected and the actual sha256."""
+    if not path.is_file():
+        return f"{path}: {what} file missing"
+    if not expected:
+        return None
+    actual = sha256_file_cached(path)
+    if actual != expected:
+        return (f"{path}: sha256 differs from the manifest (expected {expected}, actual {actual}; the file changed "
+                "or is truncated: export it again)")
+    return None
+
+
+def verify_model_file(path: str | Path) -> None:
+    """Before a session is created for ``path``: when the ``manifest.json`` beside it lists the file (as a model or
+    as a model's external data), check it and that model's other files against their sha256. Raises
+    :class:`ModelChecksumError`; a file no manifest lists is not checked (an ONNX file used on its own)."""
+    path = Path(path)
+    if not (path.parent / MANIFEST_NAME).is_file():
+        return
+    manifest = load_manifest(path.parent)
+    for key, entry in sorted(manifest.models.items()):
+        if path.name == entry.file or path.name in entry.data_files:
+            checks = [(manifest.path(entry.file), entry.sha256, f"model {key!r}")]
+            checks += [(manifest.path(n), d, f"external data of {entry.file}") for n, d in entry.data_files.items()]
+            problems = [p for p in (checksum_problem(f, digest, what) for f, digest, what in checks) if p]
+            if problems:
+                raise ModelChecksumError(f"{manifest.root}: not loading {path.name}: " + "; ".join(problems))
+
+
+def verify_checksums(manifest: Manifest) -> None:
+    """Check every model file, external data file and asset of ``manifest`` against its sha256 before anything is
+    loaded from them (the onnx backend calls this before it creates a session). Raises
+    :class:`ModelChecksumError` listing every mismatch."""
+    checks = []
+    for key, entry in sorted(manifest.models.items()):
+        checks.append((manifest.path(entry.file), entry.sha256, f"model {key!r}"))
+        checks += [(manifest.path(n), d, f"external data of {entry.file}") for n, d in sorted(entry.data_files.items())]
+    checks += [(manifest.path(n), d, "asset") for n, d in sorted(manifest.assets.items())]
+    problems = [p for p in (checksum_problem(path, digest, what) for path, digest, what in checks) if p]
+    if problems:
+        raise ModelChecksumError(f"{manifest.root}: {len(problems)} file(s) do not match {MANIFEST_NAME}: "
+                                 + "; ".join(problems))
+
+
 def read_onnx_signature(path: Path) -> tuple[list[TensorSpec], list[TensorSpec], list[str]]:
     """``(inputs, outputs, external data files)`` of an ONNX file, without loading its weights.
 
@@ -435,11 +500,8 @@ def _import_signature_modules() -> None:
 
 
 def _check_file(path: Path, digest: str, verify: bool, what: str) -> list[str]:
-    if not path.is_file():
-        return [f"{path}: {what} file missing"]
-    if verify and digest and sha256_file(path) != digest:
-        return [f"{path}: sha256 differs from the manifest (file changed or truncated; export it again)"]
-    return []
+    problem = checksum_problem(path, digest if verify else "", what)
+    return [problem] if problem else []
 
 
 def _check_entry(manifest: Manifest, entry: ModelEntry, verify: bool, report: CheckReport) -> list[str]:

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from opennerf_core.backends.base import Backend2D, Tracker
-from opennerf_core.backends.manifest import MANIFEST_NAME, load_manifest
+from opennerf_core.backends.manifest import MANIFEST_NAME, load_manifest, verify_checksums
 from opennerf_core.backends.onnx_clip import ClipDenseFeatures, ClipImageEncoder, ClipTextEncoder
 
 BACKEND_NAME = "onnx"
@@ -60,6 +60,7 @@ def make_onnx_backend(
             f"{manifest.path(MANIFEST_NAME)}: the onnx backend needs {', '.join(missing)}; export them with "
             "`opennerf models export --out DIR --clip ViT-B-32-quickgelu:laion400m_e32 --sam vit_h --checkpoint FILE`"
         )
+    verify_checksums(manifest)  # before any session: a changed or truncated file is refused, by name
     from opennerf_core.backends.onnx_proposer import make_region_proposer
     from opennerf_core.backends.onnx_sam import SamOnnxConfig
 

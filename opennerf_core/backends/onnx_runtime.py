@@ -20,6 +20,7 @@ from opennerf_core.backends.manifest import (
     TensorSpec,
     compare_specs,
     describe_specs,
+    verify_model_file,
 )
 
 PROVIDERS_ENV = "OPENNERF_ORT_PROVIDERS"
@@ -65,6 +66,7 @@ def create_session(path: str | Path, providers: list[str] | None = None, intra_o
     path = Path(path)
     if not path.is_file():
         raise ModelDirError(f"{path}: model file not found (export it with `opennerf models export`)")
+    verify_model_file(path)  # the manifest's sha256 first: a changed or truncated file never reaches onnxruntime
     options = ort.SessionOptions()
     options.log_severity_level = 3  # errors only: ORT warns about every unused initializer otherwise
     if intra_op_threads:

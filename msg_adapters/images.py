@@ -1,7 +1,8 @@
 """sensor_msgs/Image and CompressedImage <-> numpy (duck-typed: rclpy and mcap-decoded messages alike).
 
 Raw images honour ``step`` (row padding) and ``is_bigendian``; writers always produce little-endian, unpadded
-rows. Compressed images go through Pillow (jpeg, png).
+rows. Compressed images (jpeg, png) are decoded by OpenCV (faster than Pillow, bench/bench_decode.py) and encoded by
+Pillow.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ RGB_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16")
 """Encodings ``image_to_rgb`` turns into colour (depth encodings 16UC1 / 32FC1 are refused on purpose)."""
 
 COMPRESSED_FORMATS = ("jpeg", "png")
-"""CompressedImage formats read and written through Pillow."""
+"""CompressedImage formats read (OpenCV) and written (Pillow)."""
 
 
 def _data_bytes(data: Any) -> np.ndarray:
@@ -120,22 +121,26 @@ def _format_of(fmt: str) -> str:
 
 
 def compressed_to_numpy(msg: Any) -> np.ndarray:
-    """sensor_msgs/CompressedImage -> [H, W, 3] uint8 RGB, or [H, W] uint8/uint16 for grayscale images."""
-    from PIL import Image as PILImage
+    """sensor_msgs/CompressedImage -> [H, W, 3] uint8 RGB, or [H, W] uint8/uint16 for grayscale images.
+
+    Decoded by ``cv2.imdecode`` (3-17x faster than Pillow on 640x480 frames, the same pixels: bench/bench_decode.py);
+    alpha is dropped and 16-bit colour keeps its top byte (as cv_bridge does).
+    """
+    import cv2
 
     fmt = _format_of(msg.format)
-    try:
-        with PILImage.open(io.BytesIO(_data_bytes(msg.data).tobytes())) as img:
-            img.load()
-            mode = img.mode
-            if mode in ("L", "I;16", "I;16B", "I;16L"):
-                out = np.asarray(img)
-                return out.astype(np.uint16) if mode.startswith("I;16") else out.copy()
-            if mode == "I":  # Pillow opens some 16-bit PNGs as 32-bit ints
-                return np.asarray(img).astype(np.uint16)
-            return np.asarray(img.convert("RGB")).copy()
-    except (OSError, SyntaxError, ValueError) as exc:
-        raise ValueError(f"CompressedImage data (format {msg.format!r}): cannot decode as {fmt} ({exc})") from None
+    data = _data_bytes(msg.data)
+    out = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if out is None:
+        raise ValueError(f"CompressedImage data (format {msg.format!r}): cannot decode as {fmt} "
+                         f"({data.size} bytes that OpenCV does not read as an image)")
+    if out.ndim == 3 and out.shape[2] == 1:
+        out = out[:, :, 0]
+    if out.ndim == 2:
+        return out if out.dtype in (np.uint8, np.uint16) else out.astype(np.uint16)
+    if out.dtype == np.uint16:
+        out = (out >> 8).astype(np.uint8)
+    return cv2.cvtColor(out, cv2.COLOR_BGRA2RGB if out.shape[2] == 4 else cv2.COLOR_BGR2RGB)
 
 
 def numpy_to_compressed_dict(

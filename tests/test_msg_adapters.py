@@ -157,6 +157,31 @@ def test_jpeg_is_close_and_accepts_image_transport_format():
     assert out.shape == gray.shape + (3,) and np.abs(out[:, :, 1].astype(int) - gray).mean() < 3.0
 
 
+def test_opencv_decoding_matches_pillow_for_other_png_modes():
+    """RGBA, palette, grey + alpha and 16-bit colour PNGs (written by Pillow) decode as Pillow reads them."""
+    from PIL import Image
+
+    rgba = RNG.integers(0, 256, size=(9, 11, 4), dtype=np.uint8)
+    images = {
+        "RGBA": Image.fromarray(rgba, "RGBA"),
+        "P": Image.fromarray(rgba[..., :3]).quantize(16),
+        "LA": Image.fromarray(rgba[..., :2], "LA"),
+    }
+    for mode, img in images.items():
+        buf = io.BytesIO()
+        img.save(buf, format="PNG")
+        msg = via_mcap("sensor_msgs/msg/CompressedImage", {"header": ma.header_dict(), "format": "png",
+                                                          "data": buf.getvalue()})
+        np.testing.assert_array_equal(ma.compressed_to_numpy(msg), np.asarray(img.convert("RGB")), err_msg=mode)
+    import cv2  # Pillow cannot write 16-bit colour; OpenCV can (BGR order in the file's writer)
+
+    rgb16 = RNG.integers(0, 65536, size=(5, 6, 3)).astype(np.uint16)
+    ok, png16 = cv2.imencode(".png", rgb16[..., ::-1])
+    msg = via_mcap("sensor_msgs/msg/CompressedImage", {"header": ma.header_dict(), "format": "png",
+                                                      "data": png16.tobytes()})
+    np.testing.assert_array_equal(ma.compressed_to_numpy(msg), (rgb16 >> 8).astype(np.uint8))
+
+
 def test_compressed_errors():
     d = ma.numpy_to_compressed_dict(smooth_rgb(), "png")
     with pytest.raises(UnsupportedEncodingError, match="'tiff'.*jpeg, png"):

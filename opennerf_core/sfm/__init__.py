@@ -39,6 +39,7 @@ _EXPORTS = {
     "pose_frames_with_sfm": "pose_frames",
     "pose_frames_from_model": "pose_frames",
     "level_rotation": "alignment",
+    "relative_rotation_errors_deg": "alignment",
     "read_model": "model_io",
     "registered_images": "model_io",
     "read_tum": "tum",

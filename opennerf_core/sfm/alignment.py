@@ -103,3 +103,15 @@ def level_rotation(poses_c2w: np.ndarray) -> np.ndarray:
     k = axis / s
     Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
     return np.eye(3) + s * Kx + (1 - c) * Kx @ Kx  # Rodrigues
+
+
+def relative_rotation_errors_deg(estimate_c2w: np.ndarray, reference_c2w: np.ndarray) -> np.ndarray:
+    """[N-1] angle between the estimated and the reference rotation of each camera relative to the one before it,
+    degrees: free of the alignment, whose rotation a short arc of camera centres determines poorly."""
+    est = np.asarray(estimate_c2w, dtype=np.float64).reshape(-1, 4, 4)[:, :3, :3]
+    ref = np.asarray(reference_c2w, dtype=np.float64).reshape(-1, 4, 4)[:, :3, :3]
+    rel_est = np.einsum("nji,njk->nik", est[:-1], est[1:])
+    rel_ref = np.einsum("nji,njk->nik", ref[:-1], ref[1:])
+    diff = np.einsum("nji,njk->nik", rel_ref, rel_est)
+    cos = np.clip((np.trace(diff, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    return np.degrees(np.arccos(cos))

@@ -1,0 +1,156 @@
+"""Structure from motion and triangulation with pycolmap on a small generated sequence (the textured procedural
+scene, 200x150, a 60-degree arc of its orbit), `opennerf poses` end to end, and each failure as a named CLI error.
+Quality numbers at full size are in bench/bench_sfm.py."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from opennerf_core.scenes import SceneConfig, build_scene, generate_frames, signed_distance
+from opennerf_core.sfm import (
+    SfmOptions,
+    TooFewRegisteredError,
+    align_trajectory,
+    read_tum,
+    relative_rotation_errors_deg,
+    run_sfm,
+    sparse_depth_maps,
+    trajectory_extent,
+    triangulate_with_poses,
+)
+from opennerf_core.sfm.model_io import read_model, registered_images
+from ros2_opennerf.cli import main
+from tests.helpers_bags import McapBag
+
+pycolmap = pytest.importorskip("pycolmap")
+
+N_FRAMES = 12
+"""Frames 0..11 of the demo's 72-frame orbit: 5 degrees apart."""
+
+
+@pytest.fixture(scope="module")
+def frames():
+    config = SceneConfig(num_frames=72)
+    return [f for f, _ in zip(generate_frames(config)[0], range(N_FRAMES), strict=False)]
+
+
+def _true_poses(frames):
+    return np.stack([f.pose_c2w for f in frames])
+
+
+def test_generated_sequence_registers_every_frame_with_small_ate(frames, tmp_path):
+    result = run_sfm([f.rgb for f in frames], frames[0].K, SfmOptions(), workdir=tmp_path, progress=False)
+    assert result.registered.all(), result.dropped_warning()
+    alignment = align_trajectory(result.poses_c2w, _true_poses(frames))
+    extent = trajectory_extent(_true_poses(frames))
+    assert alignment.ate_rmse < 0.02 * extent, (alignment.ate_rmse, extent)
+    assert relative_rotation_errors_deg(result.poses_c2w, _true_poses(frames)).max() < 2.0  # 5 degrees apart
+    np.testing.assert_allclose(result.K, np.broadcast_to(frames[0].K, result.K.shape))  # given K is held fixed
+    assert len(result.points) > 100 and result.points.errors.mean() < 2.0
+    assert set(result.timings) == {"extraction", "matching", "mapping"}
+
+
+def test_shared_camera_is_estimated_without_intrinsics(frames, tmp_path):
+    result = run_sfm([f.rgb for f in frames], None, SfmOptions(), workdir=tmp_path, progress=False)
+    assert result.registered.all(), result.dropped_warning()
+    alignment = align_trajectory(result.poses_c2w, _true_poses(frames))
+    assert alignment.ate_rmse < 0.03 * trajectory_extent(_true_poses(frames))
+    # A 55-degree arc of 200x150 images constrains the focal length weakly (bench/bench_sfm.py measures it): only
+    # check that it was refined from COLMAP's initial 1.2 x 200 px towards the true 173 px.
+    assert abs(result.K[0, 0, 0] - frames[0].K[0, 0]) < abs(240.0 - frames[0].K[0, 0])
+    np.testing.assert_allclose(result.K[0, :2, 2], frames[0].K[:2, 2])  # the principal point stays at the centre
+
+
+def test_triangulated_points_lie_on_the_scene_surface(frames, tmp_path):
+    keyframes = frames[::2]
+    Ks = np.stack([f.K for f in keyframes])
+    poses = _true_poses(keyframes)
+    tri = triangulate_with_poses([f.rgb for f in keyframes], Ks, poses, workdir=tmp_path)
+    assert len(tri) > 40 and len(tri.observations) == len(keyframes)
+    scene = build_scene(0)
+    distance = np.min([np.abs(signed_distance(scene, gid, tri.points)) for gid in scene.labels.objects], axis=0)
+    assert np.median(distance) < 0.02, np.median(distance)  # metres, at 1.1-1.9 m from the cameras
+    assert np.mean(distance < 0.05) > 0.8
+    # Against the rendered depth: the sparse depth maps agree where a point lands.
+    maps = sparse_depth_maps(tri, Ks, poses, [(f.width, f.height) for f in keyframes])
+    rel = []
+    for (depth, weight), frame in zip(maps, keyframes, strict=True):
+        ok = np.isfinite(depth) & (frame.depth > 0)
+        assert np.all(weight[ok] > 0) and np.all(weight[~np.isfinite(depth)] == 0)
+        rel.append(np.abs(depth[ok] - frame.depth[ok]) / frame.depth[ok])
+    rel = np.concatenate(rel)
+    assert len(rel) > 40 and np.median(rel) < 0.05
+
+
+def _write_folder(frames, root, depth=True):
+    (root / "images").mkdir(parents=True)
+    if depth:
+        (root / "depth").mkdir()
+    for i, f in enumerate(frames):
+        Image.fromarray(f.rgb).save(root / "images" / f"img_{i:03d}.png")
+        if depth:
+            Image.fromarray(np.round(f.depth * 1000).astype(np.uint16)).save(root / "depth" / f"img_{i:03d}.png")
+    return root
+
+
+def test_poses_command_on_an_image_folder_writes_tum_and_model_in_metric_scale(frames, tmp_path, capsys):
+    folder = _write_folder(frames, tmp_path / "scene")
+    out = tmp_path / "out"
+    assert main(["poses", str(folder), "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "registered 12 of 12 frames" in printed and "metric scale from sensor depth" in printed
+    stamps, poses = read_tum(out / "trajectory.tum")
+    np.testing.assert_allclose(stamps, np.arange(N_FRAMES))  # image folders: the position in sorted order
+    alignment = align_trajectory(poses, _true_poses(frames))
+    assert abs(alignment.scale - 1.0) < 0.03  # metric already: the depth scale
+    assert alignment.ate_rmse < 0.02 * trajectory_extent(_true_poses(frames))
+    model = registered_images(read_model(out / "colmap"))
+    assert sorted(model) == [f"img_{i:03d}.png" for i in range(N_FRAMES)]
+    np.testing.assert_allclose(model["img_003.png"].pose_c2w, poses[3], atol=1e-6)
+    np.testing.assert_allclose(model["img_003.png"].K[:2, 2], frames[0].K[:2, 2])  # shared camera, centred
+
+    # --poses colmap:DIR reuses the model; replay then refuses the folder on the simulated backend (no annotations).
+    code = main(["replay", str(folder), "--poses", f"colmap:{out}", "--out", str(tmp_path / "run"), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "error:" in err and str(folder) in err
+
+
+def test_bag_without_poses_or_camera_info_gets_poses_from_images(frames, tmp_path, capsys):
+    bag = tmp_path / "rgb_only.mcap"
+    with McapBag(bag) as b:
+        for i, f in enumerate(frames):
+            b.image("/camera/image_raw", 1_000_000_000 + i * 100_000_000, f.rgb)
+    out = tmp_path / "out"
+    assert main(["poses", str(bag), "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "registered 12 of 12 frames" in printed and "scale is arbitrary" in printed
+    stamps, poses = read_tum(out / "trajectory.tum")
+    np.testing.assert_allclose(stamps, 1.0 + 0.1 * np.arange(N_FRAMES), atol=1e-6)  # the images' header stamps
+    alignment = align_trajectory(poses, _true_poses(frames))
+    assert alignment.ate_rmse < 0.02 * trajectory_extent(_true_poses(frames))
+
+
+def test_failures_are_named_cli_errors(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    assert main(["poses", str(tmp_path / "empty"), "--out", str(tmp_path / "o1")]) == 2
+    assert "no images" in capsys.readouterr().err
+    noise = tmp_path / "noise"
+    noise.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(4):  # unrelated noise images: nothing can register
+        Image.fromarray(rng.integers(0, 255, (96, 128, 3), dtype=np.uint8)).save(noise / f"{i}.png")
+    assert main(["poses", str(noise), "--out", str(tmp_path / "o2"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "structure from motion" in err and str(noise) in err
+    assert main(["poses", str(noise), "--out", str(tmp_path / "o3"), "--max-frames", "2", "--quiet"]) == 2
+    assert "at least 3" in capsys.readouterr().err
+    assert main(["replay", str(noise), "--out", str(tmp_path / "o4"), "--quiet"]) == 2
+    assert "without poses or intrinsics; run with --poses colmap" in capsys.readouterr().err
+    assert main(["replay", str(noise), "--poses", "slam", "--out", str(tmp_path / "o5")]) == 2
+    assert "expected topic, colmap or colmap:DIR" in capsys.readouterr().err
+    assert main(["replay", str(noise), "--poses", f"colmap:{tmp_path / 'nothing'}", "--out", str(tmp_path)]) == 2
+    assert "no COLMAP model" in capsys.readouterr().err
+    with pytest.raises(TooFewRegisteredError):
+        run_sfm([np.zeros((64, 64, 3), np.uint8)] * 3, None, progress=False)

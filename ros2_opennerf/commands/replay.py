@@ -12,7 +12,8 @@ from ros2_opennerf.cli import CliError
 
 
 def add_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("bag", help="an .mcap or .db3 file, or a rosbag2 directory (metadata.yaml + files)")
+    p.add_argument("bag", help="an .mcap or .db3 file, a rosbag2 directory (metadata.yaml + files), or a folder: "
+                   "images (directly or in images/), transforms.json, or a COLMAP model (see --poses)")
     p.add_argument("--image-topic", default="/camera/image_raw", help="Image or CompressedImage topic")
     p.add_argument("--camera-info-topic", default="/camera/camera_info", help="CameraInfo topic")
     g = p.add_mutually_exclusive_group()
@@ -37,6 +38,9 @@ def add_parser(p: argparse.ArgumentParser) -> None:
                    "(onnx) or drop_prob=0 (simulated); repeatable")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
     p.add_argument("--max-frames", type=int, default=None, help="use at most this many frames of the bag")
+    from ros2_opennerf.commands.replay_sources import add_pose_arguments
+
+    add_pose_arguments(p)  # --poses topic|colmap|colmap:DIR, --sfm-max-size, --sfm-matching
     p.add_argument("--seed", type=int, default=0, help="seed of sampling and the simulated backend")
     p.add_argument("--out", default="runs/replay", help="output directory")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -57,7 +61,8 @@ def run(args: argparse.Namespace) -> int:
     from opennerf_core.knowledge import KnowledgeConfig
     from opennerf_core.outputs import write_json
     from ros2_opennerf.bags import BagError
-    from ros2_opennerf.frames import BagFrameSource, TopicConfig
+    from ros2_opennerf.commands.replay_sources import replay_source, write_trajectory
+    from ros2_opennerf.frames import TopicConfig
     from ros2_opennerf.reporting import print_metrics_table
 
     if args.holdout_every < 2:
@@ -93,11 +98,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"replay {args.bag}: {backend_name} 2D backend, {mode}, every {args.holdout_every}th frame held out")
 
     try:
-        source = BagFrameSource(args.bag, topics)
+        source, frames_in = replay_source(args, topics, out)  # a bag streams; folders and SfM give a list
         engine = Engine(config)
         train_frames, held_out = [], []
         t0 = time.monotonic()
-        iterator = iter(source)
+        iterator = iter(frames_in)
         if not args.quiet:
             from tqdm.auto import tqdm
 
@@ -122,6 +127,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"opennerf replay: warning: {dropped}", file=sys.stderr, flush=True)
     if not train_frames:
         raise CliError(f"{args.bag}: no training frames (all {len(held_out)} frames were held out)")
+    write_trajectory(out, train_frames + held_out)  # OUT/trajectory.tum, TUM format
     engine.set_labels(source.labels)
     labels = engine.labels
     print(f"{len(train_frames)} training and {len(held_out)} held-out frames; "

@@ -174,7 +174,10 @@ def run(args: argparse.Namespace) -> int:
         print_metrics_table(evaluation.per_query, evaluation.mean, title=f"held-out views, {mode}")
     else:
         print("no held-out frames: nothing to evaluate")
-    print(f"wrote {out}/: {CHECKPOINT_FILENAME}, clouds/*.ply, images/*_relevancy.png and *_overlay.png"
+    from ros2_opennerf.results_bag import write_results_mcap  # the map, answers and views for Foxglove / RViz
+
+    write_results_mcap(out / "results.mcap", engine, [q.text for q in queries], frame_id=args.fixed_frame or "world")
+    print(f"wrote {out}/: {CHECKPOINT_FILENAME}, clouds/*.ply, images/*_relevancy.png and *_overlay.png, results.mcap"
           + (", metrics.json" if args.eval else ""))
     print(json.dumps({"summary": summary}))
     return 0

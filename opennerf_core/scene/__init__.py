@@ -23,7 +23,7 @@ from opennerf_core.scene.model import (
     scene_summary,
     signed_distance,
 )
-from opennerf_core.scene.renderer import camera_rays, intrinsics, render_view, visible_primitives
+from opennerf_core.scene.renderer import camera_rays, candidate_rays, intrinsics, render_view, visible_primitives
 from opennerf_core.scene.table import OBJECT_NAMES, TABLE_ALIASES, build_scene
 
 __all__ = [
@@ -45,6 +45,7 @@ __all__ = [
     "build_scene",
     "camera_path",
     "camera_rays",
+    "candidate_rays",
     "copy_centres",
     "explore_path",
     "frame_stamp_ns",

@@ -5,8 +5,9 @@ Pixel convention (OpenCV / ROS CameraInfo, as everywhere in the project): pixel 
 at its centre, whose image coordinates are ``(u, v)`` in ``K``'s convention (the top-left pixel's centre is (0, 0)),
 i.e. its ray is ``K^-1 [u, v, 1]``. Depth is z-depth along the optical axis; the background has depth 0 and id 0.
 
-Cost: a primitive whose bounding sphere lies outside the view frustum is skipped before any per-ray work, so a long
-corridor of objects costs what the visible ones cost.
+Cost: a primitive whose bounding sphere lies outside the view frustum is skipped before any per-ray work, and the
+others are tested only on the rays of their bounding sphere's image rectangle, so a long corridor of objects costs
+what the visible ones cover in the image.
 """
 
 from __future__ import annotations
@@ -14,7 +15,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import torch
 
+from opennerf_core.geometry import pixel_rays
 from opennerf_core.scene.model import RenderedView, Scene
 
 
@@ -25,12 +28,15 @@ def intrinsics(width: int, height: int, fov_deg: float) -> np.ndarray:
 
 
 def camera_rays(K: np.ndarray, pose_c2w: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """World ray origin [3] and unit directions [H*W, 3] (row-major pixels) through the pixel centres."""
-    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1)  # [N, 3]
-    d_cam = pix @ np.linalg.inv(K).T
-    d_world = d_cam @ pose_c2w[:3, :3].T
-    return pose_c2w[:3, 3].copy(), d_world / np.linalg.norm(d_world, axis=1, keepdims=True)
+    """World ray origin [3] and unit directions [H*W, 3] (row-major pixels) through the pixel centres.
+
+    The rays are the pipeline's own (:func:`opennerf_core.geometry.pixel_rays`, in float64), so the rendered
+    images and what the field casts through them share one pixel convention by construction."""
+    v, u = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
+    K64 = torch.as_tensor(np.asarray(K, dtype=np.float64))
+    pose64 = torch.as_tensor(np.asarray(pose_c2w, dtype=np.float64))
+    _, dirs, _ = pixel_rays(K64, pose64, u.reshape(-1), v.reshape(-1))
+    return np.asarray(pose_c2w, dtype=np.float64)[:3, 3].copy(), dirs.numpy()
 
 
 def frustum_normals(K: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -58,6 +64,45 @@ def visible_primitives(scene: Scene, K: np.ndarray, pose_c2w: np.ndarray, width:
             continue
         keep.append(index)
     return keep
+
+
+def sphere_pixels(
+    centre_cam: np.ndarray, radius: float, K: np.ndarray, width: int, height: int
+) -> np.ndarray | None:
+    """Flat (row-major) indices of the pixels in a rectangle that holds the image of the sphere at ``centre_cam``
+    [3] (camera frame), with a pixel of margin; None (every pixel) when the sphere reaches behind the image plane
+    or K has skew. The rectangle's sides come from the planes through the camera's x or y axis that touch the
+    sphere: ``x = (a z -+ r sqrt(a^2 + z^2 - r^2)) / (z^2 - r^2)``."""
+    a, b, z = centre_cam
+    if K[0, 1] != 0.0 or z <= radius * 1.001:
+        return None
+    denom = z * z - radius * radius
+
+    def extent(c: float) -> tuple[float, float]:
+        s = radius * math.sqrt(c * c + denom)
+        return (c * z - s) / denom, (c * z + s) / denom
+
+    (x0, x1), (y0, y1) = extent(a), extent(b)
+    u0 = max(int(math.floor(K[0, 0] * x0 + K[0, 2])) - 1, 0)
+    u1 = min(int(math.ceil(K[0, 0] * x1 + K[0, 2])) + 1, width - 1)
+    v0 = max(int(math.floor(K[1, 1] * y0 + K[1, 2])) - 1, 0)
+    v1 = min(int(math.ceil(K[1, 1] * y1 + K[1, 2])) + 1, height - 1)
+    if u0 > u1 or v0 > v1:
+        return np.zeros(0, dtype=np.int64)
+    return (np.arange(v0, v1 + 1)[:, None] * width + np.arange(u0, u1 + 1)[None, :]).ravel()
+
+
+def candidate_rays(
+    scene: Scene, K: np.ndarray, pose_c2w: np.ndarray, width: int, height: int
+) -> list[tuple[int, np.ndarray | None]]:
+    """(primitive index, flat indices of the rays that may hit it, or None for all) for every primitive in view:
+    the frustum cull, then each bounding sphere's image rectangle, so a primitive costs what it covers."""
+    R, origin = pose_c2w[:3, :3], pose_c2w[:3, 3]
+    out = []
+    for index in visible_primitives(scene, K, pose_c2w, width, height):
+        centre, radius = scene.primitives[index].bounding_sphere()
+        out.append((index, sphere_pixels((centre - origin) @ R, radius, K, width, height)))
+    return out
 
 
 def _background(scene: Scene, d: np.ndarray) -> np.ndarray:
@@ -90,14 +135,17 @@ def render_view(
     best_t = np.full(n_rays, np.inf)
     best_prim = np.full(n_rays, -1, dtype=np.int64)
     best_n = np.zeros((n_rays, 3))  # world normal of the closest hit
-    for index in visible_primitives(scene, K, pose_c2w, width, height):
+    for index, pixels in candidate_rays(scene, K, pose_c2w, width, height):
         prim = scene.primitives[index]
         # Bounding-sphere cull in world: all rays share one origin, so this is one dot product per ray.
         centre, radius = prim.bounding_sphere()
         oc = centre - origin
-        proj = d @ oc
+        d_near = d if pixels is None else d[pixels]
+        proj = d_near @ oc
         dist2 = oc @ oc - proj * proj
         near = np.flatnonzero((dist2 <= radius * radius) & (proj + radius > 0))
+        if pixels is not None:
+            near = pixels[near]
         if len(near) == 0:
             continue
         o_local = np.broadcast_to((origin - prim.t) @ prim.R, (len(near), 3))

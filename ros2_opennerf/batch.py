@@ -158,29 +158,27 @@ def run_replay_job(job: Job, out_dir: str, replay_options: dict, source_option: 
     from ros2_opennerf.cli import CliError
     from ros2_opennerf.commands import replay
 
-    started = time.monotonic()
+    started, started_at = time.monotonic(), time.time()
     set_threads(threads)
     out = Path(out_dir)
     work = out / WORK_DIR
     tmp = work / f"{job.name}.{uuid.uuid4().hex[:12]}.partial"
     tmp.mkdir(parents=True)
     log_path = tmp / LOG_NAME
-    args = argparse.Namespace(**replay_options)
-    setattr(args, source_option, job.source)
-    args.out = str(tmp)
-    args.quiet = True
     record = {"name": job.name, "source": job.source, "attempts": attempt, "host": socket.gethostname(),
-              "threads": threads}
+              "pid": os.getpid(), "threads": threads, "started_at": round(started_at, 3)}
     error = None
     try:
         with open(log_path, "w") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
             try:
-                rc = replay.run(args)
+                rc = replay.run(_replay_args(replay, job.source, tmp, replay_options, source_option))
                 if rc:
                     error = f"replay exited with status {rc}"
             except CliError as exc:  # the user-facing error replay would have printed
                 error = str(exc)
                 print(f"opennerf replay: error: {exc}", file=log)
+            except SystemExit as exc:  # replay's parser refused (printed to the log)
+                error = f"replay's options were refused on {socket.gethostname()} (exit status {exc.code})"
             except Exception as exc:  # a bug or an unforeseen input: the traceback goes to the log
                 error = f"{type(exc).__name__}: {exc}".splitlines()[0]
                 traceback.print_exc(file=log)
@@ -188,6 +186,7 @@ def run_replay_job(job: Job, out_dir: str, replay_options: dict, source_option: 
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     record["wall_seconds"] = round(time.monotonic() - started, 1)
+    record["finished_at"] = round(time.time(), 3)
     if error is not None:
         failed_log = work / f"{job.name}.failed.log"
         os.replace(log_path, failed_log)
@@ -199,6 +198,18 @@ def run_replay_job(job: Job, out_dir: str, replay_options: dict, source_option: 
     write_json(tmp / MARKER, record)
     _publish(tmp, final, work)
     return record
+
+
+def _replay_args(replay, source: str, out: Path, options: dict, source_option: str) -> argparse.Namespace:
+    """Replay's namespace: its own parser's defaults (so an option this node's replay has and the driver's did not
+    still has a value), then the driver's options, the source and the output directory."""
+    parser = argparse.ArgumentParser(prog="opennerf replay")
+    replay.add_parser(parser)
+    args = parser.parse_args([source, "--out", str(out), "--quiet"])
+    for dest, value in options.items():
+        setattr(args, dest, value)
+    setattr(args, source_option, source)
+    return args
 
 
 def _publish(tmp: Path, final: Path, work: Path) -> None:
@@ -299,7 +310,7 @@ def locked_out_dir(out_dir: Path):
 
 def start_ray(address: str | None = None, num_cpus: int | None = None) -> None:
     """Join the cluster at ``address``, or start a local Ray on this machine: ``num_cpus`` CPUs, no dashboard, no
-    usage statistics, every server on 127.0.0.1 only."""
+    usage statistics, every server on 127.0.0.1 only, no memory monitor (see below)."""
     os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
     if address is None:
         # Read when ray is imported: the node's IP is then the loopback address and its gRPC servers bind to it.
@@ -307,6 +318,9 @@ def start_ray(address: str | None = None, num_cpus: int | None = None) -> None:
             raise RuntimeError("start_ray(): a local Ray must be started before anything imports ray, so that it "
                                "listens on 127.0.0.1 only")
         os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+        # Ray's memory monitor judges the whole machine and kills a job for other programs' memory (seen on a shared
+        # 24 GiB machine); the kernel still stops a job that exhausts memory, and the driver retries or reports it.
+        os.environ.setdefault("RAY_memory_monitor_refresh_ms", "0")
     import ray
 
     kwargs = {"logging_level": logging.ERROR, "log_to_driver": False}

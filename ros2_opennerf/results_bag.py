@@ -130,7 +130,7 @@ def write_results_mcap(
     the answers and the views (``engine.extra_views``, else the latest keyframe's view) to ``path`` (one MCAP file,
     written to a temporary name and renamed). ``frame_id`` is the fixed frame of the map and the poses.
     Raises ValueError for an empty query list or a bad query (the engine's message)."""
-    texts = [t for t in (t.strip() for t in texts) if t]
+    texts = list(dict.fromkeys(t for t in (t.strip() for t in texts) if t))
     if not texts:
         raise ValueError("write_results_mcap: no queries (expected at least one non-empty text)")
     if not view_period_s > 0:

@@ -335,7 +335,9 @@ def start_ray(address: str | None = None, num_cpus: int | None = None) -> None:
         try:
             ray.init(address=address, **kwargs)
         except ConnectionError as exc:
-            raise BatchError(f"--address {address}: no Ray cluster answered ({exc})") from None
+            hint = "" if os.environ.get("RAY_AUTH_MODE") else (
+                "; a cluster started with token authentication also needs RAY_AUTH_MODE=token and its token here")
+            raise BatchError(f"--address {address}: no Ray cluster answered ({exc}){hint}") from None
 
 
 def job_slots(cpus_per_job: float, gpus_per_job: float) -> int:

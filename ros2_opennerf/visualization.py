@@ -226,3 +226,65 @@ class MapCloudThrottle:
     def mark(self, version: int, now: float | None = None) -> None:
         self._published_version = version
         self._published_at = time.monotonic() if now is None else now
+
+
+class NodeVisualization:
+    """The node's RViz/Foxglove outputs: ``~/map_cloud`` (refreshed at most once per ``period_s`` while the map
+    changes), ``~/markers`` (the last answer's box and label; cleared by an empty query) and
+    ``~/relevancy/camera_info`` (the intrinsics the relevancy image was rendered with, same header). All three are
+    transient local, so RViz and Foxglove get them when they join late."""
+
+    def __init__(self, node: Any, engine: Any, frame_id: str, period_s: float = 1.0, callback_group: Any = None):
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import CameraInfo, PointCloud2
+        from visualization_msgs.msg import MarkerArray
+
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.node, self.engine, self.frame_id = node, engine, frame_id
+        self.map_pub = node.create_publisher(PointCloud2, "~/map_cloud", latched)
+        self.markers_pub = node.create_publisher(MarkerArray, "~/markers", latched)
+        self.camera_info_pub = node.create_publisher(CameraInfo, "~/relevancy/camera_info", latched)
+        self.throttle = MapCloudThrottle(period_s)
+        self.timer = node.create_timer(period_s, self.refresh_map, callback_group=callback_group)
+
+    def _now_ns(self) -> int:
+        return int(self.node.get_clock().now().nanoseconds)
+
+    def refresh_map(self) -> bool:
+        """Publish the map cloud if it changed and the period has passed; whether it did."""
+        cloud = self.engine.cloud
+        version = int(cloud.version)
+        if not self.throttle.due(version):
+            return False
+        points, colors = cloud.arrays()
+        self.throttle.mark(version)
+        if not len(points):
+            return False
+        self.map_pub.publish(map_cloud_message(points, colors, self.frame_id, self._now_ns()))
+        return True
+
+    def publish_answer(self, request: Any, result: Any, response: Any) -> None:
+        """After a query: its markers, and the camera_info of its relevancy image (when one was rendered)."""
+        stamp_ns = self._now_ns()
+        self.markers_pub.publish(answer_markers(result, self.frame_id, stamp_ns, ns="answer"))
+        if result.image is None:
+            return
+        h, w = result.image.shape[:2]
+        K = self._view_intrinsics(request)
+        if K is None:
+            return
+        info = relevancy_camera_info(K, w, h, response.relevancy.header.frame_id)
+        info.header = response.relevancy.header  # same stamp and frame as the image: overlays line up
+        self.camera_info_pub.publish(info)
+
+    def _view_intrinsics(self, request: Any) -> np.ndarray | None:
+        camera = getattr(request, "camera", None)
+        if camera is not None and int(camera.width) > 0:
+            return np.asarray(camera.k, np.float64).reshape(3, 3)
+        snap = self.engine.snapshot(max_age_steps=2**31)  # the answer's snapshot (or a newer one): no new copy
+        return None if snap.latest_view is None else np.asarray(snap.latest_view[0], np.float64)
+
+    def clear(self) -> None:
+        """An empty query: no answer is shown any more."""
+        self.markers_pub.publish(clear_markers(self.frame_id, self._now_ns()))

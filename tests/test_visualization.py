@@ -142,3 +142,46 @@ def test_to_message_names_an_unknown_field():
 
     with pytest.raises(ValueError, match="no field 'colour'"):
         to_message("visualization_msgs/msg/Marker", {"colour": 1})
+
+
+def test_node_visualization_publishes_map_answer_and_clear(ros, answers):
+    """NodeVisualization (what the node wires in) on an rclpy node: the map once per change, the answer's markers
+    and the relevancy view's camera_info with the image's header, and the clearing array."""
+    from sensor_msgs.msg import CameraInfo, PointCloud2
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    import msg_adapters
+    from opennerf_interfaces.srv import Query
+    from ros2_opennerf.visualization import NodeVisualization
+
+    engine, _, _ = answers
+    pub_node, sub_node = ros
+    vis = NodeVisualization(pub_node, engine, "world", period_s=3600.0)  # refreshed by hand below
+    vis.timer.cancel()
+    got: dict[str, list] = {"map": [], "markers": [], "info": []}
+    ns = pub_node.get_fully_qualified_name()
+    sub_node.create_subscription(PointCloud2, f"{ns}/map_cloud", got["map"].append, latched())
+    sub_node.create_subscription(MarkerArray, f"{ns}/markers", got["markers"].append, latched())
+    sub_node.create_subscription(CameraInfo, f"{ns}/relevancy/camera_info", got["info"].append, latched())
+    wait_for(lambda: vis.markers_pub.get_subscription_count() and vis.map_pub.get_subscription_count()
+             and vis.camera_info_pub.get_subscription_count(), 20, what="the subscribers")
+    assert vis.refresh_map() and not vis.refresh_map()  # unchanged map: published once
+    wait_for(lambda: got["map"], 20, what="~/map_cloud")
+    assert got["map"][0].width == len(engine.cloud)
+
+    result = engine.query("table")  # with the latest view's relevancy image
+    response = Query.Response()
+    response.relevancy = msg_adapters.numpy_to_image(result.image.astype(np.float32), "32FC1", 42_000_000_007,
+                                                     "world")
+    vis.publish_answer(Query.Request(text="table"), result, response)
+    wait_for(lambda: got["markers"] and got["info"], 20, what="the answer's markers and camera_info")
+    cube = got["markers"][-1].markers[1]
+    np.testing.assert_allclose([cube.scale.x, cube.scale.y, cube.scale.z], result.box.size, atol=1e-6)
+    info = got["info"][-1]
+    h, w = result.image.shape
+    assert (info.width, info.height) == (w, h)
+    assert (info.header.stamp.sec, info.header.stamp.nanosec, info.header.frame_id) == (42, 7, "world")
+    np.testing.assert_allclose(np.reshape(info.k, (3, 3)), engine.snapshot().latest_view[0])
+    vis.clear()
+    wait_for(lambda: len(got["markers"]) == 2, 20, what="the clearing array")
+    assert [m.action for m in got["markers"][-1].markers] == [Marker.DELETEALL]

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -43,6 +44,8 @@ REGENERATE_HINT = (
 )
 
 _ARRAY, _TUPLE, _DICT = "$array", "$tuple", "$dict"
+_DEFAULT_INDEX_CAP_MB = 3072.0
+"""Bound on a loaded block map's index when its config sets no memory cap."""
 _PICKLE_MAGIC = (b"PK\x03\x04", b"\x80\x02", b"\x80\x03", b"\x80\x04", b"\x80\x05")
 """Leading bytes of torch.save's zip format and of raw pickles (protocols 2-5)."""
 
@@ -212,6 +215,17 @@ def _check_metadata(metadata: Mapping[str, str], where: str, version: int) -> No
 
 
 # --- the engine's schema ---
+def _show(value: Any) -> str:
+    """A short text of a stored value for an error message (arrays by dtype and shape)."""
+    if isinstance(value, (np.ndarray, torch.Tensor)):
+        return f"an array of {value.dtype} and shape {tuple(value.shape)}"
+    try:
+        text = json.dumps(value)
+    except (TypeError, ValueError):
+        text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
 def _is_int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
@@ -250,8 +264,8 @@ def check_config(where: str, cls: type, data: Any, prefix: str) -> None:
         if dataclasses.is_dataclass(default):
             check_config(where, type(default), value, f"{prefix}/{f.name}")
         elif not _json_kind_matches(default, value):
-            raise CheckpointError(f"{where}: {prefix}/{f.name} is {json.dumps(value)[:80]}, expected a value like "
-                                  f"{json.dumps(dataclasses.asdict(defaults)[f.name])[:80]}")
+            raise CheckpointError(f"{where}: {prefix}/{f.name} is {_show(value)}, expected a value like "
+                                  f"{_show(dataclasses.asdict(defaults)[f.name])}")
 
 
 class _Schema:
@@ -274,7 +288,7 @@ class _Schema:
     def integer(self, value: Any, key: str, minimum: int | None = None) -> int:
         if not _is_int(value) or (minimum is not None and value < minimum):
             bound = f" >= {minimum}" if minimum is not None else ""
-            raise self.fail(key, f"is {json.dumps(value)[:60]}, expected an integer{bound}")
+            raise self.fail(key, f"is {_show(value)}, expected an integer{bound}")
         return value
 
     def array(self, value: Any, key: str, dtype: str | tuple[str, ...], shape: tuple, finite: bool = False):
@@ -307,8 +321,9 @@ def validate_engine_state(path: str | os.PathLike, state: dict[str, Any], versio
     from opennerf_core.engine import EngineConfig
 
     s = _Schema(f"checkpoint {path}")
-    if s.get(state, "version", "") != version:
-        raise s.fail("version", f"is {state['version']!r}, expected {version}")
+    saved_version = s.get(state, "version", "")
+    if not _is_int(saved_version) or saved_version != version:
+        raise s.fail("version", f"is {_show(saved_version)}, expected {version}")
     config = s.get(state, "engine_config", "")
     check_config(s.where, EngineConfig, config, "engine_config")
     s.integer(s.get(state, "step", ""), "step", minimum=0)
@@ -328,7 +343,7 @@ def validate_engine_state(path: str | os.PathLike, state: dict[str, Any], versio
         if not isinstance(latest, tuple) or len(latest) != 5:
             raise s.fail("latest_view", "expected null or (K, c2w, width, height, rgb)")
         _validate_view(s, "latest_view", dict(zip(("K", "c2w", "width", "height", "rgb"), latest)))
-    views = state.get("views", [])
+    views = s.get(state, "views", "")
     if not isinstance(views, list):
         raise s.fail("views", f"is a {type(views).__name__}, expected a list")
     for i, view in enumerate(views):
@@ -348,17 +363,19 @@ def _validate_view(s: _Schema, key: str, view: dict) -> None:
 
 def _validate_field(s: _Schema, field: Any, config: dict) -> int:
     """The field's tensors against the skeleton its JSON part builds (on the meta device: no memory, no time)."""
-    from opennerf_core.field import field_skeleton
+    from opennerf_core.field import FieldConfig, field_skeleton
 
+    check_config(s.where, FieldConfig, s.get(field, "config", "field"), "field/config")
     saved = s.get(field, "state_dict", "field")
     if not isinstance(saved, dict) or not all(isinstance(v, torch.Tensor) for v in saved.values()):
         raise s.fail("field/state_dict", "expected an object of tensors")
+    _validate_block_map(s, field, config, saved)
     try:
         with torch.device("meta"):
             skeleton = field_skeleton(field)
     except CheckpointError:
         raise
-    except (KeyError, TypeError, ValueError, RuntimeError, OverflowError, AttributeError, IndexError) as exc:
+    except (KeyError, TypeError, ValueError, RuntimeError, ArithmeticError, AttributeError, IndexError) as exc:
         detail = f"lacks {exc}" if isinstance(exc, KeyError) else f"{type(exc).__name__}: {exc}"
         raise s.fail("field", f"does not describe a field ({detail})"[:400]) from None
     expected = skeleton.state_dict()
@@ -381,6 +398,36 @@ def _validate_field(s: _Schema, field: Any, config: dict) -> int:
         raise s.fail("field/config/levels", f"is {list(levels)}, but engine_config/field/levels is "
                                             f"{list(saved_levels)}")
     return int(skeleton.embedding_dim)
+
+
+def _validate_block_map(s: _Schema, field: dict, config: dict, saved: dict[str, torch.Tensor]) -> None:
+    """The block map (:meth:`opennerf_core.blocks.BlockMap.state`) before anything is built from it: its arrays, its
+    slots within its capacity, a capacity the grids' rows can hold, and a dense index (int32 per block over the
+    blocks' bounding box) within the map's memory cap, so that a crafted file cannot make the loader allocate
+    without bound."""
+    blocks = field.get("blocks")
+    if blocks is None:
+        return
+    key = "field/blocks"
+    capacity = s.integer(s.get(blocks, "capacity", key), f"{key}/capacity", minimum=0)
+    s.integer(s.get(blocks, "clock", key), f"{key}/clock", minimum=0)
+    slots = s.array(s.get(blocks, "slots", key), f"{key}/slots", "int64", ("B",))
+    coords = s.array(s.get(blocks, "coords", key), f"{key}/coords", "int64", ("B", 3))
+    s.array(s.get(blocks, "last_seen", key), f"{key}/last_seen", "int64", ("B",))
+    if slots.size and (int(slots.min()) < 0 or int(slots.max()) >= capacity or np.unique(slots).size != slots.size):
+        raise s.fail(f"{key}/slots", f"must be distinct slots in [0, capacity {capacity})")
+    if coords.size and np.unique(coords, axis=0).shape[0] != coords.shape[0]:
+        raise s.fail(f"{key}/coords", "has repeated block coordinates")
+    rows = max((int(t.shape[0]) for t in saved.values() if t.ndim), default=0)
+    if capacity > rows:
+        raise s.fail(f"{key}/capacity", f"is {capacity}, more than the {rows} rows of the field's largest tensor")
+    if coords.size:
+        extent = [int(h) - int(lo) + 1 for lo, h in zip(coords.min(axis=0).tolist(), coords.max(axis=0).tolist())]
+        cap_mb = config.get("map", {}).get("max_map_memory_mb") or _DEFAULT_INDEX_CAP_MB
+        index_mb = math.prod(extent) * 4 / 2**20
+        if index_mb > cap_mb:
+            raise s.fail(f"{key}/coords", f"span {extent} blocks: a {index_mb:.0f} MB index, over the map's "
+                                          f"{cap_mb:g} MB cap")
 
 
 def _validate_knowledge(s: _Schema, knowledge: Any, config: dict, embedding_dim: int) -> None:

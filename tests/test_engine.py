@@ -46,71 +46,7 @@ def test_engine_builds_a_field_and_a_surface_cloud(engine):
     assert np.all((pts >= box[0] - 1e-6) & (pts <= box[1] + 1e-6))  # cropped to the scene box
 
 
-def assert_same_result(a, b):
-    assert a.text == b.text and a.level_used == b.level_used
-    assert a.threshold == b.threshold and a.max_relevancy == b.max_relevancy
-    np.testing.assert_array_equal(a.points, b.points)
-    np.testing.assert_array_equal(a.colors, b.colors)
-    np.testing.assert_array_equal(a.relevancy, b.relevancy)
-    np.testing.assert_array_equal(a.box.center, b.box.center)
-    np.testing.assert_array_equal(a.image, b.image)
-
-
-def test_checkpoint_round_trip_answers_identically(engine, small_scene, tmp_path):
-    path = tmp_path / "ckpt" / "checkpoint.pt"
-    engine.save_checkpoint(str(path))
-    assert path.is_file() and [p.name for p in path.parent.iterdir()] == ["checkpoint.pt"]  # no temp file left
-    _, labels = small_scene
-    loaded = Engine.load_checkpoint(str(path), config_overrides={"device": "cpu"}, backend=make_fast_backend(labels))
-    assert loaded.config == engine.config
-    assert loaded.step_count == engine.step_count
-    assert loaded.labels.objects == engine.labels.objects
-    for text, level in (("mug", "auto"), ("toy car", "object"), ("wheel", "part"), ("table", "background")):
-        assert_same_result(engine.query(text, level=level), loaded.query(text, level=level))
-    np.testing.assert_array_equal(loaded.kb.dense_table("object", HASH_DIM), engine.kb.dense_table("object", HASH_DIM))
-    # A loaded engine keeps training on new keyframes.
-    frames, _ = small_scene
-    loaded.add_keyframe(frames[10])
-    loaded.train_step()
-    assert loaded.step_count == engine.step_count + 1
-
-
-def test_checkpoint_keeps_extra_views_and_loads_without_them(engine, small_scene, tmp_path):
-    import torch
-
-    from opennerf_core.evaluation import held_out_views
-
-    frames, labels = small_scene
-    engine.extra_views = held_out_views(engine, [frames[0], frames[8]])
-    try:
-        engine.save_checkpoint(str(tmp_path / "views.pt"))
-    finally:
-        engine.extra_views = []
-    loaded = Engine.load_checkpoint(str(tmp_path / "views.pt"), backend=make_fast_backend(labels))
-    assert [v["index"] for v in loaded.extra_views] == [0, 8]
-    view = loaded.extra_views[1]
-    np.testing.assert_array_equal(view["rgb"], frames[8].rgb)  # 80x60: below train_max_width, not resized
-    np.testing.assert_array_equal(view["c2w"], frames[8].pose_c2w)
-    assert (view["width"], view["height"]) == (frames[8].width, frames[8].height) and view["rgb"].dtype == np.uint8
-    state = torch.load(tmp_path / "views.pt", weights_only=False)
-    del state["views"]
-    torch.save(state, tmp_path / "old.pt")  # a checkpoint from before the key existed
-    assert Engine.load_checkpoint(str(tmp_path / "old.pt"), backend=make_fast_backend(labels)).extra_views == []
-    engine.save_checkpoint(str(tmp_path / "none.pt"))
-    assert "views" not in torch.load(tmp_path / "none.pt", weights_only=False)  # the node's checkpoints: unchanged
-
-
-def test_checkpoint_errors(tmp_path):
-    with pytest.raises(FileNotFoundError, match="no such file"):
-        Engine.load_checkpoint(str(tmp_path / "missing.pt"))
-    bad = tmp_path / "bad.pt"
-    bad.write_bytes(b"this is not a checkpoint")
-    with pytest.raises(ValueError, match="not a ros2-opennerf checkpoint"):
-        Engine.load_checkpoint(str(bad))
-    old = tmp_path / "old.pt"
-    torch.save({"version": 999}, old)
-    with pytest.raises(ValueError, match="expected version"):
-        Engine.load_checkpoint(str(old))
+# Checkpoints (round trip, refused pickles, validation, SIGKILL during save): tests/test_checkpoint.py.
 
 
 @pytest.mark.parametrize(

@@ -112,7 +112,7 @@ def test_replay_relevancy_beats_chance_clearly(replay_out):
 
 
 def test_replay_writes_images_clouds_and_a_checkpoint(replay_out):
-    assert (replay_out / "checkpoint.pt").is_file()
+    assert (replay_out / "checkpoint.safetensors").is_file()
     images = replay_out / "images"
     assert list(images.glob("mug_view*_relevancy.png")) and list(images.glob("mug_view*_overlay.png"))
     assert list(images.glob("view*_rgb_rendered.png"))
@@ -124,7 +124,7 @@ def test_replay_writes_images_clouds_and_a_checkpoint(replay_out):
 
 def test_query_command_answers_from_the_checkpoint(replay_out, tmp_path):
     out = tmp_path / "q"
-    proc = run_cli("query", str(replay_out / "checkpoint.pt"), "--query", "mug", "--query", "coffee cup",
+    proc = run_cli("query", str(replay_out / "checkpoint.safetensors"), "--query", "mug", "--query", "coffee cup",
                    "--out", str(out))
     assert proc.returncode == 0, proc.stderr[-3000:]
     answers = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
@@ -143,18 +143,19 @@ def test_query_command_answers_from_the_checkpoint(replay_out, tmp_path):
 
 
 def test_query_command_without_stored_views_writes_one_view(replay_out, tmp_path, capsys):
-    import torch
+    from opennerf_core.checkpoint import read_checkpoint, write_checkpoint
+    from opennerf_core.engine import CHECKPOINT_VERSION
 
-    state = torch.load(replay_out / "checkpoint.pt", map_location="cpu", weights_only=False)
-    assert len(state.pop("views")) > 0
-    old = tmp_path / "old.pt"
-    torch.save(state, old)  # as written before views were stored (and by the node)
+    state = read_checkpoint(replay_out / "checkpoint.safetensors", CHECKPOINT_VERSION)
+    assert len(state["views"]) > 0
+    old = tmp_path / "no_views.safetensors"
+    write_checkpoint(old, {**state, "views": []}, CHECKPOINT_VERSION)  # as the node writes them
     proc = run_in_process(capsys, "query", str(old), "--query", "mug", "--out", str(tmp_path / "q"))
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (tmp_path / "q" / "mug_relevancy.png").is_file() and (tmp_path / "q" / "mug_overlay.png").is_file()
     assert not (tmp_path / "q" / "images").exists()
     # --no-views skips rendering the stored views: the same one-view output from the new checkpoint.
-    proc = run_in_process(capsys, "query", str(replay_out / "checkpoint.pt"), "--query", "mug", "--no-views",
+    proc = run_in_process(capsys, "query", str(replay_out / "checkpoint.safetensors"), "--query", "mug", "--no-views",
                           "--out", str(tmp_path / "q2"))
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (tmp_path / "q2" / "mug_overlay.png").is_file() and not (tmp_path / "q2" / "images").exists()
@@ -165,7 +166,7 @@ def test_query_command_errors(replay_out, tmp_path, capsys):
         return run_in_process(capsys, "query", *args)
 
     assert_cli_error(run(str(tmp_path / "missing.pt"), "--query", "mug"), "query", "no such file")
-    proc = run(str(replay_out / "checkpoint.pt"), "--query", "  ", "--out", str(tmp_path))
+    proc = run(str(replay_out / "checkpoint.safetensors"), "--query", "  ", "--out", str(tmp_path))
     assert_cli_error(proc, "query", "query text is empty")
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"junk")
@@ -203,7 +204,7 @@ def test_replay_without_integration_runs(demo_bag, tmp_path):
 def test_replay_bad_arguments(demo_bag, tmp_path, capsys, args, fragment):
     proc = run_in_process(capsys, "replay", str(demo_bag), *args, "--out", str(tmp_path), "--quiet")
     assert_cli_error(proc, "replay", fragment)
-    assert not (tmp_path / "checkpoint.pt").exists()
+    assert not (tmp_path / "checkpoint.safetensors").exists()
 
 
 def test_replay_of_a_bag_without_annotations_on_the_simulated_backend_says_so(tmp_path, capsys):
@@ -280,7 +281,7 @@ def test_replay_compressed_bag_with_tf_poses_and_holdout_every_4(tmp_path, capsy
         assert (out / "images" / f"mug_view{view}_relevancy.png").is_file()
         assert (out / "images" / f"mug_view{view}_overlay.png").is_file()
     assert not list((out / "images").glob("*_view0001_*"))
-    assert (out / "clouds" / "mug.ply").is_file() and (out / "checkpoint.pt").is_file()
+    assert (out / "clouds" / "mug.ply").is_file() and (out / "checkpoint.safetensors").is_file()
 
 
 # ----- --query-gt ---------------------------------------------------------------------------------------------------

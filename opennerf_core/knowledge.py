@@ -189,10 +189,10 @@ def prepare_keyframe(frame: Frame, backend: Backend2D, kb: KnowledgeBase, knowle
         raise ValueError(f"knowledge_max_width, train_max_width: expected >= 1, got {knowledge_max_width}, "
                          f"{train_max_width}")
     seen = resize_frame(frame, knowledge_max_width)
-    train = resize_frame(frame, train_max_width)  # from the camera's frame: one resampling of the colour, not two
     knowledge = extract_knowledge(seen, backend, kb)
-    if seen is train:
-        return train, knowledge
+    if seen.width == min(frame.width, train_max_width):  # the 2D stage already ran at the training resolution
+        return seen, knowledge
+    train = resize_frame(frame, train_max_width)  # from the camera's frame: one resampling of the colour, not two
     grid_shape = getattr(backend.pixel_features, "grid_shape", None)
     grid = None
     if grid_shape is not None and tuple(grid_shape(seen.height, seen.width)) == knowledge.background.shape[:2]:

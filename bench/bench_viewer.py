@@ -78,26 +78,9 @@ def time_source(source, texts: list[str]) -> list[float]:
 
 def browser_round_trips(browser, app, texts: list[str]) -> list[float]:
     """Click-to-panel times (ms): type a text, click Ask, wait until the panel shows its answer."""
-    query_box = ("(() => { let e = [...document.querySelectorAll('label')].find(l => l.textContent.trim() === "
-                 "'Query'); while (e && !e.querySelector('input')) e = e.parentElement; return e && "
-                 "e.querySelector('input'); })()")
-    ask = "[...document.querySelectorAll('button')].find(b => b.textContent.trim() === 'Ask')"
-    out = []
-    for text in texts:
-        x, y = browser.element_center(query_box)
-        browser.click_at(x, y)
-        browser.evaluate(f"(() => {{ const e = {query_box}; e.select(); }})()")
-        browser.type_text(text)
-        deadline = time.monotonic() + 20
-        while app.query_text.value != text and time.monotonic() < deadline:
-            time.sleep(0.01)
-        n_before = len(app.shown)
-        t0 = time.perf_counter()
-        browser.click_at(*browser.element_center(ask))
-        browser.wait_for(f"document.body.innerText.includes('. {text}\\n')", 60, f"the answer to {text!r}")
-        out.append((time.perf_counter() - t0) * 1000)
-        assert len(app.shown) == n_before + 1
-    return out
+    from ros2_opennerf.viewer.browser import ask_through_page
+
+    return [ask_through_page(browser, text, lambda: app.query_text.value) * 1000 for text in texts]
 
 
 def start_training_load(workdir: Path, bag: str | None) -> subprocess.Popen:

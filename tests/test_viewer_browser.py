@@ -15,12 +15,6 @@ from tests.helpers_viewer import small_checkpoint_engine
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
-QUERY_BOX = ("(() => { let e = [...document.querySelectorAll('label')].find(l => l.textContent.trim() === 'Query');"
-             " while (e && !e.querySelector('input')) e = e.parentElement; return e && e.querySelector('input'); })()")
-"""The input next to the "Query" label (viser gives the label's ``for`` to a wrapper, not to the input)."""
-ASK_BUTTON = "[...document.querySelectorAll('button')].find(b => b.textContent.trim() === 'Ask')"
-
-
 def colour_mask(png: bytes, color: tuple[int, int, int]) -> np.ndarray:
     """[H, W] bool: pixels whose colour is ``color`` scaled by a shade (how the viewer highlights by relevancy)."""
     from PIL import Image
@@ -48,36 +42,34 @@ def browser():
 
 def test_a_typed_query_highlights_its_points_in_the_browser(browser, small_scene, tmp_path):
     from ros2_opennerf.viewer.app import ViewerApp
+    from ros2_opennerf.viewer.browser import ask_through_page, labelled_input_js
     from ros2_opennerf.viewer.sources import CheckpointSource
 
     engine, _ = small_checkpoint_engine(small_scene, tmp_path)
     app = ViewerApp(CheckpointSource(engine), port=0)
     try:
         browser.open(app.url)
-        browser.wait_for(f"!!({QUERY_BOX})", 60, "the query box")
+        browser.wait_for(f"!!({labelled_input_js('Query')})", 60, "the query box")
         time.sleep(2.0)  # the map's first frames (software WebGL)
         before = browser.screenshot(tmp_path / "before.png")
-        x, y = browser.element_center(QUERY_BOX)
-        browser.click_at(x, y)
-        browser.type_text("table")
-        deadline = time.monotonic() + 20
-        while app.query_text.value != "table" and time.monotonic() < deadline:  # the typed value reached the server
-            time.sleep(0.05)
-        assert app.query_text.value == "table"
         app.answered.clear()
-        browser.click_at(*browser.element_center(ASK_BUTTON))
-        assert app.answered.wait(60), "the click on Ask produced no answer"
-        # The page's state: the answer's line in the panel.
-        page = browser.wait_for("document.body.innerText.includes('1. table') && document.body.innerText", 30,
-                                "the answer in the panel")
-        assert "table: found" in page and "points" in page
+        # Click the Query box, type, click Ask, wait for the answer's line in the panel (the page's state).
+        ask_through_page(browser, "table", lambda: app.query_text.value, timeout_s=60)
+        assert app.answered.is_set()
+        page = browser.text()
+        assert "1. table" in page and "table: found" in page and "points" in page
         # The server's scene state: the highlighted points, box and label of that answer.
         (shown,) = app.shown.values()
         expected = engine.query("table", render_image=False)
         assert shown.answer.found and len(shown.handles[0].points) == len(expected.points) > 0
-        time.sleep(2.5)  # a few frames to draw them
-        after = browser.screenshot(tmp_path / "after.png")
-        lit_before, lit_after = colour_mask(before, shown.color), colour_mask(after, shown.color)
+        lit_before = colour_mask(before, shown.color)
+        deadline = time.monotonic() + 45  # software WebGL on a busy CPU may take a while to draw them
+        while True:
+            after = browser.screenshot(tmp_path / "after.png")
+            lit_after = colour_mask(after, shown.color)
+            if lit_after.sum() > 200 + lit_before.sum() or time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
         assert lit_after.sum() > 200 + lit_before.sum(), (lit_before.sum(), lit_after.sum())
         # The highlight is in the 3D view, not in the panel (the panel's swatch is a few pixels).
         ys, xs = np.nonzero(lit_after & ~lit_before)

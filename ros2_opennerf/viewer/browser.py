@@ -186,3 +186,41 @@ class Chromium:
             f"new Promise(done => {{ const t = []; const end = performance.now() + {seconds * 1000.0};"
             " function f(now) { t.push(now); if (now < end) requestAnimationFrame(f); else done(t.slice(1).map("
             "(v, i) => v - t[i])); } requestAnimationFrame(f); })") or [])
+
+
+def labelled_input_js(label: str) -> str:
+    """JavaScript for the input next to a viser GUI label (viser gives the label's ``for`` to a wrapper)."""
+    return ("(() => { let e = [...document.querySelectorAll('label')].find(l => l.textContent.trim() === "
+            f"{json.dumps(label)}); while (e && !e.querySelector('input')) e = e.parentElement; "
+            "return e && e.querySelector('input'); })()")
+
+
+def button_js(text: str) -> str:
+    """JavaScript for the viser button showing ``text``."""
+    return f"[...document.querySelectorAll('button')].find(b => b.textContent.trim() === {json.dumps(text)})"
+
+
+def ask_through_page(browser: Chromium, text: str, typed: Any, timeout_s: float = 60.0) -> float:
+    """As a user: click the Query box, replace its text by typing ``text``, click Ask, and wait until the panel
+    lists the answer. ``typed()`` returns the server's value of the box (the click must not race the typing).
+    Returns the seconds from the click on Ask to the answer in the panel."""
+    box = labelled_input_js("Query")
+    browser.click_at(*browser.element_center(box))
+    browser.evaluate(f"{box}.select()")
+    browser.type_text(text)
+    deadline = time.monotonic() + timeout_s
+    while typed() != text:
+        if time.monotonic() > deadline:
+            raise BrowserError(f"the typed query {text!r} did not reach the server in {timeout_s:g} s")
+        time.sleep(0.01)
+    t0 = time.perf_counter()
+    browser.click_at(*browser.element_center(button_js("Ask")))
+    browser.wait_for(f"document.body.innerText.includes('. ' + {json.dumps(text)} + '\\n')", timeout_s,
+                     f"the answer to {text!r} in the panel")
+    return time.perf_counter() - t0
+
+
+def dismiss_notifications(browser: Chromium) -> None:
+    """Close viser's toasts (the software-WebGL notice) so that screenshots show the scene."""
+    browser.evaluate("[...document.querySelectorAll('.mantine-Notification-closeButton, "
+                     "button.mantine-CloseButton-root')].forEach(b => b.click())")

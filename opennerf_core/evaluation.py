@@ -1,5 +1,6 @@
 """Held-out evaluation: render each held-out view once, score every query against its ground-truth mask (pooled
-pixels over views), and write the heat maps and overlays a person looks at."""
+pixels over views) and the rendered colour and depth against the recording (PSNR, SSIM, depth AbsRel), and write the
+heat maps and overlays a person looks at."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from opennerf_core.engine import Engine, QueryResult, resize_frame
+from opennerf_core.image_quality import mean_view_quality, view_quality
 from opennerf_core.metrics import mean_metrics, segmentation_metrics
 from opennerf_core.outputs import heatmap, overlay, safe_name, write_ply, write_png
 from opennerf_core.query import decomposition_threshold
@@ -104,11 +106,31 @@ def render_relevancy(
     overlay on the view's rgb, ``images/<text>_viewNNNN_relevancy.png`` / ``_overlay.png``. Returns text ->
     (relevancy [H, W], level used, paths written).
     """
+    rendered = render_view_record(engine, view, out_dir)
+    return relevancy_on_rendered(engine, rendered, view, texts, out_dir, level, query_images)
+
+
+def render_view_record(engine: Engine, view: dict, out_dir: Path | None = None) -> dict[str, np.ndarray]:
+    """Volume-render a :func:`view_record` view (``Engine.render_view``'s dict); with ``out_dir`` also write its
+    colour as ``images/viewNNNN_rgb_rendered.png``."""
     rendered = engine.render_view(view["K"], view["c2w"], int(view["width"]), int(view["height"]))
+    if out_dir is not None:
+        write_png(out_dir / "images" / f"view{int(view['index']):04d}_rgb_rendered.png", rendered["rgb"])
+    return rendered
+
+
+def relevancy_on_rendered(
+    engine: Engine,
+    rendered: dict[str, np.ndarray],
+    view: dict,
+    texts: list[str],
+    out_dir: Path | None = None,
+    level: str = "auto",
+    query_images: bool = True,
+) -> dict[str, tuple[np.ndarray, str, dict[str, Path]]]:
+    """Each text's relevancy on an already rendered view, as :func:`render_relevancy` returns it."""
     index = int(view["index"])
     images = out_dir / "images" if out_dir is not None else None
-    if images is not None:
-        write_png(images / f"view{index:04d}_rgb_rendered.png", rendered["rgb"])
     out = {}
     for text in texts:
         if level == "auto":
@@ -133,9 +155,12 @@ class Evaluation:
     """over the object-label queries"""
     mean_custom: dict[str, float] = field(default_factory=dict)
     """over the other queries that have ground truth (paraphrases, parts)"""
+    views: dict = field(default_factory=dict)
+    """held-out image quality: ``{"psnr", "ssim", "depth_abs_rel", "per_view": [...]}`` (means over the views;
+    depth only where the views have it), see :func:`opennerf_core.image_quality.mean_view_quality`"""
 
     def to_json(self) -> dict:
-        return {"queries": self.per_query, "mean": self.mean, "mean_custom": self.mean_custom}
+        return {"queries": self.per_query, "mean": self.mean, "mean_custom": self.mean_custom, "views": self.views}
 
 
 def evaluate(
@@ -147,7 +172,8 @@ def evaluate(
     progress: bool = False,
     max_images_per_query: int | None = None,
 ) -> Evaluation:
-    """Score queries on held-out frames; write relevancy heat maps and overlays under ``out_dir/images``."""
+    """Score queries and the rendered colour and depth on held-out frames (each view is rendered once); write the
+    rendered colour, relevancy heat maps and overlays under ``out_dir/images``."""
     frames = [resize_frame(f, engine.config.train_max_width) for f in frames]
     scores: dict[str, list[np.ndarray]] = {q.text: [] for q in queries}
     truths: dict[str, list[np.ndarray]] = {q.text: [] for q in queries}
@@ -159,10 +185,14 @@ def evaluate(
         from tqdm.auto import tqdm
 
         iterator = tqdm(frames, desc="evaluating held-out views", unit="view", dynamic_ncols=True)
+    per_view: list[dict] = []
     for vi, frame in enumerate(iterator):
         with_images = max_images_per_query is None or vi < max_images_per_query
-        answers = render_relevancy(engine, view_record(frame), [q.text for q in queries], out_dir,
-                                   query_images=with_images)
+        view = view_record(frame)
+        rendered = render_view_record(engine, view, out_dir)
+        per_view.append({"index": int(frame.index), **view_quality(rendered, frame.rgb, frame.depth)})
+        answers = relevancy_on_rendered(engine, rendered, view, [q.text for q in queries], out_dir,
+                                        query_images=with_images)
         for q in queries:
             rel, level, _paths = answers[q.text]
             levels[q.text][level] += 1
@@ -176,7 +206,7 @@ def evaluate(
                         continue
                     sel = frame.gt_objects == gid
                     obj_scores[q.text].setdefault(int(gid), []).append(float(rel[sel].mean()))
-    result = Evaluation()
+    result = Evaluation(views=mean_view_quality(per_view))
     for q in queries:
         entry: dict = {"level": levels[q.text].most_common(1)[0][0] if levels[q.text] else "object", "kind": q.kind}
         if scores[q.text]:

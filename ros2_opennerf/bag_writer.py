@@ -13,13 +13,15 @@ topic                           type                            content
 ==============================  ==============================  ==================================================
 /camera/image_raw               sensor_msgs/msg/Image           rgb8 (or ``.../compressed``, CompressedImage jpeg)
 /camera/camera_info             sensor_msgs/msg/CameraInfo      plumb_bob, zero distortion
-/camera/depth                   sensor_msgs/msg/Image           32FC1 metres, 0 = invalid
+/camera/depth                   sensor_msgs/msg/Image           32FC1 metres, 0 = invalid (not with depth=False)
 /camera/pose                    geometry_msgs/msg/PoseStamped   world <- optical frame pose, frame_id "world"
 /tf                             tf2_msgs/msg/TFMessage          world -> camera_link, 3 samples per frame interval
 /tf_static                      tf2_msgs/msg/TFMessage          camera_link -> camera_optical_frame (latched)
 /opennerf/gt/objects, /parts    sensor_msgs/msg/Image           16UC1 ids, same stamps as the RGB image
 /opennerf/gt/labels             std_msgs/msg/String             SceneLabels JSON at the start and every 20 frames
 ==============================  ==============================  ==================================================
+
+``poses=False`` leaves out /camera/pose, /tf and /tf_static (a bag whose poses must come from the images).
 
 /tf samples are never at image stamps: each frame gets a pair at ``stamp -/+ h`` (``h`` = a quarter of the
 shorter neighbouring gap) built symmetrically around the frame's pose, plus one midway between frames. A reader
@@ -344,8 +346,9 @@ def _tf_dict(T_world_optical: np.ndarray, stamp_ns: int) -> dict:
     return {"transforms": [matrix_to_transform_stamped_dict(T, WORLD_FRAME, BODY_FRAME, stamp_ns)]}
 
 
-def _write_frame(writer: _Rosbag2McapWriter, frame: Frame, compressed: bool) -> None:
-    """Every per-frame message at the frame's stamp (the order a camera driver would publish them)."""
+def _write_frame(writer: _Rosbag2McapWriter, frame: Frame, compressed: bool, depth: bool, poses: bool) -> None:
+    """Every per-frame message at the frame's stamp (the order a camera driver would publish them); ``depth`` /
+    ``poses`` False leave out the depth image / the pose."""
     t, fid = frame.stamp_ns, frame.frame_id or OPTICAL_FRAME
     if frame.rgb.ndim != 3 or frame.rgb.shape[2] != 3 or frame.rgb.dtype != np.uint8:
         raise ValueError(f"frame {frame.index}: rgb must be [H, W, 3] uint8, got {frame.rgb.shape} {frame.rgb.dtype}")
@@ -355,14 +358,15 @@ def _write_frame(writer: _Rosbag2McapWriter, frame: Frame, compressed: bool) -> 
         writer.write("compressed", numpy_to_compressed_dict(frame.rgb, "jpeg", stamp_ns=t, frame_id=fid), t)
     else:
         writer.write("image", numpy_to_image_dict(frame.rgb, "rgb8", stamp_ns=t, frame_id=fid), t)
-    if frame.depth is not None:
-        depth = np.nan_to_num(np.asarray(frame.depth, dtype=np.float32), nan=0.0)
-        writer.write("depth", numpy_to_image_dict(depth, "32FC1", stamp_ns=t, frame_id=fid), t)
+    if depth and frame.depth is not None:
+        metres = np.nan_to_num(np.asarray(frame.depth, dtype=np.float32), nan=0.0)
+        writer.write("depth", numpy_to_image_dict(metres, "32FC1", stamp_ns=t, frame_id=fid), t)
     for key, ids in (("objects", frame.gt_objects), ("parts", frame.gt_parts)):
         if ids is not None:
             writer.write(key, numpy_to_image_dict(np.asarray(ids, dtype=np.uint16), "16UC1", t, fid), t)
-    pose = {"header": header_dict(t, WORLD_FRAME), "pose": matrix_to_pose_dict(frame.pose_c2w)}
-    writer.write("pose", pose, t)
+    if poses:
+        pose = {"header": header_dict(t, WORLD_FRAME), "pose": matrix_to_pose_dict(frame.pose_c2w)}
+        writer.write("pose", pose, t)
 
 
 def _stamped(frame: Frame | None) -> tuple[int, np.ndarray] | None:
@@ -370,25 +374,34 @@ def _stamped(frame: Frame | None) -> tuple[int, np.ndarray] | None:
 
 
 def _write_stream(
-    writer: _Rosbag2McapWriter, frames: Iterable[Frame], labels: SceneLabels, compressed: bool, default_gap_ns: int
+    writer: _Rosbag2McapWriter,
+    frames: Iterable[Frame],
+    labels: SceneLabels,
+    compressed: bool,
+    default_gap_ns: int,
+    depth: bool = True,
+    poses: bool = True,
 ) -> int:
     labels_msg = {"data": labels.to_json()}
     count = 0
     for prev, cur, nxt in _with_neighbours(frames):
         (before, after), mid = tf_samples_around(_stamped(prev), _stamped(cur), _stamped(nxt), default_gap_ns)
         if prev is None:
-            static = {
-                "transforms": [matrix_to_transform_stamped_dict(LINK_T_OPTICAL, BODY_FRAME, OPTICAL_FRAME, before[0])]
-            }
-            writer.write("tf_static", static, before[0])
+            if poses:
+                static = {"transforms": [
+                    matrix_to_transform_stamped_dict(LINK_T_OPTICAL, BODY_FRAME, OPTICAL_FRAME, before[0])
+                ]}
+                writer.write("tf_static", static, before[0])
             writer.write("labels", labels_msg, before[0])
-        writer.write("tf", _tf_dict(before[1], before[0]), before[0])
-        _write_frame(writer, cur, compressed)
+        if poses:
+            writer.write("tf", _tf_dict(before[1], before[0]), before[0])
+        _write_frame(writer, cur, compressed, depth, poses)
         if count > 0 and count % LABELS_EVERY == 0:
             writer.write("labels", labels_msg, cur.stamp_ns)
-        writer.write("tf", _tf_dict(after[1], after[0]), after[0])
-        if mid is not None:
-            writer.write("tf", _tf_dict(mid[1], mid[0]), mid[0])
+        if poses:
+            writer.write("tf", _tf_dict(after[1], after[0]), after[0])
+            if mid is not None:
+                writer.write("tf", _tf_dict(mid[1], mid[0]), mid[0])
         count += 1
     return count
 
@@ -409,6 +422,8 @@ def write_scene_bag(
     rate_hz: float | None = 10.0,
     progress: bool = True,
     total: int | None = None,
+    depth: bool = True,
+    poses: bool = True,
 ) -> BagSummary:
     """Write ``frames`` (with their depth and ground-truth ids, when present) and ``labels`` as a rosbag2 bag.
 
@@ -416,7 +431,9 @@ def write_scene_bag(
     and ``<name>_0.mcap`` (an existing directory is replaced only if it is empty or a rosbag2 bag).
     ``rate_hz`` re-stamps frame i at ``first stamp + i / rate_hz`` (None keeps the frames' own increasing stamps).
     ``compressed`` writes the RGB as JPEG on ``/camera/image_raw/compressed`` instead of raw rgb8.
-    ``total`` (frame count) only sizes the progress bar. Raises ValueError for unusable input (no frames,
+    ``total`` (frame count) only sizes the progress bar. ``depth=False`` leaves out ``/camera/depth`` (an RGB-only
+    bag); ``poses=False`` leaves out ``/camera/pose``, ``/tf`` and ``/tf_static`` (poses must then come from the
+    images, e.g. structure from motion). Raises ValueError for unusable input (no frames,
     non-increasing stamps, wrong image types).
     """
     if rate_hz is not None and not rate_hz > 0:
@@ -443,7 +460,7 @@ def write_scene_bag(
     try:
         with os.fdopen(fd, "wb") as out:
             writer = _Rosbag2McapWriter(out)
-            num_frames = _write_stream(writer, stream, labels, compressed, default_gap_ns)
+            num_frames = _write_stream(writer, stream, labels, compressed, default_gap_ns, depth, poses)
             if num_frames == 0:
                 raise ValueError("write_scene_bag: no frames to write")
             info = writer.finish(mcap_name)

@@ -288,3 +288,34 @@ def test_cdr_payloads_deserialize_with_rclpy(written, monkeypatch):
     np.testing.assert_allclose(matrix(pose.position, pose.orientation), frames[2].pose_c2w, atol=1e-9)
     assert decoded["/camera/camera_info"][0].distortion_model == "plumb_bob"
     assert SceneLabels.from_json(decoded["/opennerf/gt/labels"][0].data).objects == labels.objects
+
+
+@pytest.mark.parametrize(
+    ("flags", "absent"),
+    [
+        (["--no-depth"], {"/camera/depth"}),
+        (["--no-poses"], {"/camera/pose", "/tf", "/tf_static"}),
+        (["--no-depth", "--no-poses"], {"/camera/depth", "/camera/pose", "/tf", "/tf_static"}),
+    ],
+    ids=["no-depth", "no-poses", "neither"],
+)
+def test_make_scene_leaves_out_depth_or_poses(tmp_path, capsys, flags, absent):
+    from ros2_opennerf.bags import open_bag
+    from ros2_opennerf.cli import main
+
+    out = tmp_path / "scene.mcap"
+    assert main(["make-scene", str(out), "--frames", "3", "--size", "48x32", "--quiet", *flags]) == 0
+    printed = capsys.readouterr().out
+    everything = {"/camera/image_raw", "/camera/camera_info", "/camera/depth", "/camera/pose", "/tf", "/tf_static",
+                  "/opennerf/gt/objects", "/opennerf/gt/parts", "/opennerf/gt/labels"}
+    with open_bag(out) as bag:  # the project's own reader
+        topics = {t.name: t.count for t in bag.topics()}
+        read_back = {m.topic for m in bag.messages()}
+    assert set(topics) == read_back == everything - absent
+    assert topics["/camera/image_raw"] == 3 and topics["/opennerf/gt/labels"] == 1
+    assert all(topic not in printed for topic in absent)  # the summary lists what was written
+    # rosbags reads the same topics, and the rest of the bag is unchanged: images equal the rendered frames.
+    msgs = read_all(out)
+    assert set(msgs) == everything - absent
+    frames, _ = scene_frames(SceneConfig(num_frames=3, width=48, height=32))
+    np.testing.assert_array_equal(image_array(msgs["/camera/image_raw"][1][1]), frames[1].rgb)

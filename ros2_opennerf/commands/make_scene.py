@@ -46,6 +46,9 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--compressed", action="store_true", help="write JPEG on /camera/image_raw/compressed instead of raw rgb8"
     )
+    parser.add_argument("--no-depth", action="store_true", help="leave out /camera/depth (an RGB-only bag)")
+    parser.add_argument("--no-poses", action="store_true",
+                        help="leave out /camera/pose, /tf and /tf_static (poses must come from the images)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -77,6 +80,8 @@ def run(args: argparse.Namespace) -> int:
             rate_hz=args.rate,
             progress=not args.quiet,
             total=args.frames,
+            depth=not args.no_depth,
+            poses=not args.no_poses,
         )
     except (ValueError, OSError) as exc:
         raise CliError(str(exc)) from None

@@ -58,6 +58,7 @@ def run(args: argparse.Namespace) -> int:
         parse_query_gt,
         write_query_result,
     )
+    from opennerf_core.image_quality import format_view_quality
     from opennerf_core.knowledge import KnowledgeConfig
     from opennerf_core.outputs import write_json
     from ros2_opennerf.bags import BagError
@@ -172,6 +173,7 @@ def run(args: argparse.Namespace) -> int:
         if args.eval:
             write_json(out / "metrics.json", {**evaluation.to_json(), "run": summary})
         print_metrics_table(evaluation.per_query, evaluation.mean, title=f"held-out views, {mode}")
+        print(format_view_quality(evaluation.views))
     else:
         print("no held-out frames: nothing to evaluate")
     from ros2_opennerf.results_bag import write_results_mcap  # the map, answers and views for Foxglove / RViz

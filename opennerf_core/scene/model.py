@@ -65,7 +65,9 @@ class ObjectInfo:
     """Summary of one annotated object or part, in world coordinates."""
 
     id: int
+    """Object or part id."""
     name: str
+    """Its label."""
     parent_id: int | None
     """Object id a part belongs to; None for objects."""
     centre: np.ndarray
@@ -86,7 +88,9 @@ class Primitive:
     t: np.ndarray
     """[3] position of the local origin in world."""
     object_id: int
+    """Id of the object this piece belongs to (the object image's value)."""
     part_id: int
+    """Id of the part it makes up, 0 when it is no part."""
     material: object
     """Anything with ``albedo(p_local [n, 3], n_local [n, 3]) -> [n, 3]``."""
 
@@ -111,8 +115,11 @@ class Scene:
     """Primitives plus the names of every object and part."""
 
     seed: int
+    """Seed the layout was built from."""
     primitives: list[Primitive]
+    """Every placed shape, in the order they were added."""
     labels: SceneLabels
+    """Names (and aliases) of the objects and parts the primitives' ids refer to."""
     light_dir: np.ndarray = field(default_factory=lambda: unit(np.array([0.45, 0.3, 1.0])))
     """[3] unit vector towards the directional light (world)."""
     ambient: float = 0.35

@@ -16,6 +16,10 @@ opennerf:
     pose_type: "auto"
     # Optional depth Image (16UC1 mm or 32FC1 m) aligned with the image; empty: none.
     depth_topic: "/camera/depth"
+    # Odometry only: the camera optical frame in the odometry's child frame, as 'x y z qx qy qz qw' (metres, unit
+    # quaternion); empty: /tf_static when tf2 messages are importable, else the child frame must be the image's
+    # frame (or empty).
+    camera_frame_extrinsic: ""
     # Frame of the poses and of every output (clouds, boxes).
     fixed_frame: "world"
     # std_msgs/String SceneLabels JSON (simulated backend).
@@ -36,6 +40,8 @@ opennerf:
     max_pose_gap_s: 0.5
     # An image is matched with what there is once stamps this much newer arrived (s). (dynamic)
     max_wait_s: 1.0
+    # Images (colour, depth, id; raw or compressed) with more pixels than this are refused before they are decoded.
+    max_image_pixels: 16777216
     # Images waiting for a match at most (the oldest is decided first).
     max_pending_images: 32
     # Metres moved since the last keyframe that make a keyframe. (dynamic)
@@ -80,8 +86,8 @@ opennerf:
     rays_per_step: 4096
     # Keyframes wider than this are downscaled for the 2D stage and training.
     train_max_width: 320
-    # sys.setswitchinterval of the node's process (ms; 0 keeps Python's 5 ms): short turns let callbacks and
-    # queries in between the training thread's Python work.
+    # sys.setswitchinterval of the node's process (ms; 0 keeps Python's 5 ms): short turns let callbacks and queries
+    # in between the training thread's Python work.
     python_switch_interval_ms: 0.5
     # Niceness added to the 2D-stage and training threads (Linux; 0: none): callbacks and queries get the CPU first
     # while those work.
@@ -98,12 +104,19 @@ opennerf:
     part_min_pixels: 100
     # A query reuses the last snapshot while training advanced fewer steps. (dynamic)
     snapshot_max_age_steps: 25
+    # Executor threads beyond one per stream, so that several queries are answered at once (the Query service is in
+    # a reentrant callback group; queries read a snapshot, not the live field).
+    query_threads: 4
     # Publish each query's cloud, relevancy and overlay on ~/ topics. (dynamic)
     publish_results: true
-    # Where ~/save_checkpoint writes (atomically). (dynamic)
-    checkpoint_path: "opennerf_checkpoint.pt"
-    # Checkpoint loaded at start (the node answers queries at once); empty: none.
+    # Where ~/save_checkpoint (and checkpoint_on_exit) writes, atomically. (dynamic)
+    checkpoint_path: "checkpoint.safetensors"
+    # Checkpoint loaded at start (the node answers queries at once, and training goes on with new keyframes); empty:
+    # none.
     load_checkpoint: ""
+    # Save a checkpoint to checkpoint_path when the node stops (SIGINT, SIGTERM) once training has started.
+    # (dynamic)
+    checkpoint_on_exit: false
     # Period of ~/status (s).
     status_period_s: 1.0
     # The same warning is logged at most once per this many seconds. (dynamic)

@@ -13,7 +13,7 @@ from launch_ros.actions import Node
 from launch import LaunchDescription
 
 OVERRIDABLE = ("image_topic", "camera_info_topic", "pose_topic", "depth_topic", "fixed_frame", "backend",
-               "models_dir", "device", "load_checkpoint", "checkpoint_path")
+               "models_dir", "device", "load_checkpoint", "checkpoint_path", "camera_frame_extrinsic")
 """String parameters that are launch arguments too; an empty argument keeps the YAML's value."""
 
 

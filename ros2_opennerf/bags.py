@@ -17,8 +17,10 @@ Usage::
 from __future__ import annotations
 
 import heapq
+import os
 import re
 import sqlite3
+import sys
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -27,6 +29,8 @@ import yaml
 
 STORAGE_SUFFIXES = {".mcap": "mcap", ".db3": "sqlite3"}
 """File suffix -> rosbag2 storage identifier read here."""
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+"""The first (and last) 8 bytes of an MCAP file."""
 
 
 class BagError(ValueError):
@@ -107,39 +111,153 @@ class _FileReader:
         raise NotImplementedError
 
 
+class BagDamage(NamedTuple):
+    """Where a storage file is damaged (cut short, or bytes that do not check out) and what was lost."""
+
+    path: Path
+    offset: int
+    """Byte offset of the first record that could not be read."""
+    size: int
+    """The file's size in bytes."""
+    reason: str
+    """What is wrong there (truncated record, CRC mismatch, ...)."""
+    lost: str
+    """What could not be read because of it."""
+    read_before: int
+    """Messages read before the damage (of the topics asked for)."""
+
+    def __str__(self) -> str:
+        return (f"{self.path}: damaged at byte {self.offset} of {self.size} ({self.reason}); {self.read_before} "
+                f"messages read before it; lost {self.lost}")
+
+
+def warn_damage(damage: BagDamage) -> None:
+    """The default report of a damaged file: one warning line on stderr (the reading goes on)."""
+    print(f"warning: {damage}", file=sys.stderr, flush=True)
+
+
+class BagDamagedError(BagError):
+    """A bag whose damage leaves nothing usable (no message can be read)."""
+
+
+def _clip_reason(exc: BaseException) -> str:
+    text = " ".join(f"{type(exc).__name__}: {exc}".split())
+    return text if len(text) <= 160 else text[:157] + "..."
+
+
 class _McapFile(_FileReader):
-    def __init__(self, path: Path) -> None:
+    """One MCAP file, read record by record (mcap's StreamReader, chunks decompressed and CRC-checked one at a
+    time), so a damaged file is read up to the damage: a chunk that does not check out is skipped with its
+    messages; a record cut short (a truncated file) or unreadable ends the file there. Each damage is reported
+    once through ``on_damage``. The summary section, when intact, gives the topic counts without a scan."""
+
+    def __init__(self, path: Path, on_damage: Callable[[BagDamage], None] = warn_damage) -> None:
         from mcap.reader import make_reader
 
         self.path = path
+        self._on_damage = on_damage
+        self._reported: set[int] = set()
         try:
-            self._stream = open(path, "rb")  # noqa: SIM115 - closed in close()
+            with open(path, "rb") as f:
+                magic = f.read(len(MCAP_MAGIC))
+                self._size = os.fstat(f.fileno()).st_size
+                if magic != MCAP_MAGIC:
+                    raise BagError(f"{path}: not an MCAP file (expected the MCAP magic at its start; "
+                                   f"{self._size} bytes)")
+                try:
+                    self._summary = make_reader(f).get_summary()
+                except Exception:  # noqa: BLE001 - no (intact) summary: a file cut short, or unindexed
+                    self._summary = None
         except OSError as exc:
             raise BagError(f"{path}: cannot open ({exc.strerror})") from None
-        try:
-            self._reader = make_reader(self._stream)
-            self._summary = self._reader.get_summary()
-        except Exception as exc:  # mcap raises several unrelated types for a non-MCAP file
-            self._stream.close()
-            raise BagError(f"{path}: not an MCAP file ({exc})") from None
         # One decoder per channel; never keyed by schema id alone, which restarts at 1 in every file of a split bag.
         self._decoders: dict[int, Callable[[bytes], Any]] = {}
         self._factory = None
+        self._scanned: tuple[dict, dict, dict] | None = None
+
+    def _damaged(self, offset: int, reason: str, lost: str, read_before: int) -> None:
+        if offset in self._reported:
+            return
+        self._reported.add(offset)
+        self._on_damage(BagDamage(self.path, offset, self._size, reason, lost, read_before))
+
+    def _scan(self, wanted: set[str] | None, start_ns: int | None, end_ns: int | None,
+              counts: dict[int, int] | None = None) -> Iterator[tuple[Any, Any, Any]]:
+        """(schema, channel, message) of the wanted topics in log-time order (chunks in file order; messages held
+        until no later chunk can hold an earlier one); with ``counts``, only counts messages per channel id."""
+        from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Schema
+        from mcap.stream_reader import StreamReader, breakup_chunk
+
+        schemas: dict[int, Any] = {}
+        channels: dict[int, Any] = {}
+        pending: list[tuple[int, int, Any, Any, Any]] = []
+        seq = read = 0
+
+        def take(record: Any) -> None:
+            nonlocal seq
+            if isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Message):
+                channel = channels.get(record.channel_id)
+                if channel is None:
+                    return  # a message before (or without) its channel record: nothing says what it is
+                if counts is not None:
+                    counts[channel.id] = counts.get(channel.id, 0) + 1
+                    return
+                if wanted is not None and channel.topic not in wanted:
+                    return
+                t = int(record.log_time)
+                if (start_ns is not None and t < start_ns) or (end_ns is not None and t >= end_ns):
+                    return
+                seq += 1
+                heapq.heappush(pending, (t, seq, schemas.get(channel.schema_id), channel, record))
+
+        with open(self.path, "rb") as f:
+            records = StreamReader(f, emit_chunks=True, record_size_limit=self._size).records
+            while True:
+                offset = f.tell()
+                try:
+                    record = next(records)
+                except StopIteration:
+                    break
+                except Exception as exc:  # noqa: BLE001 - mcap raises many types for a cut or damaged record
+                    self._damaged(offset, _clip_reason(exc), f"the rest of the file ({self._size - offset} bytes)",
+                                  read)
+                    break
+                if isinstance(record, DataEnd | Footer):
+                    break
+                if isinstance(record, Chunk):
+                    limit = int(record.message_start_time)
+                    try:
+                        inner = breakup_chunk(record, validate_crc=True)
+                    except Exception as exc:  # noqa: BLE001 - bad CRC, bad compression, cut inner record
+                        self._damaged(offset, _clip_reason(exc), f"one chunk ({len(record.data)} bytes) of messages "
+                                      f"logged {record.message_start_time}..{record.message_end_time} ns", read)
+                        continue
+                else:
+                    limit, inner = int(getattr(record, "log_time", 0)), [record]
+                while pending and pending[0][0] < limit:
+                    read += 1
+                    yield heapq.heappop(pending)[2:]
+                for r in inner:
+                    take(r)
+        self._scanned = self._scanned or (schemas, channels, {})
+        while pending:
+            read += 1
+            yield heapq.heappop(pending)[2:]
 
     def _channels_and_counts(self) -> tuple[dict[int, Any], dict[int, Any], dict[int, int]]:
         summary = self._summary
         if summary is not None and summary.statistics is not None:
             return summary.schemas, summary.channels, dict(summary.statistics.channel_message_counts)
-        # An unindexed file (a recording cut short): count by reading it once.
-        schemas, channels, counts = {}, {}, {}
-        try:
-            for schema, channel, _ in self._reader.iter_messages(log_time_order=False):
-                channels[channel.id] = channel
-                if schema is not None:
-                    schemas[schema.id] = schema
-                counts[channel.id] = counts.get(channel.id, 0) + 1
-        except Exception as exc:
-            raise BagError(f"{self.path}: MCAP file is damaged ({exc})") from None
+        # No (intact) summary: a recording cut short, or unindexed. Count by reading it once.
+        counts: dict[int, int] = {}
+        self._scanned = None
+        for _ in self._scan(None, None, None, counts=counts):
+            pass
+        schemas, channels, _ = self._scanned
         return schemas, channels, counts
 
     def topics(self) -> list[TopicInfo]:
@@ -150,6 +268,10 @@ class _McapFile(_FileReader):
             type_name = normalize_type(schema.name) if schema is not None else "(no schema)"
             out.append(TopicInfo(channel.topic, type_name, int(counts.get(cid, 0)), channel.message_encoding))
         return out
+
+    @property
+    def damaged(self) -> bool:
+        return bool(self._reported)
 
     def _decoder(self, schema: Any, channel: Any) -> Callable[[bytes], Any]:
         decoder = self._decoders.get(channel.id)
@@ -166,16 +288,17 @@ class _McapFile(_FileReader):
                 f"no decoder for message encoding {channel.message_encoding!r} with schema encoding "
                 f"{getattr(schema, 'encoding', None)!r} (expected cdr + ros2msg)"
             )
-        except Exception as exc:
-            inner, reason = None, f"the embedded schema does not parse ({exc})"
+        except Exception as exc:  # noqa: BLE001 - a schema the decoder cannot parse: this topic only
+            inner, reason = None, f"the embedded schema does not parse ({_clip_reason(exc)})"
 
         def decode(data: bytes, inner=inner, reason=reason) -> Any:
             if inner is None:
                 raise BagDecodeError(self.path, channel.topic, type_name, reason)
             try:
                 return inner(data)
-            except Exception as exc:
-                raise BagDecodeError(self.path, channel.topic, type_name, f"message does not decode ({exc})") from None
+            except Exception as exc:  # noqa: BLE001 - damaged or foreign bytes: this message only
+                raise BagDecodeError(self.path, channel.topic, type_name,
+                                     f"message does not decode ({_clip_reason(exc)})") from None
 
         self._decoders[channel.id] = decode
         return decode
@@ -183,23 +306,13 @@ class _McapFile(_FileReader):
     def messages(self, topics: set[str] | None, start_ns: int | None, end_ns: int | None) -> Iterator[BagMessage]:
         if topics is not None and not topics:
             return
-        try:
-            for schema, channel, message in self._reader.iter_messages(
-                topics=sorted(topics) if topics is not None else None,
-                starting_at=start_ns,
-                ending_before=end_ns,
-                log_time_order=True,
-            ):
-                type_name = normalize_type(schema.name) if schema is not None else "(no schema)"
-                yield BagMessage(channel.topic, type_name, int(message.log_time), message.data,
-                                 self._decoder(schema, channel))
-        except BagError:
-            raise
-        except Exception as exc:
-            raise BagError(f"{self.path}: MCAP file is damaged ({exc})") from None
+        for schema, channel, message in self._scan(topics, start_ns, end_ns):
+            type_name = normalize_type(schema.name) if schema is not None else "(no schema)"
+            yield BagMessage(channel.topic, type_name, int(message.log_time), message.data,
+                             self._decoder(schema, channel))
 
     def close(self) -> None:
-        self._stream.close()
+        pass  # every scan opens and closes the file itself
 
 
 def _db3_typestore():
@@ -210,8 +323,10 @@ def _db3_typestore():
 
 
 class _Sqlite3File(_FileReader):
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, on_damage: Callable[[BagDamage], None] = warn_damage) -> None:
         self.path = path
+        self._on_damage = on_damage
+        self._reported: set[int] = set()
         if not path.is_file():
             raise BagError(f"{path}: no such file (expected a rosbag2 sqlite3 .db3 file)")
         try:
@@ -235,7 +350,10 @@ class _Sqlite3File(_FileReader):
         self._decoders: dict[int, Callable[[bytes], Any]] = {}
 
     def topics(self) -> list[TopicInfo]:
-        counts = dict(self._db.execute("SELECT topic_id, COUNT(*) FROM messages GROUP BY topic_id").fetchall())
+        try:
+            counts = dict(self._db.execute("SELECT topic_id, COUNT(*) FROM messages GROUP BY topic_id").fetchall())
+        except sqlite3.DatabaseError as exc:
+            raise BagDamagedError(f"{self.path}: the sqlite3 file is damaged ({exc})") from None
         return [TopicInfo(name, normalize_type(t), int(counts.get(tid, 0)), fmt) for tid, name, t, fmt in self._rows]
 
     def _type_known(self, type_name: str) -> str | None:
@@ -289,20 +407,38 @@ class _Sqlite3File(_FileReader):
             query += " AND timestamp < ?"
             params.append(int(end_ns))
         query += " ORDER BY timestamp, id"
-        for tid, stamp, data in self._db.execute(query, params):
+        rows, read = self._db.execute(query, params), 0
+        while True:
+            try:
+                row = next(rows, None)
+            except sqlite3.DatabaseError as exc:  # a database file cut short or overwritten
+                size = self.path.stat().st_size
+                if read not in self._reported:
+                    self._reported.add(read)
+                    self._on_damage(BagDamage(self.path, -1, size, f"sqlite3: {exc}", "the messages after it",
+                                              read))
+                return
+            if row is None:
+                return
+            tid, stamp, data = row
             name, type_name, fmt = by_id[tid]
+            read += 1
             yield BagMessage(name, type_name, int(stamp), bytes(data), self._decoder(tid, name, type_name, fmt))
+
+    @property
+    def damaged(self) -> bool:
+        return bool(self._reported)
 
     def close(self) -> None:
         self._db.close()
 
 
-def _open_file(path: Path) -> _FileReader:
+def _open_file(path: Path, on_damage: Callable[[BagDamage], None] = warn_damage) -> _FileReader:
     storage = STORAGE_SUFFIXES.get(path.suffix.lower())
     if storage == "mcap":
-        return _McapFile(path)
+        return _McapFile(path, on_damage)
     if storage == "sqlite3":
-        return _Sqlite3File(path)
+        return _Sqlite3File(path, on_damage)
     raise BagError(f"{path}: unknown storage (expected a .mcap or .db3 file, or a rosbag2 directory)")
 
 
@@ -365,18 +501,38 @@ def bag_files(directory: Path) -> list[Path]:
 class BagReader:
     """A bag of one or more storage files, read as one stream in log-time order."""
 
-    def __init__(self, path: str | Path, files: list[Path]) -> None:
+    def __init__(self, path: str | Path, files: list[Path],
+                 on_damage: Callable[[BagDamage], None] = warn_damage) -> None:
         self.path = Path(path)
         """What was opened (a file or a directory)."""
-        self.files = list(files)
-        """The storage files, in read order."""
+        self.damage: list[BagDamage] = []
+        """Every damage found so far (each was also passed to ``on_damage`` once)."""
+        self._on_damage = on_damage
+
+        def note(d: BagDamage) -> None:
+            self.damage.append(d)
+            on_damage(d)
+
         self._readers: list[_FileReader] = []
+        opened = []
         try:
-            for f in self.files:
-                self._readers.append(_open_file(f))
+            for f in files:
+                try:
+                    self._readers.append(_open_file(f, note))
+                    opened.append(f)
+                except BagError as exc:
+                    if len(files) == 1 or not f.is_file():
+                        raise
+                    # One file of a split bag that is not readable at all (cut within its first bytes): the others
+                    # are still read.
+                    note(BagDamage(f, 0, f.stat().st_size, str(exc).split(": ", 1)[-1], "the whole file", 0))
+            if not self._readers:
+                raise BagDamagedError(f"{self.path}: no file of the bag is readable ({len(files)} files)")
         except BagError:
             self.close()
             raise
+        self.files = opened
+        """The storage files read, in read order."""
 
     def topics(self) -> list[TopicInfo]:
         """Every topic (sorted by name), counts summed over the files; types differing between files -> BagError."""
@@ -393,6 +549,10 @@ class BagReader:
                     )
                 else:
                     merged[info.name] = prev._replace(count=prev.count + info.count)
+        if self.damage and not any(t.count for t in merged.values()):
+            first = self.damage[0]
+            raise BagDamagedError(f"{first.path}: damaged at byte {first.offset} ({first.reason}): no message "
+                                  "before the damage; nothing usable is left")
         return [merged[name] for name in sorted(merged)]
 
     def messages(
@@ -425,15 +585,19 @@ class BagReader:
         self.close()
 
 
-def open_bag(path: str | Path) -> BagReader:
-    """Open a ``.mcap`` file, a ``.db3`` file or a rosbag2 directory; raises BagError naming what is wrong."""
+def open_bag(path: str | Path, on_damage: Callable[[BagDamage], None] = warn_damage) -> BagReader:
+    """Open a ``.mcap`` file, a ``.db3`` file or a rosbag2 directory; raises BagError naming what is wrong.
+
+    A damaged file (cut short, or a chunk that does not check out) is read up to the damage: ``on_damage`` gets
+    one :class:`BagDamage` per damage (default: a warning line on stderr) and the reading goes on; a bag where
+    nothing is left to read raises :class:`BagDamagedError`."""
     p = Path(path).expanduser()
     if not p.exists():
         raise BagError(f"{p}: no such file or directory (expected a rosbag2 directory, a .mcap or a .db3 file)")
     if p.is_dir():
-        return BagReader(p, bag_files(p))
+        return BagReader(p, bag_files(p), on_damage)
     if p.name == "metadata.yaml":
-        return BagReader(p.parent, bag_files(p.parent))
+        return BagReader(p.parent, bag_files(p.parent), on_damage)
     if p.suffix.lower() not in STORAGE_SUFFIXES:
         raise BagError(f"{p}: not a bag (expected a rosbag2 directory, a .mcap or a .db3 file)")
-    return BagReader(p, [p])
+    return BagReader(p, [p], on_damage)

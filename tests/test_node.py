@@ -6,6 +6,7 @@ query it, feed it every kind of bad input, refuse bad parameters, and restart a 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import sys
@@ -17,7 +18,7 @@ import pytest
 
 from tests.helpers_ros import ScenePublisher, Spinner, StatusListener, call, isolate_ros, wait_for
 
-isolate_ros(51)
+isolate_ros(70)
 
 import rclpy  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
@@ -41,8 +42,11 @@ MARGIN = 0.02
 def node_parameters(**extra) -> list[Parameter]:
     # min_keyframes 24: training starts once every frame is a keyframe, so the field does not depend on how the
     # frames' arrival interleaves with training steps (the same field on a busy CI machine as on a quiet one).
-    values = dict(min_keyframes=24, max_train_steps=STEPS, ready_steps=STEPS, field_resolution=64,
-                  embed_resolution=64, rays_per_step=1024, torch_threads=1, **extra)
+    # worker_nice 0: on a CPU shared with other work, niced workers get almost none of it (the default, 10, is
+    # tested on a node of its own below); keyframe_queue_size 64: none of the 24 frames is dropped on a slow CPU.
+    values = dict(min_keyframes=24, keyframe_queue_size=64, max_train_steps=STEPS, ready_steps=STEPS,
+                  field_resolution=64, embed_resolution=64, rays_per_step=1024, torch_threads=1, worker_nice=0)
+    values.update(extra)
     return [Parameter(k, value=v) for k, v in values.items()]
 
 
@@ -51,7 +55,8 @@ def world(tmp_path_factory):
     rclpy.init()
     spinner = Spinner()
     tmp = tmp_path_factory.mktemp("node")
-    node = spinner.add(OpenNerfNode(parameter_overrides=node_parameters(checkpoint_path=str(tmp / "ckpt.pt"))))
+    node = spinner.add(OpenNerfNode(parameter_overrides=node_parameters(
+        checkpoint_path=str(tmp / "checkpoint.safetensors"), max_image_pixels=200 * 200)))
     harness = spinner.add(rclpy.create_node("harness"))
     status = StatusListener(harness, "/opennerf/status")
     pub = ScenePublisher(harness)
@@ -113,8 +118,22 @@ def test_status_reports_progress_and_query_during_training(world):
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are a Linux feature")
 def test_worker_threads_run_nicer_than_the_executor(world):
     base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
-    workers = {w.name: os.getpriority(os.PRIO_PROCESS, w.native_id) for w in world["node"]._workers}
-    assert workers == {"opennerf-2d": min(19, base + 10), "opennerf-train": min(19, base + 10)}
+    nice = OpenNerfNode("opennerf_nice", parameter_overrides=node_parameters(
+        worker_nice=10, image_topic="/nice/image", camera_info_topic="/nice/camera_info", pose_topic="/nice/pose",
+        depth_topic="", gt_objects_topic="", gt_parts_topic="", labels_topic=""))
+    try:
+        expected = {"opennerf-2d": min(19, base + 10), "opennerf-train": min(19, base + 10)}
+
+        def workers():
+            found = {w.name: os.getpriority(os.PRIO_PROCESS, w.native_id) for w in nice._workers}
+            return found if found == expected else None
+
+        wait_for(workers, 10.0, what="the workers' nice values")
+        assert {w.name: os.getpriority(os.PRIO_PROCESS, w.native_id) for w in world["node"]._workers} == {
+            "opennerf-2d": base, "opennerf-train": base}  # worker_nice 0
+    finally:
+        nice.shutdown()
+        nice.destroy_node()
 
 
 def test_sensor_subscriptions_follow_the_publishers_reliability(world):
@@ -269,6 +288,56 @@ def test_bad_inputs_warn_and_node_keeps_answering(world):
     pub.publish_info(first.K, 160, 120, base + 6 * S)  # leave the camera as it was
 
 
+def test_a_malformed_message_of_every_subscribed_kind_is_counted_and_the_node_answers(world):
+    """One malformed message per subscribed topic: each is refused at the edge and counted under ``rejected`` by
+    reason in ~/status; the node stays up and answers a query afterwards."""
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import CameraInfo, Image
+    from std_msgs.msg import String
+
+    import msg_adapters
+
+    node, pub, status = world["node"], world["pub"], world["status"]
+    stamp = world["frames"][-1].stamp_ns + 100_000_000_000
+    before = dict(node.status()["rejected"])
+    bad_encoding = msg_adapters.numpy_to_image(world["frames"][0].rgb, "rgb8", stamp, "camera_optical_frame")
+    bad_encoding.encoding = "yuv422_yuy2"
+    pub.image.publish(bad_encoding)
+    too_large = Image(height=300, width=300, encoding="rgb8", step=900)  # no data needed: refused by its size
+    too_large.header.stamp.sec = stamp // 1_000_000_000
+    pub.image.publish(too_large)
+    info = msg_adapters.intrinsics_to_camera_info(world["frames"][0].K, 160, 120, stamp_ns=stamp)
+    info.k = [float("nan")] * 9
+    pub.info.publish(info)
+    info = CameraInfo(width=160, height=120, k=[0.0, 0, 80, 0, 0.0, 60, 0, 0, 1])  # an uncalibrated camera
+    pub.info.publish(info)
+    pose = PoseStamped()
+    msg_adapters.poses.fill_header(pose.header, stamp, "world")
+    pose.pose.position.x = float("inf")
+    pub.pose.publish(pose)
+    pub.labels.publish(String(data='{"parts": []}'))  # killed the node before it was checked
+    depth = Image(height=120, width=160, encoding="rgb8", step=480, data=bytes(160 * 120 * 3))
+    pub.depth.publish(depth)
+    pub.objects.publish(Image(height=120, width=160, encoding="bgr8", step=480, data=bytes(160 * 120 * 3)))
+    pub.parts.publish(Image(height=120, width=160, encoding="16UC1", step=320, data=bytes(100)))  # short data
+    expected = {"image encoding": 1, "image too large": 1, "camera_info": 2, "invalid pose": 1, "labels": 1,
+                "depth encoding": 1, "gt objects encoding": 1, "gt parts encoding": 1}
+
+    def counted():
+        latest = status.latest or {}
+        rejected = latest.get("rejected", {})
+        return all(rejected.get(k, 0) - before.get(k, 0) >= n for k, n in expected.items()) or None
+
+    try:
+        wait_for(counted, 30.0, what="every rejection on ~/status")
+    except AssertionError:
+        raise AssertionError(f"rejected before {before}, now {(status.latest or {}).get('rejected')}") from None
+    assert "internal error" not in status.latest["rejected"]
+    res = call(world["client"], request("mug"))
+    assert res.success and res.num_points > 0, res.message
+    assert node.context.ok()
+
+
 def test_bad_parameters_are_refused_with_a_reason(world):
     node = world["node"]
     results = node.set_parameters([Parameter("slop_s", value=-1.0)])
@@ -322,8 +391,11 @@ def test_checkpoint_restart_answers_the_same_at_once(world):
     # The restarted node listens elsewhere (and gets compressed images without camera_info: a bad input too).
     restored = spinner.add(OpenNerfNode("opennerf_restored", parameter_overrides=node_parameters(
         load_checkpoint=path, image_topic="/restored/image_raw", camera_info_topic="/restored/camera_info",
-        pose_topic="/restored/pose", depth_topic="", gt_objects_topic="", gt_parts_topic="", labels_topic="")))
+        pose_topic="/restored/pose", depth_topic="/restored/depth", gt_objects_topic="/restored/gt/objects",
+        gt_parts_topic="/restored/gt/parts", labels_topic="", min_keyframes=4, max_train_steps=0)))
     assert restored.ready
+    loaded_step = restored.engine.step_count
+    assert loaded_step == STEPS
     client = harness.create_client(Query, "/opennerf_restored/query")
     after = call(client, request("mug"))
     assert after.success and after.num_points == before.num_points
@@ -345,4 +417,16 @@ def test_checkpoint_restart_answers_the_same_at_once(world):
     wait_for(lambda: any("no camera_info" in w for w in restored.warnings), 20.0, what="a no camera_info warning")
     assert restored._image_topic == "/restored/image_raw/compressed"
     assert call(client, request("mug")).success
+
+    # New keyframes: the restored node goes on training with them (its step count continues from the checkpoint's).
+    frames = world["frames"]
+    base = frames[-1].stamp_ns + 200_000_000_000
+    for k, f in enumerate(frames[::4]):
+        pub.publish_frame(dataclasses.replace(f, stamp_ns=base + k * 100_000_000))
+        time.sleep(0.1)
+    pub.publish_pose(frames[-1].pose_c2w, base + 2_000_000_000)
+    wait_for(lambda: len(restored.engine.store) >= 4, 240.0, what="new keyframes in the restored node")
+    wait_for(lambda: restored.engine.step_count > loaded_step + 5, 240.0, what="training to go on")
+    res = call(client, request("mug"))
+    assert res.success and res.num_points > 0
     restored.shutdown()

@@ -21,6 +21,8 @@ from ros2_opennerf.frames import (
 
 SUMMARY_WIDTH = 70
 """Longest one-line message summary printed."""
+SERVICE_EVENT_SUFFIX = "/_service_event"
+"""Topics rosbag2 records service calls on (``ros2 bag record --all-services``): listed, never read."""
 
 
 def add_parser(parser: argparse.ArgumentParser) -> None:
@@ -94,6 +96,8 @@ def role_of(info: TopicInfo, roles: dict[str, str]) -> str:
     """What replay uses the topic for, or what it could be used for (types the pipeline reads), else "unused"."""
     if info.name in roles:
         return roles[info.name]
+    if info.name.endswith(SERVICE_EVENT_SUFFIX) or "/srv/" in info.type:
+        return "service events (not used)"
     hint = {
         IMAGE_TYPES[0]: "image (not selected)",
         IMAGE_TYPES[1]: "image (not selected)",

@@ -6,6 +6,10 @@ Topics whose message package is not installed here (e.g. tf2_msgs for /tf) are s
 ``--pose-from-tf FIXED_FRAME`` the camera pose that /tf + /tf_static give (chained from FIXED_FRAME to each image's
 frame and interpolated to its stamp, by the same TransformBuffer as the replay) is published as PoseStamped on
 ``--pose-topic`` right before each image.
+
+``--loop N`` plays the bag N times (0: until interrupted); each pass after the first is shifted in time by the bag's
+length, header stamps included (messages are then deserialized, re-stamped and serialized again), so a node sees one
+stream of increasing stamps, as from a camera that keeps going round the same path.
 """
 
 from __future__ import annotations
@@ -31,6 +35,8 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--topics", nargs="*", default=None, help="publish only these topics")
     p.add_argument("--wait", type=float, default=2.0,
                    help="seconds to wait, at most, for a subscriber on every topic before starting (default 2)")
+    p.add_argument("--loop", type=int, default=1, metavar="N",
+                   help="play the bag N times, stamps shifted by the bag's length each pass (0: until interrupted)")
     p.add_argument("--quiet", action="store_true", help="no summary line")
 
 
@@ -49,6 +55,20 @@ def qos_for(topic: str):
         return QoSProfile(depth=1 if topic != "/tf_static" else 100, reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
     return QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def shift_stamps(msg, offset_ns: int) -> None:
+    """Add ``offset_ns`` to a message's header stamp (and to each transform's, for TFMessage), in place."""
+    import msg_adapters
+
+    def shift(header) -> None:
+        ns = msg_adapters.stamp_to_ns(header.stamp) + offset_ns
+        header.stamp.sec, header.stamp.nanosec = ns // 1_000_000_000, ns % 1_000_000_000
+
+    if hasattr(msg, "header"):
+        shift(msg.header)
+    for t in getattr(msg, "transforms", ()) or ():
+        shift(t.header)
 
 
 def tf_poses(bag_path: str, fixed_frame: str, image_topic: str | None) -> tuple[dict[int, object], str]:
@@ -86,9 +106,22 @@ def tf_poses(bag_path: str, fixed_frame: str, image_topic: str | None) -> tuple[
     return poses, image_topic
 
 
+def restamped(data: bytes, msg_class, offset_ns: int) -> bytes:
+    """The recorded CDR bytes as they are (offset 0), else deserialized, shifted by ``offset_ns`` and serialized."""
+    if offset_ns == 0:
+        return bytes(data)
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    msg = deserialize_message(bytes(data), msg_class)
+    shift_stamps(msg, offset_ns)
+    return serialize_message(msg)
+
+
 def run(args: argparse.Namespace) -> int:
     if not args.rate > 0:
         raise CliError(f"--rate {args.rate}: expected a value > 0")
+    if args.loop < 0:
+        raise CliError(f"--loop {args.loop}: expected a number of passes >= 1, or 0 for until interrupted")
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     import rclpy
     from geometry_msgs.msg import PoseStamped
@@ -126,23 +159,38 @@ def run(args: argparse.Namespace) -> int:
             time.sleep(0.05)
 
         start_wall, start_log = time.monotonic(), None
-        with open_bag(args.bag) as bag:
-            for m in bag.messages(topics=[t.name for t in topics]):
-                start_log = m.log_time_ns if start_log is None else start_log
-                delay = start_wall + (m.log_time_ns - start_log) * 1e-9 / args.rate - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-                if pose_pub is not None and m.topic == image_topic and m.log_time_ns in poses:
-                    stamp, T = poses[m.log_time_ns]
-                    pose = PoseStamped()
-                    msg_adapters.poses.fill_header(pose.header, stamp, args.pose_from_tf)
-                    pose.pose = msg_adapters.matrix_to_pose(T)
-                    pose_pub.publish(pose)
-                    published[args.pose_topic] = published.get(args.pose_topic, 0) + 1
-                pub = publishers.get(m.topic)
-                if pub is not None:
-                    pub.publish(bytes(m.data))  # the recorded CDR bytes, not re-serialized
-                    published[m.topic] = published.get(m.topic, 0) + 1
+        classes = {t.name: message_class(t.type) for t in topics if t.name in publishers}
+        period_ns, passes = 0, 0
+        while args.loop == 0 or passes < args.loop:
+            offset = passes * period_ns
+            first = last = None
+            with open_bag(args.bag) as bag:
+                for m in bag.messages(topics=[t.name for t in topics]):
+                    first = m.log_time_ns if first is None else first
+                    last = m.log_time_ns
+                    start_log = m.log_time_ns if start_log is None else start_log
+                    at = m.log_time_ns + offset
+                    delay = start_wall + (at - start_log) * 1e-9 / args.rate - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                    if pose_pub is not None and m.topic == image_topic and m.log_time_ns in poses:
+                        stamp, T = poses[m.log_time_ns]
+                        pose = PoseStamped()
+                        msg_adapters.poses.fill_header(pose.header, stamp + offset, args.pose_from_tf)
+                        pose.pose = msg_adapters.matrix_to_pose(T)
+                        pose_pub.publish(pose)
+                        published[args.pose_topic] = published.get(args.pose_topic, 0) + 1
+                    pub = publishers.get(m.topic)
+                    if pub is not None:
+                        pub.publish(restamped(m.data, classes[m.topic], offset))
+                        published[m.topic] = published.get(m.topic, 0) + 1
+            if first is None:
+                break  # nothing to play (again)
+            passes += 1
+            if passes == 1:
+                # The next pass starts one mean message interval (at least 1 ms) after this one's last message.
+                n = sum(published.values())
+                period_ns = (last - first) + max(1_000_000, (last - first) // max(1, n - 1))
         time.sleep(0.2)  # let the last messages leave before the publishers go
     except KeyboardInterrupt:
         pass

@@ -82,11 +82,18 @@ def ray_overhead(bag: Path, root: Path, replay_options: dict) -> dict:
         ray.get(fresh_empty.remote())
         fresh.append(time.perf_counter() - t)
 
-    job_task = ray.remote(num_cpus=1, max_calls=1, max_retries=0,
+    print(f"  local Ray start (2 CPUs, no dashboard)            {started:8.2f} s")
+    print(f"  empty task round trip, warm worker (median of 20) {1e3 * statistics.median(warm):8.1f} ms")
+    print(f"  empty task, fresh worker + runtime env (median 5) {1e3 * statistics.median(fresh):8.1f} ms", flush=True)
+    # Ray retries a job whose worker the kernel killed for memory (a shared machine): counted and printed.
+    job_task = ray.remote(num_cpus=1, max_calls=1, max_retries=3,
                           runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})(run_replay_job)
-    t = time.perf_counter()
+    t, submitted_at = time.perf_counter(), time.time()
     as_task = ray.get(job_task.remote(Job(str(bag), "as_task"), str(root / "overhead"), replay_options, "bag", 1))
     task_wall = time.perf_counter() - t
+    # From submission until the job function runs: scheduling, a fresh worker process, its runtime environment.
+    # A retried job (worker killed) shows here as a long wait.
+    to_start = as_task["started_at"] - submitted_at
     ray.shutdown()
 
     import torch  # noqa: F401  (imports done before timing, as in a warm process)
@@ -102,7 +109,8 @@ def ray_overhead(bag: Path, root: Path, replay_options: dict) -> dict:
             sys.exit(f"overhead replay failed: {record.get('error')} (log {record.get('log')})")
     return {"ray_start_s": started, "empty_warm_ms": 1e3 * statistics.median(warm),
             "empty_fresh_worker_ms": 1e3 * statistics.median(fresh), "replay_task_s": task_wall,
-            "replay_in_process_s": process_wall, "task_train_s": as_task["train_seconds"],
+            "replay_in_process_s": process_wall, "task_train_s": as_task["train_seconds"], "to_start_s": to_start,
+            "task_job_s": as_task["wall_seconds"], "in_process_job_s": in_process["wall_seconds"],
             "in_process_train_s": in_process["train_seconds"]}
 
 
@@ -110,14 +118,14 @@ def run_config(bags: list[Path], out: Path, workers: int, threads: int, replay_a
     shutil.rmtree(out, ignore_errors=True)
     t = time.perf_counter()
     proc = cli("batch", *map(str, bags), "--out", str(out), "--num-cpus", str(workers * threads),
-               "--cpus-per-job", str(threads), "--quiet", *replay_args)
+               "--cpus-per-job", str(threads), "--retries", "2", "--quiet", *replay_args)
     wall = time.perf_counter() - t
     if proc.returncode:
         sys.exit(f"batch {workers}x{threads} failed (rc {proc.returncode}):\n"
                  f"{proc.stdout[-3000:]}{proc.stderr[-3000:]}")
     records = json.loads((out / "summary.json").read_text())["sources"]
     auprc = [r["metrics"]["mean"]["auprc"] for r in records if r.get("metrics")]
-    return {"workers": workers, "threads": threads, "wall_s": wall,
+    return {"workers": workers, "threads": threads, "wall_s": wall, "attempts": sum(r["attempts"] for r in records),
             "job_s": statistics.mean(r["wall_seconds"] for r in records),
             "train_s": statistics.mean(r["train_seconds"] for r in records),
             "auprc": statistics.mean(auprc) if auprc else float("nan"), "load": load()}
@@ -153,15 +161,14 @@ def main() -> None:
         options = vars(p.parse_args([str(bags[0]), "--iters", str(args.overhead_iters), "--query", "mug"]))
         for dest in ("bag", "out", "quiet"):
             options.pop(dest)
+        print(f"\nRay's own cost ({load()}):", flush=True)
         o = ray_overhead(bags[0], root, options)
-        print(f"\nRay's own cost ({load()}):")
-        print(f"  local Ray start (2 CPUs, no dashboard)            {o['ray_start_s']:8.2f} s")
-        print(f"  empty task round trip, warm worker (median of 20) {o['empty_warm_ms']:8.1f} ms")
-        print(f"  empty task, fresh worker + runtime env (median 5) {o['empty_fresh_worker_ms']:8.1f} ms")
         print(f"  replay job ({args.overhead_iters} steps) as a Ray task            {o['replay_task_s']:8.2f} s "
               f"(training {o['task_train_s']:.1f} s)")
+        print(f"    of which submission -> job running (fresh worker) {o['to_start_s']:8.2f} s; job itself "
+              f"{o['task_job_s']:.1f} s (imports included)")
         print(f"  the same job in this process (imports warm)        {o['replay_in_process_s']:8.2f} s "
-              f"(training {o['in_process_train_s']:.1f} s)")
+              f"(training {o['in_process_train_s']:.1f} s); {load()}")
         overhead = o["replay_task_s"] - o["replay_in_process_s"]
         print(f"  per-job overhead of a batch job                   {overhead:8.2f} s", flush=True)
 
@@ -176,10 +183,12 @@ def main() -> None:
 
     base = rows[0]["wall_s"]
     print(f"\n{args.bags} bags, opennerf batch on this machine ({os.cpu_count()} CPUs):")
-    print(f"{'workers':>8} {'threads':>8} {'wall s':>8} {'job s':>8} {'train s':>8} {'speed-up':>9} {'AUPRC %':>8}")
+    print(f"{'workers':>8} {'threads':>8} {'wall s':>8} {'job s':>8} {'train s':>8} {'speed-up':>9} {'AUPRC %':>8} "
+          f"{'attempts':>9}")
     for r in rows:
         print(f"{r['workers']:>8} {r['threads']:>8} {r['wall_s']:>8.1f} {r['job_s']:>8.1f} {r['train_s']:>8.1f} "
-              f"{base / r['wall_s']:>8.2f}x {100 * r['auprc']:>8.1f}")
+              f"{base / r['wall_s']:>8.2f}x {100 * r['auprc']:>8.1f} {r['attempts']:>9}")
+    print("(attempts above the number of bags: jobs were retried, e.g. killed for memory; their time is in the wall)")
     if not args.out:
         shutil.rmtree(root, ignore_errors=True)
 

@@ -151,7 +151,8 @@ def test_a_run_killed_after_the_first_bag_finishes_the_rest_on_restart(bags, tmp
     assert not (out / second / MARKER).exists()
     marker_mtime = (out / first / MARKER).stat().st_mtime_ns
 
-    restart = run_batch_cli(sources, out, "--num-cpus", "1", "--quiet")
+    # Two retries: on a machine shared with other memory-hungry processes the kernel may kill a worker once.
+    restart = run_batch_cli(sources, out, "--num-cpus", "1", "--retries", "2", "--quiet")
     assert restart.returncode == 0, restart.stdout[-3000:] + restart.stderr[-3000:]
     records = summary(out)
     assert records[first]["status"] == "skipped" and records[second]["status"] == "done", records

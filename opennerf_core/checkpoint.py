@@ -130,7 +130,9 @@ def unflatten_state(skeleton: Any, arrays: Mapping[str, np.ndarray], where: str)
                 raise CheckpointError(f"{where}: {path}: tensor {name!r} is referenced twice")
             used.add(name)
             arr = arrays[name]
-            return torch.from_numpy(np.array(arr, copy=True)) if kind == "torch" else arr
+            if kind == "numpy":
+                return arr
+            return torch.from_numpy(arr if arr.flags.writeable else arr.copy())  # safetensors hands out fresh arrays
         if _TUPLE in value:
             if set(value) != {_TUPLE} or not isinstance(value[_TUPLE], list):
                 raise CheckpointError(f"{where}: {path}: malformed tuple {value!r}"[:300])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import glob
 import json
 import os
 import tempfile
@@ -23,12 +24,13 @@ def atomic_write_file(path: str | os.PathLike, write: Callable[[str], None]) -> 
 
     The temporary file lies beside ``path`` (same file system, hidden ``.NAME.*.tmp``); it is fsynced, renamed over
     ``path``, and the directory is fsynced so that the rename itself survives a power loss. A writer killed at any
-    moment (kill -9 included) leaves ``path`` as it was: the old content or the new, never a partial file. A kill
-    can leave the hidden temporary file behind; nothing reads it.
+    moment (kill -9 included) leaves ``path`` as it was: the old content or the new, never a partial file. A killed
+    writer's temporary file (named with its process id) is removed by the next write to ``path``.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    _remove_orphaned_temporaries(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
         write(tmp)
@@ -40,6 +42,21 @@ def atomic_write_file(path: str | os.PathLike, write: Callable[[str], None]) -> 
             os.unlink(tmp)
         raise
     _fsync_directory(path.parent)
+
+
+def _remove_orphaned_temporaries(path: Path) -> None:
+    """Delete ``.NAME.PID.*.tmp`` beside ``path`` left by writers that no longer run (killed mid-write)."""
+    for tmp in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+        pid = tmp.name[len(path.name) + 2 :].split(".", 1)[0]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:  # its writer is gone: nobody will rename it
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+        except OSError:  # alive under another user, or not ours to judge
+            pass
 
 
 def _fsync_directory(directory: Path) -> None:

@@ -277,6 +277,8 @@ def _replaced(state, path, new=None, delete=False):
         else:
             out[head] = _replaced(state[head], rest, new, delete)
         return out
+    if not isinstance(state, (list, tuple)):
+        raise TypeError(f"no element {head!r} in a {type(state).__name__}")
     items = list(state)
     items[head] = _replaced(state[head], rest, new, delete)
     return tuple(items) if isinstance(state, tuple) else items
@@ -486,6 +488,7 @@ SAVER = textwrap.dedent("""
     from opennerf_core.engine import Engine
     engine = Engine.load_checkpoint({source!r}, backend=make_fast_backend())
     for _ in range({kills}):
+        sys.stdin.readline()  # the test's go-ahead: it has looked at what the previous kill left
         pid = os.fork()
         if pid == 0:  # the writer: saves over the target until it is killed
             print("saving", os.getpid(), flush=True)
@@ -498,7 +501,7 @@ SAVER = textwrap.dedent("""
 def test_sigkill_during_save_always_leaves_the_previous_checkpoint(tiny, tmp_path):
     """A process that has loaded a checkpoint forks writers that call Engine.save_checkpoint (the path behind the
     node's ~/save_checkpoint) over the same file in a loop; each is killed with SIGKILL at a random moment. After
-    every kill the file loads and answers exactly as before."""
+    every kill the file loads and answers exactly as before, and killed writers' temp files do not pile up."""
     kills = 20
     target = tmp_path / "out" / CHECKPOINT_FILENAME
     target.parent.mkdir()
@@ -508,26 +511,35 @@ def test_sigkill_during_save_always_leaves_the_previous_checkpoint(tiny, tmp_pat
     save_seconds = min(_time(lambda: source.save_checkpoint(str(tmp_path / "timing.safetensors"))) for _ in range(3))
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
     script = SAVER.format(tests=str(REPO / "tests"), source=str(target), target=str(target), kills=kills)
-    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                            env=env)
     rng = random.Random(0)
+    kill_log = []  # per kill: the temp files it left (a kill mid-write leaves one; the next writer removes it)
     t0 = time.perf_counter()
     try:
         for _ in range(kills):
+            proc.stdin.write("go\n")
+            proc.stdin.flush()
             word, pid = proc.stdout.readline().split()
             assert word == "saving"
             pid = int(pid)
             time.sleep(rng.uniform(0.0, 3 * save_seconds))
             os.kill(pid, signal.SIGKILL)
-            while _alive(pid):  # reaped by the saver, which forks the next writer
+            while _alive(pid):  # until the saver has reaped it
                 time.sleep(0.005)
+            kill_log.append([p.name for p in target.parent.iterdir() if p.name != CHECKPOINT_FILENAME])
+            assert len(kill_log[-1]) <= 1, kill_log[-1]
             assert answer(load(target, backend)) == reference
     finally:
         proc.kill()
         proc.wait(30)
     left = [p.name for p in target.parent.iterdir() if p.name != CHECKPOINT_FILENAME]
-    assert all(n.startswith(f".{CHECKPOINT_FILENAME}.") and n.endswith(".tmp") for n in left), left
-    print(f"[{time.perf_counter() - t0:.1f} s] {kills} kills at random moments (save takes {save_seconds:.2f} s); {len(left)} killed mid-write "
-          f"(their temp files left), the checkpoint loaded and answered identically after each")
+    # each writer removed the temp files of the writers killed before it: at most the last one's is left
+    assert len(left) <= 1 and all(n.startswith(f".{CHECKPOINT_FILENAME}.") and n.endswith(".tmp") for n in left), left
+    mid_write = sum(1 for line in kill_log if line)
+    print(f"[{time.perf_counter() - t0:.1f} s] {kills} kills at random moments (a save takes {save_seconds:.2f} s); "
+          f"{mid_write} killed mid-write (a temp file left, removed by the next writer); the checkpoint loaded and "
+          "answered alike each time")
 
 
 def _time(fn) -> float:

@@ -39,15 +39,19 @@ from opennerf_core.query import (
     DEFAULT_NEGATIVES,
     OrientedBox,
     QueryConfig,
+    background_threshold,
+    calibrated_relevancy,
     choose_level,
-    decomposition_threshold,
     oriented_box,
-    pairwise_relevancy,
+    rank_instances,
+    vocabulary_rank_score,
 )
 from opennerf_core.rendering import estimate_surface, render_rays
+from opennerf_core.scene_map import MapConfig, SceneMap
 from opennerf_core.surface import SurfaceCloud, fill_splat, splat_index
 from opennerf_core.training import Keyframe, RayStore, Trainer, TrainerConfig
 from opennerf_core.types import Frame, SceneLabels
+from opennerf_core.vocabulary import FOUND_VOCABULARY
 
 CHECKPOINT_VERSION = 2
 """Schema of :meth:`Engine.save_checkpoint` (2: safetensors + JSON; 1 was a torch pickle, now refused)."""
@@ -78,12 +82,13 @@ class EngineConfig:
     knowledge_max_width: int = 640
     """The 2D stage (proposals, masks, crops, tracking) sees keyframes at up to this width (the camera's own when
     narrower), independent of ``train_max_width``; its maps are then resampled to the training resolution."""
+    map: MapConfig = dataclasses.field(default_factory=MapConfig)
+    """How the map grows (block allocation, memory cap, eviction) and what joins the surface cloud."""
     scene_box: tuple[float, ...] | None = None
-    """Fixed scene box (xmin, ymin, zmin, xmax, ymax, zmax) in the fixed frame; None: bound the first keyframes."""
-    max_depth: float = 20.0
-    """Depth beyond this (metres) is ignored when bounding the scene and building the surface cloud."""
+    """Box (xmin, ymin, zmin, xmax, ymax, zmax) in the fixed frame allocated when the field is built (it fixes the
+    voxel size with ``field.resolution``); None: bound the first keyframes. The map grows beyond it either way."""
     focus_radius: float = 0.6
-    """Automatic scene box: when the cameras look at a common point, keep depth within this factor of the median
+    """Automatic first bound: when the cameras look at a common point, keep depth within this factor of the median
     camera distance from it (0: bound all depth)."""
     cloud_stride: int = 2
     """Pixel stride when back-projecting keyframe depth into the surface cloud."""
@@ -180,15 +185,20 @@ class Engine:
         self.labels = SceneLabels()
         self.kb = KnowledgeBase(self.config.knowledge)
         self.store = RayStore(tuple(self.config.field.levels), self.device)
-        self.cloud = SurfaceCloud()
-        self.model: EmbeddingField | None = None
+        self.map = SceneMap(self.config.map)
+        self.cloud: SurfaceCloud = self.map.cloud
+        self._model: EmbeddingField | None = None
         self.trainer: Trainer | None = None
         self.lock = threading.RLock()
         """Guards the field, the training set and the cloud. Take it with :meth:`locked` (ahead of training)."""
         self._waiting = 0  # threads other than training waiting for the lock
         self._waiting_guard = threading.Lock()
-        self._text_cache: dict[str, np.ndarray] = {}
+        self._text_cache: OrderedDict[str, np.ndarray] = OrderedDict()  # bounded LRU, see text_embedding
+        self._text_cache_size = 1024
+        self._text_lock = threading.Lock()  # guards the cache; queries run in parallel
+        self._encode_lock = threading.Lock()  # one encoder call at a time (encoders need not be thread-safe)
         self._snapshot: Snapshot | None = None
+        self._vocab: np.ndarray | None = None
         self._splat_cache: OrderedDict = OrderedDict()
         self._splat_lock = threading.Lock()
         self._latest_view: tuple | None = None
@@ -223,15 +233,25 @@ class Engine:
         if self._backend is not None:
             self._backend.set_labels(self.labels)
 
+    @property
+    def model(self) -> EmbeddingField | None:
+        return self._model
+
+    @model.setter
+    def model(self, field: EmbeddingField | None) -> None:
+        self._model = field
+        self.map.field = field
+
     def add_keyframe(self, frame: Frame) -> KeyframeKnowledge:
         """Run the 2D stage on a keyframe and add it to the training set (and its depth to the surface cloud)."""
         frame, knowledge = prepare_keyframe(frame, self.backend, self.kb, self.config.knowledge_max_width,
                                             self.config.train_max_width)
         with self.locked():
             self.store.add(Keyframe(frame, knowledge))
-            if frame.depth is not None:
-                self._add_to_cloud(frame, frame.depth)
-            else:
+            self.map.observe(frame, frame.depth, self.config.cloud_stride)
+            if self.trainer is not None:
+                self.trainer.seed_keyframe(len(self.store) - 1)
+            if frame.depth is None:
                 self._without_depth.append(frame)
             self._latest_view = (frame.K, frame.pose_c2w, frame.width, frame.height, frame.rgb)
             self.frames_added += 1
@@ -241,22 +261,8 @@ class Engine:
         with self.locked():
             self.store.remove(position)
 
-    def _add_to_cloud(self, frame: Frame, depth: np.ndarray) -> None:
-        d = np.where(depth < self.config.max_depth, depth, 0.0)
-        pts, pix = backproject_depth(d, frame.K, frame.pose_c2w, stride=self.config.cloud_stride)
-        if self.model is not None:
-            box = self.model.aabb.cpu().numpy()
-            inside = np.all((pts >= box[0]) & (pts <= box[1]), axis=1)
-            pts, pix = pts[inside], pix[inside]
-        self.cloud.add(pts, frame.rgb[pix[:, 0], pix[:, 1]], self.cloud_voxel())
-
     def cloud_voxel(self) -> float:
-        if self.model is not None:
-            return self.model.voxel_size
-        if self.config.scene_box is not None:
-            box = np.asarray(self.config.scene_box, dtype=np.float64).reshape(2, 3)
-            return float((box[1] - box[0]).max()) / self.config.field.resolution
-        return 0.01
+        return self.map.voxel
 
     # --- the field ---
     def scene_box(self) -> np.ndarray:
@@ -266,7 +272,7 @@ class Engine:
         for kf in self.store.keyframes:
             f = kf.frame
             if f.depth is not None:
-                d = np.where(f.depth < self.config.max_depth, f.depth, 0.0)
+                d = np.where(f.depth < (self.config.map.max_depth or self.config.map.max_depth_limit), f.depth, 0.0)
                 pts.append(backproject_depth(d, f.K, f.pose_c2w, stride=4)[0])
         poses = np.stack([kf.frame.pose_c2w for kf in self.store.keyframes])
         if pts and sum(len(p) for p in pts) >= 4:
@@ -292,10 +298,15 @@ class Engine:
                 box = self.scene_box()
                 with torch.random.fork_rng(devices=[]):  # the same seed gives the same field
                     torch.manual_seed(self.config.seed)
-                    self.model = self.config.field.setup(box, self.backend.embedding_dim).to(self.device)
+                    model = self.config.field.setup(box, self.backend.embedding_dim)
+                    self.model = model
+                    self.map.attach(model, box, np.stack([kf.frame.pose_c2w for kf in self.store.keyframes]),
+                                    [kf.frame.depth for kf in self.store.keyframes if kf.frame.depth is not None])
+                    # The keyframes so far grow the map beyond the first bound (their depth is in the cloud already).
+                    for kf in self.store.keyframes:
+                        self.map.observe(kf.frame, kf.frame.depth, self.config.cloud_stride, add_to_cloud=False)
+                    self.model = model.to(self.device)
                 self.trainer = Trainer(self.model, self.kb, self.store, self.config.trainer, seed=self.config.seed)
-                # Points gathered before the box existed: keep only those inside it.
-                self.cloud.crop(box)
             return self.model
 
     @contextmanager
@@ -347,7 +358,7 @@ class Engine:
         t = estimate_surface(model, o.to(self.device), d.to(self.device), self.config.eval_coarse_samples).cpu()
         ok = torch.isfinite(t)
         pts = (o[ok] + d[ok] * t[ok, None]).numpy()
-        self.cloud.add(pts, frame.rgb[v[ok].numpy(), u[ok].numpy()], self.cloud_voxel())
+        self.map.add_surface(pts, frame.rgb[v[ok].numpy(), u[ok].numpy()])
 
     def finish_cloud(self) -> None:
         """Add every keyframe still waiting for rendered depth to the surface cloud (end of an offline replay)."""
@@ -393,9 +404,31 @@ class Engine:
 
     # --- text ---
     def text_embedding(self, text: str) -> np.ndarray:
-        if text not in self._text_cache:
-            self._text_cache[text] = np.asarray(self.backend.text_encoder.encode_text([text])[0], dtype=np.float32)
-        return self._text_cache[text]
+        """[D] float32 embedding of ``text`` from the text encoder, cached in a bounded LRU (the 1024 most recently
+        asked texts). Thread-safe: parallel queries share the cache, and the encoder runs for one text at a time."""
+        with self._text_lock:
+            hit = self._text_cache.get(text)
+            if hit is not None:
+                self._text_cache.move_to_end(text)
+                return hit
+        with self._encode_lock:
+            with self._text_lock:
+                hit = self._text_cache.get(text)  # encoded by another thread while this one waited
+            if hit is None:
+                hit = np.asarray(self.backend.text_encoder.encode_text([text])[0], dtype=np.float32)
+        with self._text_lock:
+            self._text_cache[text] = hit
+            self._text_cache.move_to_end(text)
+            while len(self._text_cache) > self._text_cache_size:
+                self._text_cache.popitem(last=False)
+        return hit
+
+    def _vocabulary(self, text: str) -> tuple[np.ndarray, np.ndarray]:
+        """The found vocabulary's embeddings [V, D] (computed once) and which names equal ``text`` [V]."""
+        if self._vocab is None:
+            self._vocab = np.stack([self.text_embedding(n) for n in FOUND_VOCABULARY])
+        key = text.strip().lower()
+        return self._vocab, np.array([n == key for n in FOUND_VOCABULARY])
 
     # --- rendering whole views (offline evaluation; on a CPU this is seconds per view) ---
     @torch.no_grad()
@@ -520,16 +553,33 @@ class Engine:
             rel = rel_part if level == "part" else rel_obj
         else:
             rel = snap.point_relevancy(t, level)
+        negs = list(negatives or DEFAULT_NEGATIVES)
+        neg = np.stack([snap.point_relevancy(self.text_embedding(n), level) for n in negs], axis=-1)
+        calibrated = calibrated_relevancy(rel, neg, qc.pairwise_temperature)
         if qc.mode == "pairwise" or negatives:
-            negs = list(negatives or DEFAULT_NEGATIVES)
-            neg = np.stack([snap.point_relevancy(self.text_embedding(n), level) for n in negs], axis=-1)
-            rel = pairwise_relevancy(rel, neg, qc.pairwise_temperature)
-        thr = decomposition_threshold(rel, qc.relative_threshold, threshold)
-        keep = np.flatnonzero(rel >= thr)
+            rel = calibrated
+        thr = background_threshold(rel, calibrated, qc.relative_threshold, threshold)
+        # One answer is one object: group what the threshold selects into instances; the most relevant instance
+        # that the query names better than the found vocabulary does is the answer, the other such are candidates.
+        cell = qc.instance_cell_voxels * self.cloud_voxel()
+        instances = rank_instances(snap.points, np.flatnonzero(rel >= thr), rel, cell, qc.min_instance_points)
+        instances = instances[: qc.max_instances]
+        vocab, same = self._vocabulary(text)
+        A, b = snap.heads[level]
+        for inst in instances:
+            emb = A @ snap.features[inst.indices].mean(axis=0) + b
+            inst.score = vocabulary_rank_score(emb, t, vocab, same)
+        found_list = [inst for inst in instances if inst.score >= qc.found_threshold]
+        found = bool(found_list)
+        best = found_list[0] if found else (max(instances, key=lambda i: i.score) if instances else None)
+        score = best.score if best is not None else 0.0
+        keep = best.indices if found else np.zeros(0, np.int64)
+        keep = keep[np.argsort(-rel[keep], kind="stable")]
         if max_points and keep.size > max_points:
-            keep = keep[np.argsort(-rel[keep])[:max_points]]
+            keep = keep[:max_points]
+        others = found_list[1:]
         pts, cols, rels = snap.points[keep], snap.colors[keep], rel[keep].astype(np.float32)
-        box = oriented_box(pts)
+        box = oriented_box(pts) if found else None
         centroid = pts.mean(axis=0) if len(pts) else np.zeros(3)
         image = view_rgb = None
         if render_image:
@@ -546,6 +596,9 @@ class Engine:
             text=text, level_used=level, threshold=float(thr),
             max_relevancy=float(rel.max()) if rel.size else float("nan"),
             points=pts, colors=cols, relevancy=rels, box=box, centroid=centroid, image=image, view_rgb=view_rgb,
+            found=found, score=float(score),
+            candidate_centroids=np.array([inst.centroid for inst in others]).reshape(-1, 3),
+            candidate_scores=np.array([inst.score for inst in others], np.float32),
         )
 
     def _splat_index(self, snap: Snapshot, K: np.ndarray, c2w: np.ndarray, w: int, h: int):

@@ -1,11 +1,13 @@
-"""The embedding NeRF: dense voxel grids for density and appearance, and a separate, direction-independent embedding
-branch with one linear head per level.
+"""The embedding NeRF: block-sparse voxel grids for density and appearance (a map that grows where the cameras
+look), and a separate, direction-independent embedding branch with one linear head per level.
 
-Why dense grids: on this project's CPUs a dense grid read with ``grid_sample`` costs a fraction of a hash grid or an
-MLP per sample, and with depth (sensor or rendered) the samples concentrate near surfaces, so a modest resolution
-suffices; on CUDA the same code is simply faster. Why linear heads: rendering commutes with an affine map, so the
-renderer integrates a low-dimensional feature (``embed_channels``) instead of a D-dimensional embedding, and the
-result is exactly the paper's rendered embedding of per-point embeddings ``e(x) = A_level f(x) + b_level``.
+Why voxel grids: on this project's CPUs a trilinear grid read costs a fraction of a hash grid or an MLP per sample,
+and with depth (sensor, triangulated or rendered) the samples concentrate near surfaces, so a modest resolution
+suffices; on CUDA the same code is simply faster. Why blocks: a robot's map has no fixed box; blocks are allocated
+where surfaces are observed and evicted when the map outgrows its memory cap (opennerf_core/blocks.py). Why linear
+heads: rendering commutes with an affine map, so the renderer integrates a low-dimensional feature
+(``embed_channels``) instead of a D-dimensional embedding, and the result is exactly the paper's rendered embedding
+of per-point embeddings ``e(x) = A_level f(x) + b_level``.
 
 The embedding branch shares no parameter with density or colour, and the renderer detaches the sample weights before
 integrating it, so the distillation loss reaches neither (tested).
@@ -20,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from opennerf_core.voxels import VoxelGrid
+from opennerf_core.blocks import BlockMap, SparseBlockGrid
 
 EMBED_LEVELS = ("object", "part", "background")
 """Embedding heads of the field: the paper's hierarchical levels."""
@@ -28,13 +30,19 @@ EMBED_LEVELS = ("object", "part", "background")
 
 @dataclass
 class FieldConfig:
-    """Configuration of :class:`EmbeddingField` (runtime values - bounds, embedding size - go to ``setup``)."""
+    """Configuration of :class:`EmbeddingField` (runtime values - voxel size, embedding size - go to ``setup``)."""
 
     resolution: int = 128
-    """Voxels along the longest side of the scene box for density (the finest level of the other grids too)."""
+    """Voxels along the longest side of the first keyframes' bound, when ``voxel_size`` is 0: fixes the finest voxel
+    edge once; the map then grows block by block wherever the cameras look, at that voxel size."""
+    voxel_size: float = 0.0
+    """Finest voxel edge in metres (density, and the finest appearance/embedding level); 0: from ``resolution``."""
+    block_voxels: int = 8
+    """Finest voxels along a block's edge (blocks are allocated, observed and evicted as units)."""
     color_levels: tuple[int, ...] = (32, 64, 128)
-    """Resolutions (voxels along the longest side) of the appearance grids; their features are concatenated.
-    Coarse levels see many rays per voxel and converge in few steps; fine levels add detail."""
+    """Resolutions of the appearance grids relative to ``resolution`` (128/32: a voxel 4x the finest); their
+    features are concatenated. Coarse levels see many rays per voxel and converge in few steps; fine levels add
+    detail."""
     color_channels_per_level: int = 8
     """Appearance features per voxel and level, decoded with the view direction by a small MLP."""
     embed_levels: tuple[int, ...] = (32, 64, 128)
@@ -44,11 +52,11 @@ class FieldConfig:
     color_hidden: int = 32
     """Hidden width of the colour MLP."""
     density_init: float = -4.0
-    """Initial raw density (softplus(-4) ~ 0.018 per metre: empty)."""
+    """Initial raw density of allocated voxels (softplus(-4) ~ 0.018 per metre: empty); unallocated space is empty."""
     levels: tuple[str, ...] = EMBED_LEVELS
     """Embedding heads to build."""
     env_resolution: tuple[int, int] = (16, 32)
-    """(latitude, longitude) cells of the environment map that stands for everything outside the scene box."""
+    """(latitude, longitude) cells of the environment map that stands for everything beyond the allocated map."""
 
     @property
     def color_channels(self) -> int:
@@ -58,31 +66,46 @@ class FieldConfig:
     def embed_channels(self) -> int:
         return self.embed_channels_per_level * len(self.embed_levels)
 
-    def setup(self, aabb: np.ndarray, embedding_dim: int) -> EmbeddingField:
-        return EmbeddingField(self, aabb=aabb, embedding_dim=embedding_dim)
+    def voxel_for(self, bound: np.ndarray) -> float:
+        """The finest voxel edge: ``voxel_size``, or the longest side of ``bound`` [2, 3] over ``resolution``."""
+        if self.voxel_size > 0:
+            return float(self.voxel_size)
+        extent = np.asarray(bound[1], dtype=np.float64) - np.asarray(bound[0], dtype=np.float64)
+        if not np.all(np.isfinite(extent)) or not extent.max() > 0:
+            raise ValueError(f"scene bound must have positive extent, got min {bound[0]} max {bound[1]}")
+        return float(extent.max()) / self.resolution
 
+    def factor(self, level_resolution: int) -> int:
+        """How many finest voxels one voxel of a level with this resolution spans."""
+        f = self.resolution // int(level_resolution)
+        if f < 1 or f * int(level_resolution) != self.resolution or self.block_voxels % f:
+            raise ValueError(f"grid level {level_resolution}: expected a divisor of resolution {self.resolution} "
+                             f"whose factor divides block_voxels {self.block_voxels}")
+        return f
 
-def grid_shape(aabb: np.ndarray, resolution: int) -> tuple[int, int, int]:
-    """Voxels per axis (x, y, z) for a box, ``resolution`` along its longest side, at least 4 per axis."""
-    extent = np.asarray(aabb[1], dtype=np.float64) - np.asarray(aabb[0], dtype=np.float64)
-    if not np.all(extent > 0):
-        raise ValueError(f"scene box must have positive extent, got min {aabb[0]} max {aabb[1]}")
-    scale = resolution / float(extent.max())
-    return tuple(int(max(4, round(e * scale))) for e in extent)  # type: ignore[return-value]
+    def setup(self, bound: np.ndarray, embedding_dim: int) -> EmbeddingField:
+        """A field whose voxel size comes from ``bound`` [2, 3] (see ``voxel_for``), with that bound allocated."""
+        field = EmbeddingField(self, voxel=self.voxel_for(bound), embedding_dim=embedding_dim)
+        field.allocate_box(np.asarray(bound, dtype=np.float64))
+        return field
 
 
 class EmbeddingField(nn.Module):
-    """Density, view-dependent colour and per-level embeddings at 3D points inside an axis-aligned box."""
+    """Density, view-dependent colour and per-level embeddings at 3D points of a block-sparse map that grows."""
 
-    def __init__(self, config: FieldConfig, aabb: np.ndarray, embedding_dim: int) -> None:
+    def __init__(self, config: FieldConfig, voxel: float, embedding_dim: int, capacity: int = 0) -> None:
         super().__init__()
         self.config = config
         self.embedding_dim = int(embedding_dim)
-        self.register_buffer("aabb", torch.as_tensor(np.asarray(aabb, dtype=np.float32)))  # [2, 3]
-        self.density_grid = VoxelGrid(grid_shape(aabb, config.resolution), 1, init=config.density_init)
+        self.blocks = BlockMap(voxel, config.block_voxels)
+        if capacity:
+            self.blocks._grow_capacity(int(capacity))
+        self.density_grid = SparseBlockGrid(self.blocks, 1, 1, init=config.density_init)
 
         def grids(levels: tuple[int, ...], channels: int, noise: float) -> nn.ModuleList:
-            return nn.ModuleList([VoxelGrid(grid_shape(aabb, res), channels, noise=noise) for res in levels])
+            return nn.ModuleList(
+                [SparseBlockGrid(self.blocks, config.factor(r), channels, noise=noise) for r in levels]
+            )
 
         self.color_grids = grids(config.color_levels, config.color_channels_per_level, 0.0)
         self.color_mlp = nn.Sequential(
@@ -92,13 +115,80 @@ class EmbeddingField(nn.Module):
         )
         self.embed_grids = grids(config.embed_levels, config.embed_channels_per_level, 0.01)
         self.embed_heads = nn.ModuleDict({lv: nn.Linear(config.embed_channels, embedding_dim) for lv in config.levels})
-        # What lies beyond the scene box (far floor, walls, sky) is modelled as an environment map at infinity,
+        # What lies beyond the map (far floor, walls, sky) is modelled as an environment map at infinity,
         # indexed by the ray direction: colour, and embedding features decoded by the same heads.
         eh, ew = config.env_resolution
         self.env_color = nn.Parameter(torch.zeros((1, 3, eh, ew)))
         self.env_embed = nn.ParameterDict(
             {lv: nn.Parameter(torch.zeros((1, embedding_dim, eh, ew))) for lv in config.levels}
         )
+        self._aabb_version = -1
+        self._aabb = torch.zeros(2, 3)
+
+    # --- the map ---
+    def grids(self) -> list[SparseBlockGrid]:
+        return [self.density_grid, *self.color_grids, *self.embed_grids]
+
+    def _apply(self, fn, recurse=True):  # noqa: ANN001 - nn.Module's signature: .to(device) moves the index too
+        out = super()._apply(fn, recurse)
+        dev = self.density_grid.weight.device
+        if self.blocks.device != dev:
+            self.blocks.device = dev
+            self.blocks.index = self.blocks.index.to(dev)
+        self._aabb_version = -1
+        return out
+
+    @property
+    def aabb(self) -> Tensor:
+        """[2, 3] box of the allocated blocks (world frame), for ray-box tests; zero when nothing is allocated."""
+        if self._aabb_version != self.blocks.version:
+            b = self.blocks.bounds()
+            dev = self.density_grid.weight.device
+            self._aabb = torch.zeros(2, 3, device=dev) if b is None else torch.as_tensor(b, dtype=torch.float32,
+                                                                                          device=dev)
+            self._aabb_version = self.blocks.version
+        return self._aabb
+
+    def block_bytes(self) -> int:
+        """Bytes of one block over every layer, with the optimiser's state (momentum and gradient buffer: x3)."""
+        return 3 * sum(g.bytes_per_block() for g in self.grids())
+
+    def map_bytes(self) -> int:
+        return self.blocks.num_blocks * self.block_bytes()
+
+    def allocate_points(self, points: np.ndarray, margin: float = 0.0) -> int:
+        """Allocate the blocks that hold ``points`` [N, 3] (and those within ``margin`` metres); mark them observed.
+        Returns how many blocks were new."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        if len(pts) == 0:
+            return 0
+        bs = self.blocks.block_size
+        keys = np.floor(pts / bs).astype(np.int64)
+        if margin > 0:
+            # Neighbouring blocks only for points within ``margin`` of a face: a surface band, not a thick shell.
+            frac = pts / bs - keys
+            near_lo, near_hi = frac < margin / bs, frac > 1.0 - margin / bs
+            extra = [keys]
+            for axis in range(3):
+                for near, step in ((near_lo, -1), (near_hi, 1)):
+                    sel = near[:, axis]
+                    if sel.any():
+                        k = keys[sel].copy()
+                        k[:, axis] += step
+                        extra.append(k)
+            keys = np.concatenate(extra)
+        keys = np.unique(keys, axis=0)
+        return int(self.blocks.allocate(torch.from_numpy(keys)).numel())
+
+    def allocate_box(self, box: np.ndarray) -> int:
+        """Allocate every block that intersects ``box`` [2, 3]."""
+        bs = self.blocks.block_size
+        lo = np.floor(np.asarray(box[0], np.float64) / bs).astype(np.int64)
+        hi = np.floor(np.asarray(box[1], np.float64) / bs).astype(np.int64)
+        axes = [np.arange(a, b + 1) for a, b in zip(lo, hi)]
+        keys = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        return int(self.blocks.allocate(torch.from_numpy(keys)).numel())
 
     # --- parameter groups: the embedding branch is kept apart from density and colour ---
     def geometry_parameters(self) -> list[nn.Parameter]:
@@ -112,32 +202,21 @@ class EmbeddingField(nn.Module):
 
     @property
     def voxel_size(self) -> float:
-        extent = (self.aabb[1] - self.aabb[0]).max().item()
-        return extent / float(self.config.resolution)
-
-    def normalize(self, points: Tensor) -> Tensor:
-        """[..., 3] world points -> [..., 3] grid coordinates in [-1, 1] (outside the box: beyond)."""
-        return (points - self.aabb[0]) / (self.aabb[1] - self.aabb[0]) * 2.0 - 1.0
-
-    def inside(self, coords: Tensor) -> Tensor:
-        return (coords.abs() <= 1.0).all(dim=-1)
+        return self.blocks.voxel
 
     def density(self, points: Tensor) -> Tensor:
-        """[N, 3] -> [N] density per metre (zero outside the box)."""
-        coords = self.normalize(points)
-        raw = self.density_grid(coords)[:, 0]
-        return F.softplus(raw) * self.inside(coords).to(raw.dtype)
+        """[N, 3] -> [N] density per metre (zero where no block is allocated)."""
+        raw, covered = self.density_grid(points)
+        return F.softplus(raw[:, 0]) * (covered > 0).to(raw.dtype)
 
     def color(self, points: Tensor, directions: Tensor) -> Tensor:
         """[N, 3] points and unit view directions -> [N, 3] RGB in [0, 1]."""
-        coords = self.normalize(points)
-        feats = torch.cat([g(coords) for g in self.color_grids], dim=-1)
+        feats = torch.cat([g(points)[0] for g in self.color_grids], dim=-1)
         return torch.sigmoid(self.color_mlp(torch.cat([feats, directions], dim=-1)))
 
     def embedding_features(self, points: Tensor) -> Tensor:
         """[N, 3] -> [N, embed_channels]: direction-independent; a head maps them to a level's embedding."""
-        coords = self.normalize(points)
-        return torch.cat([g(coords) for g in self.embed_grids], dim=-1)
+        return torch.cat([g(points)[0] for g in self.embed_grids], dim=-1)
 
     def decode_embedding(self, features: Tensor, level: str, opacity: Tensor, directions: Tensor) -> Tensor:
         """Integrated features [N, C], their opacity [N] and the rays' directions [N, 3] -> [N, D] embeddings.
@@ -182,25 +261,37 @@ class EmbeddingField(nn.Module):
 
 
 def field_state(field: EmbeddingField) -> dict:
-    """Everything needed to rebuild a field (config, box, embedding size, weights) as plain objects."""
+    """Everything needed to rebuild a field (config, voxel size, embedding size, block map, weights): nested dicts
+    whose numpy/tensor leaves are data and whose other leaves are JSON values."""
     return {
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(field.config).items()},
-        "aabb": field.aabb.detach().cpu().numpy(),
+        "voxel": field.voxel_size,
         "embedding_dim": field.embedding_dim,
+        "blocks": field.blocks.state(),
         # clone: on the CPU .cpu() is a view, and training may keep changing the weights while they are written
         "state_dict": {k: v.detach().cpu().clone() for k, v in field.state_dict().items()},
     }
 
 
-def field_from_state(state: dict, device: str | torch.device = "cpu") -> EmbeddingField:
-    cfg = dict(state["config"])
+def field_config_from_dict(cfg: dict) -> FieldConfig:
+    cfg = dict(cfg)
     for key in ("levels", "color_levels", "embed_levels", "env_resolution"):
         if key in cfg:
             cfg[key] = tuple(cfg[key])
-    config = FieldConfig(**{k: v for k, v in cfg.items() if k in FieldConfig.__dataclass_fields__})
-    model = EmbeddingField(config, aabb=np.asarray(state["aabb"]), embedding_dim=int(state["embedding_dim"]))
+    return FieldConfig(**{k: v for k, v in cfg.items() if k in FieldConfig.__dataclass_fields__})
+
+
+def field_skeleton(state: dict) -> EmbeddingField:
+    """The field a state describes, with fresh weights of the right shapes (its JSON part is enough)."""
+    return EmbeddingField(field_config_from_dict(state["config"]), voxel=float(state["voxel"]),
+                          embedding_dim=int(state["embedding_dim"]), capacity=int(state["blocks"]["capacity"]))
+
+
+def field_from_state(state: dict, device: str | torch.device = "cpu") -> EmbeddingField:
+    model = field_skeleton(state)
+    model.blocks.load(state["blocks"])
     model.load_state_dict(state["state_dict"])
     return model.to(device)
 
 
-__all__ = ["EMBED_LEVELS", "EmbeddingField", "FieldConfig", "field_from_state", "field_state", "grid_shape"]
+__all__ = ["EMBED_LEVELS", "EmbeddingField", "FieldConfig", "field_from_state", "field_skeleton", "field_state"]

@@ -41,12 +41,20 @@ class LazyGridAdam(torch.optim.Optimizer):
                     self._update(p, p.data.view(channels, -1), rows, dense[:, rows].t(), group, rows_first=False)
         return None
 
+    @torch.no_grad()
+    def reset_rows(self, p: torch.Tensor, rows: torch.Tensor) -> None:
+        """Forget the momentum of ``rows`` of a [V, C] parameter (a block-sparse grid freed them for reuse)."""
+        m = self.state.get(p, {}).get("m")
+        if m is not None:
+            rows = rows[rows < m.shape[0]].to(m.device)
+            m[rows] = 0.0
+
     def _sum_sparse(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Uncoalesced sparse gradient of p [V, C] -> (touched rows [T], summed gradient [T, C])."""
         grad = p.grad
         idx, vals = grad._indices()[0], grad._values()
         state = self.state[p]
-        if "buffer" not in state:
+        if "buffer" not in state or state["buffer"].shape != p.data.shape:  # new, or the grid grew
             state["buffer"] = torch.zeros_like(p.data)
             state["flag"] = torch.zeros(p.shape[0], dtype=torch.bool, device=p.device)
         buf, flag = state["buffer"], state["flag"]
@@ -68,6 +76,14 @@ class LazyGridAdam(torch.optim.Optimizer):
             state["m"] = torch.zeros_like(table)
             state["v"] = 0.0
             state["t"] = 0
+        elif state["m"].shape != table.shape:  # a block-sparse grid grew: new rows start without momentum
+            m = torch.zeros_like(table)
+            old = state["m"]
+            if rows_first:
+                m[: old.shape[0]] = old
+            else:
+                m[:, : old.shape[1]] = old
+            state["m"] = m
         state["t"] += 1
         t = state["t"]
         state["v"] = b2 * state["v"] + (1 - b2) * float(g.pow(2).mean())

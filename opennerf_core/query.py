@@ -28,6 +28,16 @@ class QueryConfig:
     softmax(10 * [e.t, e.n])."""
     pairwise_temperature: float = 10.0
     """Scale of the dot products inside the pairwise softmax."""
+    found_threshold: float = 0.985
+    """An instance is found when the query describes its embedding better than this fraction of the found
+    vocabulary (COCO's 171 thing and stuff categories and LERF's canonical phrases, :mod:`opennerf_core.vocabulary`)
+    does: 0.985 = at most 2 of the 175 names describe it better. A rank, so it holds across embedding models."""
+    max_instances: int = 8
+    """Instances (by relevancy) whose vocabulary rank is checked: the answer and its candidates come from these."""
+    instance_cell_voxels: float = 3.0
+    """Selected points are grouped into instances by connectivity over cells of this many surface-cloud voxels."""
+    min_instance_points: int = 10
+    """Instances with fewer points are noise, never an answer."""
 
 
 def normalize(v: np.ndarray, axis: int = -1) -> np.ndarray:
@@ -114,3 +124,104 @@ def oriented_box(points: np.ndarray, up: np.ndarray | None = None) -> OrientedBo
     hi = np.percentile(local, 98, axis=0) if len(points) >= 50 else local.max(axis=0)
     center = c + R @ ((lo + hi) / 2.0)
     return OrientedBox(center=center, rotation=R, size=hi - lo)
+
+
+# --- answers: instances and "not here" ---
+def calibrated_relevancy(pos: np.ndarray, neg: np.ndarray, temperature: float) -> np.ndarray:
+    """[P] probability-like score per point that the query describes it better than every canonical negative:
+    LERF's pairwise relevancy (0.5 = as well as the closest negative). It is a comparison inside one embedding
+    space, so its scale does not depend on how large that model's raw dot products are."""
+    return pairwise_relevancy(pos, neg, temperature)
+
+
+def group_instances(points: np.ndarray, cell: float) -> np.ndarray:
+    """[N, 3] points -> [N] instance label (0..K-1): 3D connected regions of occupied ``cell``-sized voxels
+    (26-neighbourhood), so a gap narrower than a cell does not split an object and two objects a few cells apart
+    stay two."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(points)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    keys = np.floor(np.asarray(points, np.float64) / cell).astype(np.int64)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 2
+    packed = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    cells, inverse = np.unique(packed, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    cell_keys = keys[np.unique(inverse, return_index=True)[1]]
+    rows, cols = [], []
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            for dz in (-1, 0, 1):
+                if (dx, dy, dz) <= (0, 0, 0):  # each undirected edge once
+                    continue
+                nb = cell_keys + np.array([dx, dy, dz])
+                ok = np.all(nb >= 0, axis=1)
+                q = (nb[:, 0] * span[1] + nb[:, 1]) * span[2] + nb[:, 2]
+                pos = np.searchsorted(cells, q)
+                hit = ok & (pos < len(cells)) & (cells[np.minimum(pos, len(cells) - 1)] == q)
+                rows.append(np.flatnonzero(hit))
+                cols.append(pos[hit])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(len(cells), len(cells)))
+    _, label = connected_components(graph, directed=False)
+    return label[inverse].astype(np.int64)
+
+
+@dataclass
+class Instance:
+    indices: np.ndarray
+    """[M] indices into the scene's points"""
+    relevancy: float
+    """median relevancy of its points (instances are ranked by it)"""
+    centroid: np.ndarray
+    """[3]"""
+    score: float = float("nan")
+    """vocabulary rank score (:func:`vocabulary_rank_score`), filled for the best ``max_instances``"""
+
+
+def rank_instances(points: np.ndarray, selected: np.ndarray, relevancy: np.ndarray, cell: float,
+                   min_points: int) -> list[Instance]:
+    """Group the selected points ([S] indices) into instances, best median ``relevancy`` [P] first. Instances with
+    fewer than ``min_points`` points are noise and dropped."""
+    if selected.size == 0:
+        return []
+    labels = group_instances(points[selected], cell)
+    order = np.argsort(labels, kind="stable")
+    bounds = np.flatnonzero(np.diff(labels[order])) + 1
+    out = []
+    for group in np.split(order, bounds):
+        if group.size < min_points:
+            continue
+        idx = selected[group]
+        out.append(Instance(idx, float(np.median(relevancy[idx])), points[idx].mean(axis=0)))
+    out.sort(key=lambda inst: -inst.relevancy)
+    return out
+
+
+def vocabulary_rank_score(embedding: np.ndarray, text: np.ndarray, vocabulary: np.ndarray,
+                          same_as_text: np.ndarray | None = None) -> float:
+    """Fraction of the vocabulary's names [V, D] that describe ``embedding`` [D] less well than ``text`` [D] does
+    (names equal to the query, ``same_as_text`` [V] bool, are left out): 1.0 = the query is the best name for it."""
+    e = np.asarray(embedding, np.float64)
+    q = float(e @ np.asarray(text, np.float64))
+    v = np.asarray(vocabulary, np.float64) @ e
+    if same_as_text is not None:
+        v = v[~same_as_text]
+    return float(np.mean(v < q)) if v.size else 1.0
+
+
+def background_threshold(rel: np.ndarray, calibrated: np.ndarray, relative: float, absolute: float = 0.0) -> float:
+    """The decomposition threshold with the median taken over the points that a canonical negative describes better
+    than the query (``calibrated`` < 0.5), i.e. over what is not the query: when the queried thing fills most of
+    the map (a table, a floor), the median over all points is the thing itself and would keep only its noise.
+    Falls back to all points when fewer than 1 % are such background."""
+    if absolute > 0 or rel.size == 0:
+        return decomposition_threshold(rel, relative, absolute)
+    background = rel[calibrated < 0.5]
+    if background.size < 0.01 * rel.size:
+        return decomposition_threshold(rel, relative)
+    med, top = float(np.median(background)), float(rel.max())
+    return med + relative * (top - med)

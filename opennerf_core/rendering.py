@@ -24,15 +24,19 @@ class SamplingConfig:
     """No sample closer than this to the camera (metres)."""
     min_weight: float = 1e-4
     """Colour and embedding are evaluated only at samples whose weight exceeds this."""
+    max_range: float = 10.0
+    """No sample farther than this from the camera (metres): the map may be far larger than what one ray sees."""
 
 
-def ray_box_intersection(origins: Tensor, dirs: Tensor, aabb: Tensor, near: float) -> tuple[Tensor, Tensor]:
-    """Slab test: [N] entry and exit distances of rays in the box (exit <= entry where they miss)."""
+def ray_box_intersection(origins: Tensor, dirs: Tensor, aabb: Tensor, near: float,
+                         max_range: float = float("inf")) -> tuple[Tensor, Tensor]:
+    """Slab test: [N] entry and exit distances of rays in the box (exit <= entry where they miss), the exit at most
+    ``max_range`` from the origin."""
     inv = 1.0 / torch.where(dirs.abs() < 1e-9, torch.full_like(dirs, 1e-9), dirs)
     t0 = (aabb[0] - origins) * inv
     t1 = (aabb[1] - origins) * inv
     t_near = torch.minimum(t0, t1).amax(dim=-1).clamp_min(near)
-    t_far = torch.maximum(t0, t1).amin(dim=-1)
+    t_far = torch.maximum(t0, t1).amin(dim=-1).clamp_max(max_range)
     return t_near, t_far
 
 
@@ -112,7 +116,7 @@ def render_rays(
     Density is read at every sample; colour and embedding features only where the sample's weight exceeds
     ``config.min_weight`` (the rest contribute nothing visible), which on a CPU is most of the saving.
     """
-    t_near, t_far = ray_box_intersection(origins, dirs, model.aabb, config.near)
+    t_near, t_far = ray_box_intersection(origins, dirs, model.aabb, config.near, config.max_range)
     ts = sample_ts(t_near, t_far, surface_t, config, model.voxel_size, jitter)  # [N, S]
     hit = (t_far > t_near).to(ts.dtype)
     n, s = ts.shape
@@ -146,10 +150,10 @@ def render_rays(
 
 @torch.no_grad()
 def estimate_surface(model: EmbeddingField, origins: Tensor, dirs: Tensor, num_samples: int = 128,
-                     near: float = 0.05) -> Tensor:
+                     near: float = 0.05, max_range: float = SamplingConfig.max_range) -> Tensor:
     """Distance [N] where each ray's transmittance falls below 0.5, from density alone (NaN: the ray stays
     transparent). Used as the surface for a second, band-limited pass when no sensor depth is given."""
-    t_near, t_far = ray_box_intersection(origins, dirs, model.aabb, near)
+    t_near, t_far = ray_box_intersection(origins, dirs, model.aabb, near, max_range)
     n = t_near.shape[0]
     base = (torch.arange(num_samples, dtype=origins.dtype, device=origins.device) + 0.5) / num_samples
     far = torch.maximum(t_far, t_near + 1e-3)

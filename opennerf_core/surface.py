@@ -64,6 +64,32 @@ class SurfaceCloud:
             inside = np.all((self._points >= box[0]) & (self._points <= box[1]), axis=1)
             self._points, self._colors, self._counts = self._points[inside], self._colors[inside], self._counts[inside]
 
+    def crop_to(self, keep) -> None:  # noqa: ANN001 - callable(points [N, 3]) -> [N] bool
+        """Keep the points for which ``keep(points)`` is true."""
+        with self._lock:
+            inside = np.asarray(keep(self._points), bool)
+            if inside.all():
+                return
+            self.version += 1
+            self._points, self._colors, self._counts = self._points[inside], self._colors[inside], self._counts[inside]
+
+    def drop_blocks(self, blocks: np.ndarray, block_size: float) -> int:
+        """Drop the points inside the given blocks ([M, 3] integer block coordinates of edge ``block_size``);
+        returns how many were dropped."""
+        if len(blocks) == 0:
+            return 0
+        with self._lock:
+            keys = np.floor(self._points / block_size).astype(np.int64)
+            groups = voxel_groups(np.concatenate([np.asarray(blocks, np.int64).reshape(-1, 3), keys]))
+            dropped_groups = np.zeros(int(groups.max()) + 1, bool)
+            dropped_groups[groups[: len(blocks)]] = True
+            gone = dropped_groups[groups[len(blocks) :]]
+            if gone.any():
+                self.version += 1
+                keep = ~gone
+                self._points, self._colors, self._counts = self._points[keep], self._colors[keep], self._counts[keep]
+            return int(gone.sum())
+
     def set(self, points: np.ndarray, colors: np.ndarray) -> None:
         with self._lock:
             self.version += 1

@@ -40,6 +40,9 @@ class TrainerConfig:
     """Seed the density grid from back-projected depth before the first step (fast convergence on a CPU)."""
     init_density_value: float = 60.0
     """Raw density given to voxels that depth marks as surface."""
+    region_size: float = 2.0
+    """Rays are drawn so that every region (a cell of this many metres around what a keyframe looks at) gets the
+    same share: regions seen early are not forgotten while new ones train (0: uniform over keyframes)."""
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     """Where samples go along each ray."""
 
@@ -208,6 +211,14 @@ class Trainer:
             eps=1e-15,
         )
         self._initialised = False
+        self._weights_key: tuple | None = None
+        self._weights: Tensor | None = None
+        # Freed blocks are reused for other places: their voxels must not keep the old momentum.
+        model.blocks.on_free(self._forget_blocks)
+
+    def _forget_blocks(self, slots: Tensor) -> None:
+        for g in self.model.grids():
+            self.grid_optimizer.reset_rows(g.weight, g.slot_rows(slots))
 
     # --- targets ---
     def _refresh_tables(self) -> None:
@@ -240,15 +251,13 @@ class Trainer:
 
     # --- initialisation ---
     @torch.no_grad()
-    def init_density_from_depth(self) -> int:
-        """Mark voxels hit by back-projected depth as surface. Returns how many voxels were set."""
+    def init_density_from_depth(self, positions: list[int] | None = None) -> int:
+        """Mark voxels hit by back-projected depth of the keyframes at ``positions`` (default: all) as surface.
+        Returns how many voxels were set."""
         data = self.store.stacked()
         grid = self.model.density_grid
-        nx, ny, nz = grid.shape
-        dims = torch.tensor([nx, ny, nz], device=grid.weight.device)
-        lo, hi = self.model.aabb[0], self.model.aabb[1]
         count = 0
-        for i in range(len(self.store)):
+        for i in range(len(self.store)) if positions is None else positions:
             depth = data["depth"][i]
             Hh, Ww = depth.shape
             v, u = torch.meshgrid(torch.arange(0, Hh, 2), torch.arange(0, Ww, 2), indexing="ij")
@@ -258,12 +267,35 @@ class Trainer:
             ok = torch.isfinite(t)
             if not ok.any():
                 continue
-            pts = o[ok] + d[ok] * t[ok, None]
-            idx = ((pts - lo) / (hi - lo) * (dims - 1)).round().long()
-            idx = idx[((idx >= 0) & (idx < dims)).all(dim=1)]
-            grid.weight[grid.voxel_rows(idx[:, 0], idx[:, 1], idx[:, 2]), 0] = self.config.init_density_value
-            count += int(idx.shape[0])
+            count += grid.set_nearest(o[ok] + d[ok] * t[ok, None], self.config.init_density_value)
         return count
+
+    def seed_keyframe(self, position: int) -> None:
+        """A keyframe that joins after the first step: seed its depth into the density (new regions start with the
+        same prior as the first ones)."""
+        if self._initialised and self.config.init_density_from_depth:
+            self.init_density_from_depth([position])
+
+    # --- which keyframes a step draws from ---
+    def _keyframe_weights(self, data: dict[str, Tensor]) -> Tensor | None:
+        """Per-keyframe sampling weights so that every region (a cell of ``region_size`` metres around what the
+        keyframe looks at) gets the same share of rays; None when all keyframes look at one region (uniform)."""
+        n = len(self.store)
+        if self.config.region_size <= 0 or n < 2:
+            return None
+        key = (n, id(data["c2w"]))
+        if self._weights_key == key:
+            return self._weights
+        c2w = data["c2w"][:n].cpu()
+        depth = data["depth"][:n].cpu()
+        med = torch.nanmedian(depth.reshape(n, -1), dim=1).values
+        med = torch.where(torch.isfinite(med), med, torch.full_like(med, self.config.region_size / 2))
+        look = c2w[:, :3, 3] + c2w[:, :3, 2] * med[:, None]
+        cells = torch.floor(look / self.config.region_size).long()
+        _, region, counts = torch.unique(cells, dim=0, return_inverse=True, return_counts=True)
+        weights = None if len(counts) == 1 else (1.0 / counts[region].double())
+        self._weights_key, self._weights = key, weights
+        return weights
 
     # --- one step ---
     def step(self) -> dict[str, float]:
@@ -286,7 +318,11 @@ class Trainer:
         B = cfg.rays_per_step
         g = self._generator
         dev = self.store.device
-        f = torch.randint(0, n_frames, (B,), generator=g).to(dev)
+        weights = self._keyframe_weights(data)
+        if weights is None:
+            f = torch.randint(0, n_frames, (B,), generator=g).to(dev)
+        else:
+            f = torch.multinomial(weights, B, replacement=True, generator=g).to(dev)
         v = torch.randint(0, H, (B,), generator=g).to(dev)
         u = torch.randint(0, W, (B,), generator=g).to(dev)
         origins, dirs, cos = pixel_rays(data["K"][f], data["c2w"][f], u, v)

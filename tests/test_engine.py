@@ -43,7 +43,7 @@ def test_engine_builds_a_field_and_a_surface_cloud(engine):
     assert len(engine.cloud) > 100
     box = engine.model.aabb.numpy()
     pts, _ = engine.cloud.arrays()
-    assert np.all((pts >= box[0] - 1e-6) & (pts <= box[1] + 1e-6))  # cropped to the scene box
+    assert np.all((pts >= box[0] - 1e-6) & (pts <= box[1] + 1e-6))  # inside the allocated blocks
 
 
 # Checkpoints (round trip, refused pickles, validation, SIGKILL during save): tests/test_checkpoint.py.
@@ -65,25 +65,30 @@ def test_query_errors_are_clear(engine, text, level, message):
         engine.query(text, level=level)
 
 
-def test_query_segments_the_points_above_the_threshold(engine):
+def test_query_answers_with_one_instance_of_the_points_above_the_threshold(engine):
     snap = engine.snapshot()
     t = engine.text_embedding("mug")
+    qc = engine.config.query
     for level in ("object", "part"):
         res = engine.query("mug", level=level)
         rel = snap.point_relevancy(t, level)
-        keep = rel >= res.threshold
         assert res.level_used == level
-        assert len(res.points) == int(keep.sum()) > 0
-        np.testing.assert_array_equal(res.points, snap.points[keep])
-        np.testing.assert_allclose(res.relevancy, rel[keep].astype(np.float32))
+        assert res.found == (res.score >= qc.found_threshold)
+        if res.found:  # the answer: points above the threshold, most relevant first, one connected instance
+            assert len(res.points) >= qc.min_instance_points
+            assert np.all(res.relevancy >= res.threshold) and np.all(np.diff(res.relevancy) <= 0)
+            np.testing.assert_allclose(res.centroid, res.points.mean(axis=0), rtol=1e-6)
+            assert res.box is not None
+        else:
+            assert len(res.points) == 0 and res.box is None and len(res.candidate_scores) == 0
+        assert np.all(res.candidate_scores >= qc.found_threshold)
         assert res.max_relevancy == pytest.approx(float(rel.max()))
-        np.testing.assert_allclose(res.centroid, res.points.mean(axis=0), rtol=1e-6)
     auto = engine.query("mug")
     expected = choose_level(snap.point_relevancy(t, "object"), snap.point_relevancy(t, "part"),
                             engine.config.query.part_min_pixels)
     assert auto.level_used == expected
     top = engine.query("mug", level="object", max_points=10)
-    assert len(top.points) == 10 and top.relevancy.min() >= np.sort(snap.point_relevancy(t, "object"))[-10] - 1e-6
+    assert len(top.points) == (10 if top.found else 0)
     strict = engine.query("mug", level="object", threshold=1e9)
     assert len(strict.points) == 0 and strict.threshold == 1e9
     # The relevancy image is of the latest keyframe's view.

@@ -1,11 +1,11 @@
-"""The embedding field: grid shapes, disjoint parameter groups, heads, environment map and state round trip."""
+"""The embedding field: block allocation, disjoint parameter groups, heads, environment map and state round trip."""
 
 import numpy as np
 import pytest
 import torch
 from conftest import tiny_field_config
 
-from opennerf_core.field import EMBED_LEVELS, field_from_state, field_state, grid_shape
+from opennerf_core.field import EMBED_LEVELS, FieldConfig, field_from_state, field_skeleton, field_state
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
@@ -23,11 +23,22 @@ def make_field(seed=0, **overrides):
     return model
 
 
-def test_grid_shape_puts_resolution_on_the_longest_side():
-    assert grid_shape(AABB, 32) == (32, 26, 16)
-    assert grid_shape(np.array([[0, 0, 0], [1.0, 0.01, 1.0]]), 20) == (20, 4, 20)  # at least 4 per axis
+def test_voxel_size_comes_from_the_longest_side_of_the_first_bound():
+    assert FieldConfig(resolution=32).voxel_for(AABB) == pytest.approx(1.0 / 32)
+    assert FieldConfig(resolution=32, voxel_size=0.02).voxel_for(AABB) == 0.02
     with pytest.raises(ValueError, match="positive extent"):
-        grid_shape(np.array([[0, 0, 0], [1.0, 0.0, 1.0]]), 20)
+        FieldConfig().voxel_for(np.array([[0, 0, 0], [0.0, 0.0, 0.0]]))
+    with pytest.raises(ValueError, match="divisor of resolution"):
+        FieldConfig(resolution=30, color_levels=(7,)).setup(AABB, DIM)
+
+
+def test_the_bound_is_allocated_in_blocks_and_nothing_else():
+    model = make_field()
+    bs = model.blocks.block_size
+    lo, hi = np.floor(AABB[0] / bs), np.floor(AABB[1] / bs)
+    assert model.blocks.num_blocks == int(np.prod(hi - lo + 1))
+    box = model.aabb.numpy()
+    assert np.all(box[0] <= AABB[0]) and np.all(box[1] >= AABB[1]) and np.all(box[1] - box[0] < AABB[1] - AABB[0] + 2 * bs)
 
 
 def test_parameter_groups_are_disjoint_and_cover_the_field():
@@ -36,15 +47,15 @@ def test_parameter_groups_are_disjoint_and_cover_the_field():
     ids = [{id(p) for p in g} for g in groups]
     assert all(len(a & b) == 0 for i, a in enumerate(ids) for b in ids[i + 1:])
     assert set().union(*ids) == {id(p) for p in model.parameters()}
-    nx, ny, nz = grid_shape(AABB, 32)
-    assert sum(p.numel() for p in model.geometry_parameters()) == nx * ny * nz  # one density value per voxel
+    per_block = model.config.block_voxels**3  # one density value per finest voxel of each block, and a null row
+    assert sum(p.numel() for p in model.geometry_parameters()) == model.blocks.capacity * per_block + 1
     assert set(model.embed_heads) == set(EMBED_LEVELS)
 
 
-def test_density_is_zero_outside_the_box_and_positive_inside():
+def test_density_is_zero_outside_the_allocated_blocks_and_positive_inside():
     model = make_field()
     inside = torch.tensor([[0.0, 0.0, 0.25], [0.4, -0.3, 0.1]])
-    outside = torch.tensor([[0.0, 0.0, 0.6], [-0.6, 0.0, 0.25], [0.0, 0.5, 0.1]])
+    outside = torch.tensor([[0.0, 0.0, 1.6], [-1.6, 0.0, 0.25], [0.0, 1.5, 0.1]])
     assert torch.all(model.density(inside) > 0)
     assert torch.all(model.density(outside) == 0)
     assert model.density(inside).shape == (2,)
@@ -117,18 +128,14 @@ def test_environment_relevancy_equals_the_dot_product_of_its_embedding():
     assert model.env_color_at(dirs).shape == (40, 3)
 
 
-def test_voxel_size_and_normalize():
-    model = make_field()
-    assert model.voxel_size == pytest.approx(1.0 / 32)
-    torch.testing.assert_close(model.normalize(torch.tensor(AABB)), torch.tensor([[-1.0, -1, -1], [1, 1, 1]]))
-
-
 def test_state_round_trip_answers_identically():
     model = make_field(seed=3, levels=("object", "part"))
     state = field_state(model)
     assert isinstance(state["config"]["color_levels"], list)  # plain objects, no tuples
     rebuilt = field_from_state(state)
     assert rebuilt.config == model.config
+    skeleton = field_skeleton(state)  # the JSON part alone gives every tensor's shape
+    assert {k: v.shape for k, v in skeleton.state_dict().items()} == {k: v.shape for k, v in state["state_dict"].items()}
     pts = torch.rand(30, 3) * 0.4
     dirs = torch.nn.functional.normalize(torch.randn(30, 3), dim=-1)
     torch.testing.assert_close(rebuilt.density(pts), model.density(pts), rtol=0, atol=0)

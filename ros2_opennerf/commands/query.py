@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -32,6 +31,7 @@ def add_parser(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from opennerf_core.answers import answer_json
     from opennerf_core.engine import Engine
     from opennerf_core.evaluation import render_relevancy, write_query_result
 
@@ -63,11 +63,5 @@ def run(args: argparse.Namespace) -> int:
                 for kind, path in written[result.text][2].items():
                     files.setdefault(f"{kind}_views", []).append(str(path))
     for result, files in answers:
-        print(json.dumps({
-            "query": result.text, "level_used": result.level_used, "num_points": int(len(result.points)),
-            "max_relevancy": round(result.max_relevancy, 4) if math.isfinite(result.max_relevancy) else None,
-            "centroid": [round(float(c), 4) for c in result.centroid],
-            "box_size": [round(float(c), 4) for c in result.box.size],
-            "files": files,
-        }))
+        print(json.dumps({**answer_json(result), "files": files}))
     return 0

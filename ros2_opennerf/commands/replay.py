@@ -42,12 +42,16 @@ def add_parser(p: argparse.ArgumentParser) -> None:
 
     add_pose_arguments(p)  # --poses topic|colmap|colmap:DIR, --sfm-max-size, --sfm-matching
     p.add_argument("--seed", type=int, default=0, help="seed of sampling and the simulated backend")
+    p.add_argument("--max-map-memory-mb", type=float, default=None, metavar="MB",
+                   help="cap on the map's block memory; at the cap the least recently observed regions are dropped "
+                        "(default: MapConfig's, 3072; 0: no cap)")
     p.add_argument("--out", default="runs/replay", help="output directory")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def run(args: argparse.Namespace) -> int:
     # Heavy imports only now: `opennerf --help` stays fast.
+    from opennerf_core.answers import answer_json
     from opennerf_core.checkpoint import CHECKPOINT_FILENAME
     from opennerf_core.engine import Engine, EngineConfig
     from opennerf_core.evaluation import (
@@ -90,6 +94,10 @@ def run(args: argparse.Namespace) -> int:
         config.backend = "onnx"
         config.backend_options = {"models_dir": args.models}
     config.backend_options.update(_backend_options(args.backend_option))
+    if args.max_map_memory_mb is not None:
+        if args.max_map_memory_mb < 0:
+            raise CliError(f"--max-map-memory-mb {args.max_map_memory_mb}: expected 0 (no cap) or a positive size")
+        config.map.max_map_memory_mb = args.max_map_memory_mb
     if args.iters is not None:
         if args.iters < 1:
             raise CliError(f"--iters {args.iters}: expected at least 1")
@@ -163,9 +171,12 @@ def run(args: argparse.Namespace) -> int:
     engine.extra_views = held_out_views(engine, held_out)  # `opennerf query` renders the same views from it
     engine.save_checkpoint(str(out / CHECKPOINT_FILENAME))
     clouds = out / "clouds"
+    answers = {}
     for q in queries:
         result = engine.query(q.text)
         write_query_result(result, clouds)
+        answers[q.text] = answer_json(result)
+    write_json(out / "answers.json", {"answers": answers})
     summary = {"bag": str(args.bag), "integration": not args.no_integration, "steps": engine.step_count,
                "train_seconds": round(t_train, 1), "train_frames": len(train_frames), "held_out": len(held_out)}
     if held_out:

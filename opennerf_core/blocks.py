@@ -1,0 +1,327 @@
+"""Block-sparse voxel grids: space is split into cubic blocks that are allocated only where the cameras observed
+something, addressed by integer block coordinates (nvblox's layout; Plenoxels' dense index over sparse data).
+
+A :class:`BlockMap` owns the allocation (block coordinates -> slot, the last time each block was observed, the free
+list); every :class:`SparseBlockGrid` of the field stores its voxels per slot, so density, appearance and embedding
+layers share one index and are allocated and evicted together. The index itself is a dense int32 array over the
+bounding box of the allocated blocks in *block* units (4 bytes per 15 cm block: 30 m x 5 m x 3 m is 2 MB), while
+the voxel data (kilobytes per block and layer) exists only for allocated blocks: memory follows the observed
+surface, not the trajectory's bounding box.
+
+Reading matches a dense grid's trilinear interpolation wherever all 8 corners are allocated; a corner in an
+unallocated block reads the layer's initial value and gets no gradient.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+_CORNERS = torch.tensor([[dx, dy, dz] for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)])  # [8, 3]
+
+
+class BlockMap:
+    """Which blocks exist: slot per block coordinate, last observation per slot, free slots.
+
+    ``voxel`` is the finest voxel edge (metres) and ``block_voxels`` the number of finest voxels along a block's edge.
+    """
+
+    def __init__(self, voxel: float, block_voxels: int = 8, device: torch.device | str = "cpu") -> None:
+        if not voxel > 0:
+            raise ValueError(f"BlockMap: voxel size must be positive, got {voxel}")
+        self.voxel = float(voxel)
+        self.block_voxels = int(block_voxels)
+        self.device = torch.device(device)
+        self.lo = torch.zeros(3, dtype=torch.int64)  # block coordinate of index[0, 0, 0]
+        self.index = torch.full((0, 0, 0), -1, dtype=torch.int32, device=self.device)
+        self.coords = torch.zeros((0, 3), dtype=torch.int64)  # [capacity, 3] block coordinate of each slot
+        self.used = torch.zeros(0, dtype=torch.bool)
+        self.last_seen = torch.zeros(0, dtype=torch.int64)
+        self.clock = 0
+        """Observation counter: ``touch`` stamps blocks with it (the engine advances it once per keyframe)."""
+        self._free: list[int] = []
+        self._grow_hooks: list = []  # callables(capacity)
+        self._free_hooks: list = []  # callables(slots Tensor)
+        self.version = 0
+
+    # --- geometry ---
+    @property
+    def block_size(self) -> float:
+        return self.voxel * self.block_voxels
+
+    @property
+    def capacity(self) -> int:
+        return int(self.coords.shape[0])
+
+    @property
+    def num_blocks(self) -> int:
+        return int(self.used.sum())
+
+    def block_coords_of(self, points: np.ndarray | Tensor) -> Tensor:
+        """[N, 3] world points -> [N, 3] int64 block coordinates."""
+        p = torch.as_tensor(np.asarray(points) if not isinstance(points, Tensor) else points)
+        return torch.floor(p.double() / self.block_size).long().cpu()
+
+    def bounds(self) -> np.ndarray | None:
+        """[2, 3] world box of the allocated blocks (None when there is none)."""
+        if not bool(self.used.any()):
+            return None
+        c = self.coords[self.used]
+        return np.stack([c.min(0).values.numpy(), c.max(0).values.numpy() + 1]).astype(np.float64) * self.block_size
+
+    # --- hooks (grids and optimisers follow the allocation) ---
+    def on_grow(self, hook) -> None:  # noqa: ANN001 - callable(capacity)
+        self._grow_hooks.append(hook)
+
+    def on_free(self, hook) -> None:  # noqa: ANN001 - callable(slots)
+        self._free_hooks.append(hook)
+
+    # --- lookup ---
+    def lookup(self, blocks: Tensor) -> Tensor:
+        """[..., 3] int64 block coordinates (any device) -> [...] int64 slot, -1 where not allocated."""
+        if self.index.numel() == 0:
+            return torch.full(blocks.shape[:-1], -1, dtype=torch.int64, device=blocks.device)
+        dims = torch.tensor(self.index.shape, device=blocks.device)
+        rel = blocks - self.lo.to(blocks.device)
+        ok = ((rel >= 0) & (rel < dims)).all(dim=-1)
+        rel = torch.where(ok[..., None], rel, torch.zeros_like(rel))
+        flat = rel[..., 0] * (dims[1] * dims[2]) + rel[..., 1] * dims[2] + rel[..., 2]
+        slots = self.index.view(-1).to(blocks.device)[flat].long()
+        return torch.where(ok, slots, torch.full_like(slots, -1))
+
+    def corner_slots(self, blocks: Tensor, at_edge: Tensor) -> Tensor:
+        """Slots of the blocks that hold the 8 corners of a voxel: ``blocks`` [N, 3] is the block of the lower
+        corner and ``at_edge`` [N, 3] says, per axis, whether the upper corner is in the next block. Returns
+        [N, 8] slots (corner order x fastest), -1 where not allocated. One bounds check and one gather per corner."""
+        n = blocks.shape[0]
+        if self.index.numel() == 0:
+            return torch.full((n, 8), -1, dtype=torch.int64, device=blocks.device)
+        dims = self.index.shape
+        strides = torch.tensor([dims[1] * dims[2], dims[2], 1], device=blocks.device)
+        rel = blocks - self.lo.to(blocks.device)
+        ok = ((rel >= 0) & (rel < torch.tensor(dims, device=blocks.device) - 1)).all(dim=-1)  # +1 stays inside
+        flat = (torch.where(ok[:, None], rel, torch.zeros_like(rel)) * strides).sum(dim=1)  # [N]
+        step = at_edge.long() * strides  # [N, 3]
+        corners = _CORNERS.to(blocks.device)  # [8, 3]
+        flat8 = flat[:, None] + (corners[None] * step[:, None, :]).sum(dim=-1)  # [N, 8]
+        slots = self.index.view(-1).to(blocks.device)[flat8].long()
+        return torch.where(ok[:, None], slots, torch.full_like(slots, -1))
+
+    # --- allocation ---
+    def allocate(self, blocks: Tensor) -> Tensor:
+        """Allocate the given block coordinates [M, 3] (duplicates and existing ones are fine); stamp them as observed
+        now. Returns the slots of the newly allocated blocks."""
+        blocks = torch.unique(torch.as_tensor(blocks, dtype=torch.int64).cpu().reshape(-1, 3), dim=0)
+        if blocks.numel() == 0:
+            return torch.zeros(0, dtype=torch.int64)
+        self._cover(blocks)
+        slots = self.lookup(blocks)
+        new = blocks[slots < 0]
+        if len(new):
+            need = len(new) - len(self._free)
+            if need > 0:
+                self._grow_capacity(self.capacity + need)
+            taken = torch.tensor([self._free.pop() for _ in range(len(new))], dtype=torch.int64)
+            self.coords[taken] = new
+            self.used[taken] = True
+            rel = (new - self.lo).to(self.index.device)
+            self.index[rel[:, 0], rel[:, 1], rel[:, 2]] = taken.to(torch.int32).to(self.index.device)
+            self.version += 1
+        else:
+            taken = torch.zeros(0, dtype=torch.int64)
+        self.touch(blocks)
+        return taken
+
+    def touch(self, blocks: Tensor) -> None:
+        """Stamp allocated blocks [M, 3] as observed now (eviction drops the least recently observed)."""
+        slots = self.lookup(torch.as_tensor(blocks, dtype=torch.int64).cpu().reshape(-1, 3))
+        slots = slots[slots >= 0]
+        self.last_seen[slots] = self.clock
+
+    def free(self, slots: Tensor) -> None:
+        """Drop blocks (their voxels go back to the initial values; the slots are reused)."""
+        slots = torch.as_tensor(slots, dtype=torch.int64).cpu().reshape(-1)
+        slots = slots[self.used[slots]]
+        if slots.numel() == 0:
+            return
+        rel = (self.coords[slots] - self.lo).to(self.index.device)
+        self.index[rel[:, 0], rel[:, 1], rel[:, 2]] = -1
+        self.used[slots] = False
+        self._free.extend(int(s) for s in slots.tolist())
+        for hook in self._free_hooks:
+            hook(slots)
+        self.version += 1
+
+    def least_recently_observed(self, count: int) -> Tensor:
+        """The ``count`` used slots observed longest ago."""
+        used = torch.nonzero(self.used, as_tuple=True)[0]
+        order = torch.argsort(self.last_seen[used], stable=True)
+        return used[order[:count]]
+
+    def _cover(self, blocks: Tensor) -> None:
+        """Grow the index so that it covers ``blocks`` (with a margin, so a moving robot does not re-pad each time)."""
+        # One free block on every side: a voxel's upper corners may reach the next block (see corner_slots).
+        lo, hi = blocks.min(0).values - 1, blocks.max(0).values + 2
+        if self.index.numel():
+            cur_lo, cur_hi = self.lo, self.lo + torch.tensor(self.index.shape)
+            if bool((lo >= cur_lo).all() and (hi <= cur_hi).all()):
+                return
+            lo, hi = torch.minimum(lo, cur_lo), torch.maximum(hi, cur_hi)
+            margin = ((hi - lo) // 4).clamp_min(4)
+            lo = torch.where(lo < cur_lo, lo - margin, lo)
+            hi = torch.where(hi > cur_hi, hi + margin, hi)
+        dims = (hi - lo).tolist()
+        index = torch.full(dims, -1, dtype=torch.int32, device=self.device)
+        if self.index.numel():
+            o = (self.lo - lo).tolist()
+            s = self.index.shape
+            index[o[0] : o[0] + s[0], o[1] : o[1] + s[1], o[2] : o[2] + s[2]] = self.index
+        self.index, self.lo = index, lo
+
+    def _grow_capacity(self, needed: int) -> None:
+        old = self.capacity
+        capacity = max(needed, 2 * old, 64)
+        self.coords = torch.cat([self.coords, torch.zeros((capacity - old, 3), dtype=torch.int64)])
+        self.used = torch.cat([self.used, torch.zeros(capacity - old, dtype=torch.bool)])
+        self.last_seen = torch.cat([self.last_seen, torch.zeros(capacity - old, dtype=torch.int64)])
+        self._free.extend(range(capacity - 1, old - 1, -1))  # pop() hands out the lowest first
+        for hook in self._grow_hooks:
+            hook(capacity)
+
+    # --- state ---
+    def state(self) -> dict:
+        """Arrays of the used blocks (coordinates, last observation) and the clock: enough to rebuild the index."""
+        used = torch.nonzero(self.used, as_tuple=True)[0]
+        return {
+            "slots": used.numpy().astype(np.int64),
+            "coords": self.coords[used].numpy().astype(np.int64),
+            "last_seen": self.last_seen[used].numpy().astype(np.int64),
+            "clock": int(self.clock),
+            "capacity": self.capacity,
+        }
+
+    def load(self, state: dict) -> None:
+        """Rebuild from :meth:`state` (the grids' rows stay where their slots say)."""
+        capacity = int(state["capacity"])
+        if capacity > self.capacity:
+            self._grow_capacity(capacity)
+        slots = torch.as_tensor(np.asarray(state["slots"]), dtype=torch.int64)
+        coords = torch.as_tensor(np.asarray(state["coords"]), dtype=torch.int64).reshape(-1, 3)
+        if len(slots) != len(coords) or (len(slots) and (slots.min() < 0 or slots.max() >= self.capacity)):
+            raise ValueError(f"block map: {len(slots)} slots for {len(coords)} coordinates within capacity "
+                             f"{self.capacity}: inconsistent")
+        self.used[:] = False
+        self.index = torch.full((0, 0, 0), -1, dtype=torch.int32, device=self.device)
+        if len(slots):
+            self._cover(coords)
+            self.coords[slots] = coords
+            self.used[slots] = True
+            self.last_seen[slots] = torch.as_tensor(np.asarray(state["last_seen"]), dtype=torch.int64)
+            rel = (coords - self.lo).to(self.index.device)
+            self.index[rel[:, 0], rel[:, 1], rel[:, 2]] = slots.to(torch.int32).to(self.index.device)
+        self._free = sorted(set(range(self.capacity)) - set(slots.tolist()), reverse=True)
+        self.clock = int(state["clock"])
+        self.version += 1
+
+
+class SparseBlockGrid(nn.Module):
+    """One layer: ``channels`` values per voxel corner, ``factor`` times coarser than the map's finest voxel, stored
+    as rows [capacity * n^3 + 1, C] (n = block_voxels / factor corners per block edge; the last row is a null row
+    that unallocated corners point at, with zero weight)."""
+
+    def __init__(self, blocks: BlockMap, factor: int, channels: int, init: float = 0.0, noise: float = 0.0) -> None:
+        super().__init__()
+        if blocks.block_voxels % factor:
+            raise ValueError(f"SparseBlockGrid: block of {blocks.block_voxels} voxels is not divisible by {factor}")
+        self.blocks = blocks
+        self.factor = int(factor)
+        self.n = blocks.block_voxels // self.factor
+        self.init = float(init)
+        self.noise = float(noise)
+        self.weight = nn.Parameter(self._fresh(blocks.capacity * self.n**3 + 1, channels))
+        blocks.on_grow(self._grow)
+        blocks.on_free(self._reset)
+
+    def _fresh(self, rows: int, channels: int, device: torch.device | None = None) -> Tensor:
+        w = torch.full((rows, channels), self.init, device=device)
+        if self.noise > 0:
+            w += torch.randn_like(w) * self.noise
+        return w
+
+    @property
+    def channels(self) -> int:
+        return int(self.weight.shape[1])
+
+    @property
+    def voxel(self) -> float:
+        return self.blocks.voxel * self.factor
+
+    def _grow(self, capacity: int) -> None:
+        old = self.weight.data
+        rows = capacity * self.n**3 + 1
+        new = self._fresh(rows, self.channels, device=old.device)
+        new[: old.shape[0] - 1] = old[:-1]
+        new[-1] = self.init
+        self.weight.data = new  # the same Parameter: optimisers pad their state (LazyGridAdam)
+
+    def slot_rows(self, slots: Tensor) -> Tensor:
+        """[S] slots -> [S * n^3] their rows."""
+        per = self.n**3
+        return (slots[:, None] * per + torch.arange(per)[None, :]).reshape(-1).to(self.weight.device)
+
+    @torch.no_grad()
+    def _reset(self, slots: Tensor) -> None:
+        rows = self.slot_rows(slots)
+        self.weight.data[rows] = self._fresh(len(rows), self.channels, device=self.weight.device)
+
+    def corner_rows(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """[N, 3] world points -> (rows [N, 8], trilinear weights [N, 8] (zero at unallocated corners),
+        allocated weight [N] (sum of the weights that landed on allocated corners))."""
+        p = points / self.voxel
+        base = torch.floor(p)
+        frac = p - base
+        n = self.n
+        base = base.long()
+        bblk = torch.div(base, n, rounding_mode="floor")  # [N, 3] block of the lower corner
+        bloc = base - bblk * n  # [N, 3] its place in the block
+        slots = self.blocks.corner_slots(bblk, bloc == n - 1)  # [N, 8]
+        valid = slots >= 0
+        corners = _CORNERS.to(points.device)
+        local = bloc[:, None, :] + corners[None]  # [N, 8, 3]
+        local = torch.where(local == n, torch.zeros_like(local), local)
+        rows = slots * n**3 + local[..., 0] + n * (local[..., 1] + n * local[..., 2])
+        null = self.weight.shape[0] - 1
+        rows = torch.where(valid, rows, torch.full_like(rows, null))
+        w = torch.where(corners[None].bool(), frac[:, None, :], 1.0 - frac[:, None, :]).prod(dim=-1)  # [N, 8]
+        w = w * valid.to(w.dtype)
+        return rows, w, w.sum(dim=1)
+
+    def forward(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """[N, 3] world points -> ([N, C] trilinear values, [N] weight on allocated corners); unallocated corners read
+        the initial value."""
+        rows, w, covered = self.corner_rows(points)
+        values = F.embedding(rows, self.weight, sparse=True)  # [N, 8, C]
+        out = (values * w[..., None]).sum(dim=1)
+        if self.init != 0.0:
+            out = out + (1.0 - covered)[:, None] * self.init
+        return out, covered
+
+    @torch.no_grad()
+    def set_nearest(self, points: Tensor, value: float) -> int:
+        """Set the voxel corner nearest to each point [N, 3] (where allocated) to ``value``; returns how many."""
+        g = torch.round(points / self.voxel).long()
+        blk = torch.div(g, self.n, rounding_mode="floor")
+        local = g - blk * self.n
+        slots = self.blocks.lookup(blk)
+        ok = slots >= 0
+        rows = slots[ok] * self.n**3 + local[ok, 0] + self.n * (local[ok, 1] + self.n * local[ok, 2])
+        self.weight.data[rows.to(self.weight.device)] = value
+        return int(rows.numel())
+
+    def bytes_per_block(self) -> int:
+        return self.n**3 * self.channels * self.weight.element_size()
+
+
+__all__ = ["BlockMap", "SparseBlockGrid"]

@@ -1,0 +1,181 @@
+"""The map: which regions of space the field covers and the surface cloud that queries read, grown as the cameras
+observe new places and bounded in memory.
+
+Design (docs/ARCHITECTURE.md, "The map"): the field's grids are block-sparse (:mod:`opennerf_core.blocks`). Blocks
+are allocated where a keyframe gives surface evidence - sensor depth, triangulated or rendered depth - in a band
+around the surface; a keyframe without any depth allocates the blocks of its view frustum up to ``frustum_range``
+(the space it saw, which training then carves). The first keyframes' bound is allocated whole, as the dense grid
+of earlier versions was. Every observation stamps its blocks; when the map's memory passes ``max_map_memory_mb`` the
+least recently observed blocks are freed (their fused objects stay in the knowledge table) and the surface points in
+them are dropped, with a log line.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from opennerf_core.field import EmbeddingField
+from opennerf_core.geometry import backproject_depth
+from opennerf_core.surface import SurfaceCloud
+from opennerf_core.types import Frame
+
+log = logging.getLogger("opennerf_core.map")
+
+
+@dataclass
+class MapConfig:
+    """How the map grows and what bounds it."""
+
+    max_map_memory_mb: float = 3072.0
+    """Cap on the field's block memory (voxels of every layer with the optimiser's state); at the cap the least
+    recently observed blocks are dropped. 0: no cap."""
+    max_depth: float = 0.0
+    """Depth beyond this (metres) neither allocates blocks nor joins the surface cloud (what lies farther is the
+    environment map's); 0: ``auto_depth_factor`` times the median depth of the first keyframes."""
+    auto_depth_factor: float = 2.0
+    """See ``max_depth``."""
+    max_depth_limit: float = 8.0
+    """Upper limit of the automatic ``max_depth`` (metres)."""
+    surface_margin_voxels: float = 3.0
+    """Blocks within this many finest voxels of an observed surface point are allocated too (the sampling band)."""
+    frustum_range: float = 0.0
+    """Keyframes without depth allocate their view frustum up to this distance (metres); 0: twice the median
+    distance from the first keyframes' cameras to their bound's centre."""
+    frustum_stride: int = 8
+    """Pixel stride of the rays that allocate a frustum."""
+    evict_to: float = 0.9
+    """At the cap, blocks are dropped until the map uses this fraction of it."""
+
+
+class SceneMap:
+    """Allocation, observation stamps, eviction and the surface cloud of one field."""
+
+    def __init__(self, config: MapConfig) -> None:
+        self.config = config
+        self.cloud = SurfaceCloud()
+        self.field: EmbeddingField | None = None
+        self.frustum_range = float(config.frustum_range)
+        self.max_depth = float(config.max_depth)
+        """Depth range that grows the map (fixed at ``attach`` when automatic)."""
+        self.evicted_blocks = 0
+        self.evictions: list[dict] = []
+        """One record per eviction (blocks dropped, points dropped, memory before and after), newest last."""
+
+    # --- set-up ---
+    def attach(self, field: EmbeddingField, bound: np.ndarray, poses_c2w: np.ndarray,
+               depths: list[np.ndarray] | None = None) -> None:
+        """Use ``field`` for this map: allocate the first keyframes' ``bound`` [2, 3] whole and fix the depth and
+        frustum ranges from their cameras and ``depths``."""
+        self.field = field
+        field.allocate_box(bound)
+        if self.max_depth <= 0:
+            valid = [d[np.isfinite(d) & (d > 0)] for d in depths or []]
+            valid = np.concatenate(valid) if valid else np.zeros(0)
+            self.max_depth = (float(min(self.config.max_depth_limit, self.config.auto_depth_factor * np.median(valid)))
+                              if valid.size else self.config.max_depth_limit)
+        if self.frustum_range <= 0:
+            centre = 0.5 * (bound[0] + bound[1])
+            dist = np.linalg.norm(np.asarray(poses_c2w)[:, :3, 3] - centre, axis=1)
+            self.frustum_range = float(max(2.0 * np.median(dist), 8 * field.blocks.block_size))
+        self.cloud.crop_to(self._allocated)
+
+    @property
+    def voxel(self) -> float:
+        return 0.01 if self.field is None else self.field.voxel_size
+
+    # --- observing keyframes ---
+    def observe(self, frame: Frame, depth: np.ndarray | None, cloud_stride: int = 2, add_to_cloud: bool = True) -> int:
+        """Grow the map for one keyframe: allocate around its depth (or its frustum without depth), stamp what it
+        saw, add its depth to the surface cloud, and evict at the cap. Returns how many blocks were new."""
+        field = self.field
+        pts = cols = None
+        if depth is not None:
+            limit = self.max_depth if self.max_depth > 0 else self.config.max_depth_limit
+            d = np.where(np.isfinite(depth) & (depth < limit), depth, 0.0)
+            pts, pix = backproject_depth(d, frame.K, frame.pose_c2w, stride=cloud_stride)
+            cols = frame.rgb[pix[:, 0], pix[:, 1]]
+        new = 0
+        if field is not None:
+            field.blocks.clock += 1
+            if pts is not None and len(pts):
+                new = field.allocate_points(pts, margin=self.config.surface_margin_voxels * field.voxel_size)
+            else:
+                new = field.allocate_points(self._frustum_points(frame), margin=0.0)
+        if add_to_cloud and pts is not None and len(pts):
+            self.cloud.add(pts, cols, self.voxel)
+        if field is not None:
+            self.evict_to_cap()
+        return new
+
+    def add_surface(self, points: np.ndarray, colors: np.ndarray) -> None:
+        """Surface points found later (rendered depth of keyframes without sensor depth): allocate and add them."""
+        if len(points) == 0:
+            return
+        if self.field is not None:
+            self.field.allocate_points(points, margin=self.config.surface_margin_voxels * self.field.voxel_size)
+        self.cloud.add(points, colors, self.voxel)
+
+    def _frustum_points(self, frame: Frame) -> np.ndarray:
+        """Points every half block along a sparse grid of the frame's rays, up to the frustum range."""
+        s = max(1, int(self.config.frustum_stride))
+        v, u = np.mgrid[0 : frame.height : s, 0 : frame.width : s]
+        K = np.asarray(frame.K, np.float64)
+        rays = np.stack([(u.ravel() - K[0, 2]) / K[0, 0], (v.ravel() - K[1, 2]) / K[1, 1], np.ones(u.size)], 1)
+        step = 0.5 * self.field.blocks.block_size
+        if self.frustum_range <= 0:  # a map loaded from a checkpoint: half the map's extent
+            bound = self.field.blocks.bounds()
+            extent = 0.0 if bound is None else float(np.linalg.norm(bound[1] - bound[0]))
+            self.frustum_range = max(0.5 * extent, 16 * self.field.blocks.block_size)
+        ts = np.arange(step, self.frustum_range + step, step)
+        cam = (rays[:, None, :] * ts[None, :, None]).reshape(-1, 3)
+        c2w = np.asarray(frame.pose_c2w, np.float64)
+        return cam @ c2w[:3, :3].T + c2w[:3, 3]
+
+    # --- memory ---
+    def memory_bytes(self) -> int:
+        return 0 if self.field is None else self.field.map_bytes()
+
+    def evict_to_cap(self) -> int:
+        """Drop the least recently observed blocks while the map is over ``max_map_memory_mb``; returns how many."""
+        field, cap = self.field, self.config.max_map_memory_mb * 2**20
+        if field is None or cap <= 0 or field.map_bytes() <= cap:
+            return 0
+        before = field.map_bytes()
+        target = int(self.config.evict_to * cap)
+        count = int(np.ceil((before - target) / field.block_bytes()))
+        count = min(count, field.blocks.num_blocks - 1)
+        slots = field.blocks.least_recently_observed(count)
+        coords = field.blocks.coords[slots].numpy()
+        field.blocks.free(slots)
+        dropped = self.cloud.drop_blocks(coords, field.blocks.block_size)
+        self.evicted_blocks += len(slots)
+        record = {"blocks": int(len(slots)), "points": int(dropped), "before_mb": before / 2**20,
+                  "after_mb": field.map_bytes() / 2**20}
+        self.evictions.append(record)
+        del self.evictions[:-100]
+        log.info("map at its cap (%.0f MB): dropped the %d least recently observed blocks (%.0f -> %.0f MB, %d "
+                 "surface points); their objects stay in the fused table", self.config.max_map_memory_mb,
+                 record["blocks"], record["before_mb"], record["after_mb"], dropped)
+        return len(slots)
+
+    def _allocated(self, points: np.ndarray) -> np.ndarray:
+        """[N] whether each point lies in an allocated block."""
+        if self.field is None or len(points) == 0:
+            return np.ones(len(points), bool)
+        blocks = self.field.blocks
+        return (blocks.lookup(blocks.block_coords_of(points)) >= 0).numpy()
+
+    def state(self) -> dict:
+        points, colors = self.cloud.arrays()
+        return {"points": points, "colors": colors, "frustum_range": self.frustum_range, "max_depth": self.max_depth}
+
+    def load(self, state: dict) -> None:
+        self.cloud.set(state["points"], state["colors"])
+        self.frustum_range = float(state.get("frustum_range", self.frustum_range))
+        self.max_depth = float(state.get("max_depth", self.max_depth))
+
+
+__all__ = ["MapConfig", "SceneMap"]

@@ -1,0 +1,155 @@
+"""Block-sparse grids and the growing map: exact trilinear reads where allocated, initial values and no gradient where
+not, growth beyond the first bound, eviction at the memory cap that keeps the fused table."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from conftest import make_fast_backend, tiny_field_config
+
+from opennerf_core.blocks import BlockMap, SparseBlockGrid
+from opennerf_core.engine import Engine, EngineConfig
+from opennerf_core.optim import LazyGridAdam
+from opennerf_core.scene_map import MapConfig
+from opennerf_core.training import TrainerConfig
+
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
+
+def corner_world(grid: SparseBlockGrid) -> torch.Tensor:
+    """[rows - 1, 3] world position of every stored corner (the null row excluded)."""
+    n, per = grid.n, grid.n**3
+    rows = torch.arange(grid.weight.shape[0] - 1)
+    slot, local = rows // per, rows % per
+    lx, ly, lz = local % n, (local // n) % n, local // (n * n)
+    g = grid.blocks.coords[slot] * n + torch.stack([lx, ly, lz], 1)
+    return g.double() * grid.voxel
+
+
+@pytest.mark.parametrize("factor", [1, 2, 4])
+def test_reads_are_exactly_trilinear_where_every_corner_is_allocated(factor):
+    blocks = BlockMap(0.05, block_voxels=8)
+    grid = SparseBlockGrid(blocks, factor, 2)
+    blocks.allocate(torch.tensor([[x, y, z] for x in range(-2, 2) for y in range(-1, 2) for z in range(0, 2)]))
+    a, b = torch.tensor([[0.3, -1.2, 2.0], [1.5, 0.25, -0.7]], dtype=torch.float64), torch.tensor([0.1, -0.4])
+    with torch.no_grad():  # a linear function of position: trilinear interpolation reproduces it exactly
+        grid.weight[:-1] = (corner_world(grid) @ a.T + b).float()
+    bs = blocks.block_size
+    lo, hi = torch.tensor([-2 * bs, -bs, 0.0]), torch.tensor([2 * bs, 2 * bs, 2 * bs]) - grid.voxel - 1e-4
+    pts = lo + torch.rand(500, 3) * (hi - lo)
+    values, covered = grid(pts)
+    torch.testing.assert_close(values.double(), pts.double() @ a.T + b, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(covered, torch.ones(500))
+
+
+def test_unallocated_corners_read_the_initial_value_and_get_no_gradient():
+    blocks = BlockMap(0.05, block_voxels=4)
+    grid = SparseBlockGrid(blocks, 1, 1, init=-4.0)
+    blocks.allocate(torch.tensor([[0, 0, 0]]))
+    with torch.no_grad():
+        grid.weight[:-1] = 2.0
+    far = torch.tensor([[5.0, 5.0, 5.0], [-3.0, 0.1, 0.1]])
+    values, covered = grid(far)
+    torch.testing.assert_close(values[:, 0], torch.full((2,), -4.0))
+    torch.testing.assert_close(covered, torch.zeros(2))
+    # Half way out of the block along x: half the weight lands on allocated corners.
+    edge = torch.tensor([[blocks.block_size - 0.5 * grid.voxel, 0.07, 0.07]])
+    values, covered = grid(edge)
+    assert covered.item() == pytest.approx(0.5, abs=1e-5)
+    assert values.item() == pytest.approx(0.5 * 2.0 + 0.5 * -4.0, abs=1e-5)
+    grid(far)[0].sum().backward()
+    assert grid.weight.grad.coalesce().values().abs().sum() == 0
+
+
+def test_growth_keeps_values_and_reuses_freed_blocks_with_fresh_state():
+    blocks = BlockMap(0.1, block_voxels=2)
+    grid = SparseBlockGrid(blocks, 1, 3, init=0.5)
+    opt = LazyGridAdam([grid.weight], lr=0.1)
+    blocks.on_free(lambda slots: opt.reset_rows(grid.weight, grid.slot_rows(slots)))
+    blocks.allocate(torch.tensor([[0, 0, 0], [1, 0, 0]]))
+    p = torch.tensor([[0.05, 0.05, 0.05], [0.25, 0.05, 0.05]])
+    for _ in range(3):  # train a little so the values and the momentum move
+        opt.zero_grad()
+        grid(p)[0].sum().backward()
+        opt.step()
+    before = grid(p)[0].detach().clone()
+    capacity = blocks.capacity
+    blocks.allocate(torch.tensor([[x, 40, -7] for x in range(capacity + 5)]))  # far away, beyond the capacity
+    assert blocks.capacity > capacity and blocks.num_blocks == capacity + 7
+    torch.testing.assert_close(grid(p)[0], before)  # growth moved nothing
+    opt.zero_grad()
+    grid(p)[0].sum().backward()
+    opt.step()  # the optimiser follows the grown parameter
+    slot = blocks.lookup(torch.tensor([[1, 0, 0]]))
+    blocks.free(slot)
+    assert blocks.lookup(torch.tensor([[1, 0, 0]])).item() == -1
+    rows = grid.slot_rows(slot)
+    torch.testing.assert_close(grid.weight[rows].detach(), torch.full((len(rows), 3), 0.5))
+    assert opt.state[grid.weight]["m"][rows].abs().sum() == 0
+    reused = blocks.allocate(torch.tensor([[9, 9, 9]]))
+    assert reused.item() == slot.item()  # the freed slot serves the next block
+    state = blocks.state()
+    again = BlockMap(0.1, block_voxels=2)
+    again.load(state)
+    probe = torch.tensor([[9, 9, 9], [0, 0, 0], [1, 0, 0], [3, 40, -7]])
+    torch.testing.assert_close(again.lookup(probe), blocks.lookup(probe))
+
+
+def small_engine(small_scene, **map_overrides) -> Engine:
+    frames, labels = small_scene
+    config = EngineConfig(field=tiny_field_config(), trainer=TrainerConfig(rays_per_step=256), device="cpu",
+                          map=MapConfig(**map_overrides))
+    engine = Engine(config, backend=make_fast_backend(labels))
+    engine.set_labels(labels)
+    for f in frames[1:5]:
+        engine.add_keyframe(f)
+    engine.train(2)
+    return engine
+
+
+def shifted(frame, dx: float, index: int):
+    pose = frame.pose_c2w.copy()
+    pose[0, 3] += dx
+    return dataclasses.replace(frame, pose_c2w=pose, index=index)
+
+
+def test_the_map_grows_past_the_first_keyframes_bound(small_scene):
+    frames, _ = small_scene
+    engine = small_engine(small_scene)
+    first = engine.model.aabb.numpy().copy()
+    blocks = engine.model.blocks.num_blocks
+    engine.add_keyframe(shifted(frames[6], 6.0, 100))  # the robot drove 6 m along x and looks at the same kind of scene
+    box = engine.model.aabb.numpy()
+    assert box[1, 0] > first[1, 0] + 3.0 and engine.model.blocks.num_blocks > blocks
+    pts, _ = engine.cloud.arrays()
+    assert (pts[:, 0] > first[1, 0] + 2.0).sum() > 100  # the new surface joined the query cloud
+    engine.train_step()  # and trains
+    snap = engine.snapshot()
+    assert (snap.points[:, 0] > first[1, 0] + 2.0).any()
+    # Memory follows the surface: 6 m of travel did not allocate the box between.
+    per_block = engine.model.block_bytes()
+    span = (box[1] - box[0]) / engine.model.blocks.block_size
+    assert engine.model.map_bytes() < 0.5 * per_block * float(np.prod(span))
+
+
+def test_eviction_at_the_cap_drops_the_least_recently_observed_and_keeps_the_fused_table(small_scene):
+    frames, _ = small_scene
+    engine = small_engine(small_scene)
+    ids_before = {lv: set(engine.kb.table.table(lv)[0].tolist()) for lv in engine.kb.table.levels}
+    cap_mb = 1.2 * engine.model.map_bytes() / 2**20
+    engine.map.config.max_map_memory_mb = cap_mb
+    first = engine.model.aabb.numpy().copy()
+    for k in range(1, 5):
+        engine.add_keyframe(shifted(frames[5 + k], 4.0 * k, 100 + k))
+    assert engine.model.map_bytes() <= cap_mb * 2**20
+    assert engine.map.evictions and engine.map.evicted_blocks > 0
+    # The oldest region (the first bound) went first; the newest keyframe's surroundings are kept.
+    pts, _ = engine.cloud.arrays()
+    newest = pts[:, 0] > first[1, 0] + 10.0
+    assert newest.sum() > 100
+    assert (pts[:, 0] < first[1, 0]).sum() < 0.5 * newest.sum()
+    for lv, ids in ids_before.items():  # every fused object is still in the table
+        assert ids <= set(engine.kb.table.table(lv)[0].tolist())
+    engine.train_step()
+    assert engine.query("mug", render_image=False).text == "mug"

@@ -1,0 +1,85 @@
+"""Answers that can say "not here": the found decision (the query's rank against the found vocabulary) in a real
+embedding space (all-MiniLM-L6-v2), one answer per instance, the others as candidates."""
+
+import numpy as np
+import pytest
+
+from opennerf_core.backends.base import Backend2D
+from opennerf_core.backends.minilm import shared_minilm_encoder
+from opennerf_core.engine import Engine, EngineConfig, Snapshot
+from opennerf_core.query import group_instances
+
+
+def text_only_backend() -> Backend2D:
+    """Only the text encoder: these tests query hand-built snapshots, no 2D stage runs."""
+    return Backend2D("text-only", None, None, None, shared_minilm_encoder(), None, None)
+
+
+def blob(centre, n=300, radius=0.04, seed=0):
+    rng = np.random.default_rng(seed)
+    return np.asarray(centre) + rng.normal(0.0, radius / 2, (n, 3))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """A table with a mug, a bowl and a second mug; each point's embedding is its object's (noisy) embedding, as a
+    trained field renders it."""
+    enc = shared_minilm_encoder()
+    names = ["table", "mug", "bowl", "mug"]
+    rng = np.random.default_rng(1)
+    table = np.column_stack([rng.uniform(-0.6, 0.6, 4000), rng.uniform(-0.4, 0.4, 4000), np.zeros(4000)])
+    parts = [table, blob([-0.3, 0.1, 0.05]), blob([0.0, -0.15, 0.05], seed=1), blob([0.35, 0.2, 0.05], seed=2)]
+    points = np.concatenate(parts).astype(np.float32)
+    emb = enc.encode_text(names)
+    feats = np.concatenate([emb[i] + rng.normal(0, 0.01, (len(p), emb.shape[1])) for i, p in enumerate(parts)])
+    feats = (feats / np.linalg.norm(feats, axis=1, keepdims=True)).astype(np.float32)
+    D = emb.shape[1]
+    heads = {lv: (np.eye(D, dtype=np.float32), np.zeros(D, np.float32)) for lv in ("object", "part", "background")}
+    snap = Snapshot(0, points, np.zeros((len(points), 3), np.uint8), feats, heads, None)
+    engine = Engine(EngineConfig(device="cpu"), backend=text_only_backend())
+    return engine, snap, parts
+
+
+def r_threshold(scene) -> float:
+    return scene[0].config.query.found_threshold
+
+
+def ask(scene, text):
+    engine, snap, _ = scene
+    return engine.query(text, level="object", render_image=False, snapshot=snap)
+
+
+@pytest.mark.parametrize("text", ["giraffe", "toothbrush", "umbrella", "bicycle", "electric guitar"])
+def test_an_object_that_is_not_there_is_not_found(scene, text):
+    r = ask(scene, text)
+    assert not r.found and r.score < r_threshold(scene)
+    assert len(r.points) == 0 and r.box is None and len(r.candidate_scores) == 0
+
+
+@pytest.mark.parametrize("text,which", [("bowl", 2), ("salad bowl", 2), ("table", 0)])
+def test_present_objects_and_paraphrases_are_found_at_their_place(scene, text, which):
+    r = ask(scene, text)
+    _, _, parts = scene
+    assert r.found and r.score >= r_threshold(scene)
+    assert np.linalg.norm(r.centroid - parts[which].mean(axis=0)) < 0.05
+    assert r.box is not None
+
+
+def test_two_mugs_are_one_answer_and_one_candidate_not_a_box_spanning_both(scene):
+    _, _, parts = scene
+    r = ask(scene, "coffee mug")
+    assert r.found
+    mugs = [parts[1].mean(axis=0), parts[3].mean(axis=0)]
+    d = [np.linalg.norm(r.centroid - m) for m in mugs]
+    assert min(d) < 0.05
+    assert r.box.size.max() < 0.2  # one mug, not the 0.7 m between them
+    assert len(r.candidate_centroids) == 1 and r.candidate_scores[0] >= r_threshold(scene)
+    other = mugs[int(np.argmax(d))]
+    assert np.linalg.norm(r.candidate_centroids[0] - other) < 0.05
+
+
+def test_instances_are_connected_regions():
+    a, b = blob([0, 0, 0], n=100), blob([0.5, 0, 0], n=100, seed=3)
+    labels = group_instances(np.concatenate([a, b]), cell=0.03)
+    assert len(set(labels[:100])) == 1 and len(set(labels[100:])) == 1 and labels[0] != labels[100]
+    assert len(group_instances(np.zeros((0, 3)), 0.03)) == 0

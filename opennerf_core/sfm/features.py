@@ -98,10 +98,9 @@ def extract_features(
     _quiet_colmap()
     n = len(prepared.names)
     Ks = _per_image_K(cameras, n)
-    shared = Ks is None or all(np.allclose(K, Ks[0]) for K in Ks)
-    if len(set(prepared.sizes)) > 1 and shared:
-        shared = Ks is not None and False  # images of different sizes never share a camera
-    if Ks is None and len(set(prepared.sizes)) > 1:
+    sizes_differ = len(set(prepared.sizes)) > 1  # images of different sizes never share a camera
+    shared = Ks is None or (not sizes_differ and all(np.allclose(K, Ks[0]) for K in Ks))
+    if Ks is None and sizes_differ:
         raise SfmError(f"images have different sizes {sorted(set(prepared.sizes))}; without intrinsics all images "
                        "must have one size (one shared camera)")
     model = "PINHOLE" if Ks is not None else options.camera_model

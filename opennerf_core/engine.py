@@ -14,6 +14,7 @@ training for longer than its copy.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import threading
 import time
 from collections import OrderedDict
@@ -53,6 +54,7 @@ from opennerf_core.training import Keyframe, RayStore, Trainer, TrainerConfig
 from opennerf_core.types import Frame, SceneLabels
 from opennerf_core.vocabulary import FOUND_VOCABULARY
 
+log = logging.getLogger("opennerf_core.engine")
 CHECKPOINT_VERSION = 2
 """Schema of :meth:`Engine.save_checkpoint` (2: safetensors + JSON; 1 was a torch pickle, now refused)."""
 SPLAT_CACHE_VIEWS = 8
@@ -92,6 +94,12 @@ class EngineConfig:
     camera distance from it (0: bound all depth)."""
     cloud_stride: int = 2
     """Pixel stride when back-projecting keyframe depth into the surface cloud."""
+    triangulate: bool = True
+    """Keyframes without sensor depth get sparse geometry from feature matches triangulated with their known poses
+    (pycolmap): density seeds, DS-NeRF depth targets weighted by reprojection error, and map blocks around them."""
+    triangulate_window: int = 32
+    """Triangulate over at most this many of the latest keyframes without depth at a time (the node runs it
+    incrementally, off the callback threads)."""
     rendered_cloud_after_steps: int = 200
     """Keyframes without sensor depth join the surface cloud with rendered depth after this many training steps."""
     tracker_rendered_depth: bool = False
@@ -199,6 +207,8 @@ class Engine:
         self._encode_lock = threading.Lock()  # one encoder call at a time (encoders need not be thread-safe)
         self._snapshot: Snapshot | None = None
         self._vocab: np.ndarray | None = None
+        self._triangulated: set[int] = set()  # frame indices of keyframes that got sparse depth
+        self.triangulated_points = 0
         self._splat_cache: OrderedDict = OrderedDict()
         self._splat_lock = threading.Lock()
         self._latest_view: tuple | None = None
@@ -269,11 +279,16 @@ class Engine:
         if self.config.scene_box is not None:
             return np.asarray(self.config.scene_box, dtype=np.float32).reshape(2, 3)
         pts = []
-        for kf in self.store.keyframes:
+        limit = self.config.map.max_depth or self.config.map.max_depth_limit
+        depth_slots = self.store.stacked()["depth"].cpu().numpy() if len(self.store) else None
+        for i, kf in enumerate(self.store.keyframes):
             f = kf.frame
             if f.depth is not None:
-                d = np.where(f.depth < (self.config.map.max_depth or self.config.map.max_depth_limit), f.depth, 0.0)
+                d = np.where(f.depth < limit, f.depth, 0.0)
                 pts.append(backproject_depth(d, f.K, f.pose_c2w, stride=4)[0])
+            elif np.isfinite(depth_slots[i]).any():  # triangulated points
+                d = np.nan_to_num(np.where(depth_slots[i] < limit, depth_slots[i], 0.0), nan=0.0)
+                pts.append(backproject_depth(d, f.K, f.pose_c2w, stride=1)[0])
         poses = np.stack([kf.frame.pose_c2w for kf in self.store.keyframes])
         if pts and sum(len(p) for p in pts) >= 4:
             pts = np.concatenate(pts)
@@ -303,11 +318,22 @@ class Engine:
                     self.map.attach(model, box, np.stack([kf.frame.pose_c2w for kf in self.store.keyframes]),
                                     [kf.frame.depth for kf in self.store.keyframes if kf.frame.depth is not None])
                     # The keyframes so far grow the map beyond the first bound (their depth is in the cloud already).
-                    for kf in self.store.keyframes:
-                        self.map.observe(kf.frame, kf.frame.depth, self.config.cloud_stride, add_to_cloud=False)
+                    for i, kf in enumerate(self.store.keyframes):
+                        self.map.observe(kf.frame, kf.frame.depth, self.config.cloud_stride, add_to_cloud=False,
+                                         sparse_points=self._sparse_points(i))
                     self.model = model.to(self.device)
                 self.trainer = Trainer(self.model, self.kb, self.store, self.config.trainer, seed=self.config.seed)
             return self.model
+
+    def _sparse_points(self, position: int) -> np.ndarray | None:
+        """World points of a keyframe's sparse (triangulated) depth targets, None when it has none."""
+        kf = self.store.keyframes[position]
+        if kf.frame.depth is not None:
+            return None
+        d = self.store.stacked()["depth"][position].cpu().numpy()
+        if not np.isfinite(d).any():
+            return None
+        return backproject_depth(np.nan_to_num(d, nan=0.0), kf.frame.K, kf.frame.pose_c2w, stride=1)[0]
 
     @contextmanager
     def locked(self):
@@ -359,6 +385,51 @@ class Engine:
         ok = torch.isfinite(t)
         pts = (o[ok] + d[ok] * t[ok, None]).numpy()
         self.map.add_surface(pts, frame.rgb[v[ok].numpy(), u[ok].numpy()])
+
+    def triangulate_keyframes(self, progress: bool = False, window: int | None = None) -> int:
+        """Sparse geometry for keyframes without sensor depth that have none yet, over the latest ``window`` of them
+        (default ``triangulate_window``; 0: all): returns how many keyframes got depth targets. The matching and
+        triangulation run without the engine lock; their results are applied under it."""
+        if not self.config.triangulate:
+            return 0
+        with self.locked():
+            todo = [kf for kf in self.store.keyframes if kf.frame.depth is None]
+            window = self.config.triangulate_window if window is None else window
+            todo = todo[-window:] if window > 0 else todo
+            if not any(kf.frame.index not in self._triangulated for kf in todo) or len(todo) < 3:
+                return 0
+            images = [kf.frame.rgb.copy() for kf in todo]
+            Ks = np.stack([np.asarray(kf.frame.K, np.float64) for kf in todo])
+            poses = np.stack([np.asarray(kf.frame.pose_c2w, np.float64) for kf in todo])
+            indices = [kf.frame.index for kf in todo]
+        from opennerf_core.sfm import sparse_depth_maps, triangulate_with_poses
+        from opennerf_core.sfm.errors import SfmError
+
+        try:
+            tri = triangulate_with_poses(images, Ks, poses, progress=progress)
+        except SfmError as exc:
+            log.warning("triangulation of %d keyframes without depth failed: %s", len(todo), exc)
+            return 0
+        maps = sparse_depth_maps(tri, Ks, poses, [(im.shape[1], im.shape[0]) for im in images])
+        done = 0
+        with self.locked():
+            positions = {kf.frame.index: i for i, kf in enumerate(self.store.keyframes)}
+            for index, (depth, weight) in zip(indices, maps):
+                pos = positions.get(index)
+                if pos is None or not np.isfinite(depth).any():
+                    continue
+                self.store.set_sparse_depth(pos, depth, weight)
+                self._triangulated.add(index)
+                done += 1
+            if len(tri.points):
+                colors = tri.colors if tri.colors is not None else np.full((len(tri), 3), 128, np.uint8)
+                self.map.add_surface(tri.points, colors, sparse=True)
+                if self.trainer is not None and self.trainer._initialised:
+                    self.model.density_grid.set_nearest(
+                        torch.as_tensor(tri.points, dtype=torch.float32, device=self.device),
+                        self.config.trainer.init_density_value)
+        self.triangulated_points = len(tri.points)
+        return done
 
     def finish_cloud(self) -> None:
         """Add every keyframe still waiting for rendered depth to the surface cloud (end of an offline replay)."""

@@ -16,6 +16,7 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from opennerf_core.field import EmbeddingField
 from opennerf_core.geometry import backproject_depth
@@ -41,6 +42,9 @@ class MapConfig:
     """Upper limit of the automatic ``max_depth`` (metres)."""
     surface_margin_voxels: float = 3.0
     """Blocks within this many finest voxels of an observed surface point are allocated too (the sampling band)."""
+    sparse_margin_blocks: float = 1.0
+    """Around sparse surface points (triangulated, without a depth camera) blocks are allocated this many blocks
+    out: the points are far apart, the surfaces between them must be there too."""
     frustum_range: float = 0.0
     """Keyframes without depth allocate their view frustum up to this distance (metres); 0: twice the median
     distance from the first keyframes' cameras to their bound's centre."""
@@ -87,9 +91,11 @@ class SceneMap:
         return 0.01 if self.field is None else self.field.voxel_size
 
     # --- observing keyframes ---
-    def observe(self, frame: Frame, depth: np.ndarray | None, cloud_stride: int = 2, add_to_cloud: bool = True) -> int:
-        """Grow the map for one keyframe: allocate around its depth (or its frustum without depth), stamp what it
-        saw, add its depth to the surface cloud, and evict at the cap. Returns how many blocks were new."""
+    def observe(self, frame: Frame, depth: np.ndarray | None, cloud_stride: int = 2, add_to_cloud: bool = True,
+                sparse_points: np.ndarray | None = None) -> int:
+        """Grow the map for one keyframe: allocate around its depth, else around its ``sparse_points`` [N, 3]
+        (triangulated), else its view frustum; stamp what it saw, add its depth to the surface cloud, and evict at
+        the cap. Returns how many blocks were new."""
         field = self.field
         pts = cols = None
         if depth is not None:
@@ -102,6 +108,8 @@ class SceneMap:
             field.blocks.clock += 1
             if pts is not None and len(pts):
                 new = field.allocate_points(pts, margin=self.config.surface_margin_voxels * field.voxel_size)
+            elif sparse_points is not None and len(sparse_points):
+                new = self._allocate_sparse(sparse_points)
             else:
                 new = field.allocate_points(self._frustum_points(frame), margin=0.0)
         if add_to_cloud and pts is not None and len(pts):
@@ -110,13 +118,26 @@ class SceneMap:
             self.evict_to_cap()
         return new
 
-    def add_surface(self, points: np.ndarray, colors: np.ndarray) -> None:
-        """Surface points found later (rendered depth of keyframes without sensor depth): allocate and add them."""
+    def add_surface(self, points: np.ndarray, colors: np.ndarray, sparse: bool = False) -> None:
+        """Surface points found later (rendered depth of keyframes without sensor depth, or ``sparse`` triangulated
+        points): allocate around them and add them to the cloud."""
         if len(points) == 0:
             return
         if self.field is not None:
-            self.field.allocate_points(points, margin=self.config.surface_margin_voxels * self.field.voxel_size)
+            if sparse:
+                self._allocate_sparse(points)
+            else:
+                self.field.allocate_points(points, margin=self.config.surface_margin_voxels * self.field.voxel_size)
+            self.evict_to_cap()
         self.cloud.add(points, colors, self.voxel)
+
+    def _allocate_sparse(self, points: np.ndarray) -> int:
+        bs = self.field.blocks.block_size
+        m = int(np.ceil(self.config.sparse_margin_blocks))
+        keys = np.unique(np.floor(np.asarray(points, np.float64) / bs).astype(np.int64), axis=0)
+        offsets = np.stack(np.meshgrid(*[np.arange(-m, m + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        keys = np.unique((keys[:, None, :] + offsets[None]).reshape(-1, 3), axis=0)
+        return int(self.field.blocks.allocate(torch.from_numpy(keys)).numel())
 
     def _frustum_points(self, frame: Frame) -> np.ndarray:
         """Points every half block along a sparse grid of the frame's rays, up to the frustum range."""

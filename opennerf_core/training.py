@@ -29,7 +29,11 @@ class TrainerConfig:
     huber_delta: float = 1.25
     """Huber loss threshold of the embedding loss."""
     depth_loss_weight: float = 0.05
-    """Weight of the L1 depth loss on rays with sensor depth (0 disables)."""
+    """Weight of the L1 depth loss on rays with sensor depth (0 disables); triangulated depth is weighted per pixel
+    by its reprojection error (DS-NeRF)."""
+    sparse_depth_rays: float = 0.25
+    """Fraction of each step's rays drawn from pixels that have a sparse (triangulated) depth target, when there are
+    such pixels: a random pixel rarely hits one of the few hundred points a view sees."""
     lr_density: float = 0.5
     """Adam learning rate of the density grid."""
     lr_color: float = 0.05
@@ -76,6 +80,8 @@ class RayStore:
         self.device = device
         self.keyframes: list[Keyframe] = []
         self._slots: dict[str, Tensor] = {}
+        self.depth_version = 0
+        """Incremented when sparse depth is set (the trainer re-lists the pixels that have a depth target)."""
 
     @staticmethod
     def _arrays(keyframe: Keyframe) -> dict[str, np.ndarray]:
@@ -87,6 +93,9 @@ class RayStore:
             "bg": kn.background,
             "depth": np.asarray(f.depth, np.float32) if f.depth is not None else np.full(f.rgb.shape[:2], np.nan,
                                                                                           np.float32),
+            # Sensor depth counts fully; sparse depth (triangulated) comes with its own per-pixel weights later.
+            "depth_weight": np.isfinite(np.asarray(f.depth, np.float32)).astype(np.float32) if f.depth is not None
+            else np.zeros(f.rgb.shape[:2], np.float32),
         }
         for level, rows in kn.rows.items():
             out[f"rows_{level}"] = rows
@@ -156,12 +165,20 @@ class RayStore:
                                          background=kf.knowledge.background.copy()))
         for t in self._slots.values():
             t[position : n - 1] = t[position + 1 : n].clone()
+        self.depth_version += 1
         self.keyframes.pop(position)
         self._repoint(position)
         return kf
 
     def __len__(self) -> int:
         return len(self.keyframes)
+
+    def set_sparse_depth(self, position: int, depth: np.ndarray, weight: np.ndarray) -> None:
+        """Give a keyframe without sensor depth sparse depth targets (NaN where unknown) with per-pixel weights
+        in [0, 1] (triangulated points, DS-NeRF style); the frame itself keeps ``depth`` None."""
+        self._slots["depth"][position].copy_(torch.from_numpy(np.ascontiguousarray(depth, np.float32)))
+        self._slots["depth_weight"][position].copy_(torch.from_numpy(np.ascontiguousarray(weight, np.float32)))
+        self.depth_version += 1
 
     def stacked(self) -> dict[str, Tensor]:
         """name -> [N, ...] views of the filled slots (valid until the next add or remove)."""
@@ -212,6 +229,8 @@ class Trainer:
         )
         self._initialised = False
         self._weights_key: tuple | None = None
+        self._sparse_key: tuple | None = None
+        self._sparse: Tensor | None = None
         self._weights: Tensor | None = None
         # Freed blocks are reused for other places: their voxels must not keep the old momentum.
         model.blocks.on_free(self._forget_blocks)
@@ -276,6 +295,20 @@ class Trainer:
         if self._initialised and self.config.init_density_from_depth:
             self.init_density_from_depth([position])
 
+    def _sparse_pixels(self, data: dict[str, Tensor]) -> Tensor | None:
+        """[M, 3] (keyframe, row, column) of the pixels whose depth target is sparse (weight < 1 or set by
+        :meth:`RayStore.set_sparse_depth`), None when there is none."""
+        key = (len(self.store), self.store.depth_version)
+        if self._sparse_key != key:
+            n = len(self.store)
+            w = data["depth_weight"][:n]
+            sparse = (w > 0) & torch.isfinite(data["depth"][:n])
+            sensor = torch.tensor([kf.frame.depth is not None for kf in self.store.keyframes], device=w.device)
+            sparse &= ~sensor[:, None, None]
+            idx = torch.nonzero(sparse).cpu()
+            self._sparse, self._sparse_key = (idx if len(idx) else None), key
+        return self._sparse
+
     # --- which keyframes a step draws from ---
     def _keyframe_weights(self, data: dict[str, Tensor]) -> Tensor | None:
         """Per-keyframe sampling weights so that every region (a cell of ``region_size`` metres around what the
@@ -325,6 +358,12 @@ class Trainer:
             f = torch.multinomial(weights, B, replacement=True, generator=g).to(dev)
         v = torch.randint(0, H, (B,), generator=g).to(dev)
         u = torch.randint(0, W, (B,), generator=g).to(dev)
+        sparse = self._sparse_pixels(data)
+        if sparse is not None and cfg.sparse_depth_rays > 0:
+            k = int(cfg.sparse_depth_rays * B)
+            pick = sparse[torch.randint(0, sparse.shape[0], (k,), generator=g)].to(dev)
+            f, v, u = f.clone(), v.clone(), u.clone()
+            f[:k], v[:k], u[:k] = pick[:, 0], pick[:, 1], pick[:, 2]
         origins, dirs, cos = pixel_rays(data["K"][f], data["c2w"][f], u, v)
         surface_t = surface_distance(data["depth"][f, v, u], cos)
         has_depth = torch.isfinite(surface_t)
@@ -338,7 +377,8 @@ class Trainer:
         result = {"rgb": float(loss_rgb.detach())}
         in_box = has_depth & (surface_t <= out.t_far)
         if cfg.depth_loss_weight > 0 and in_box.any():
-            loss_depth = (out.depth[in_box] - surface_t[in_box]).abs().mean()
+            w = data["depth_weight"][f, v, u][in_box]
+            loss_depth = (w * (out.depth[in_box] - surface_t[in_box]).abs()).sum() / w.sum().clamp_min(1e-6)
             loss = loss + cfg.depth_loss_weight * loss_depth
             result["depth"] = float(loss_depth.detach())
         targets = self.targets(data, f, v, u)

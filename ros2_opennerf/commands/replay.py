@@ -150,6 +150,10 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
 
     t1 = time.monotonic()
+    if any(f.depth is None for f in train_frames):  # no depth camera: sparse geometry from the images themselves
+        got = engine.triangulate_keyframes(progress=not args.quiet, window=0)
+        print(f"triangulated {engine.triangulated_points} points for {got} keyframes without depth "
+              f"({time.monotonic() - t1:.1f} s)")
     losses = engine.train(iters, progress=not args.quiet, time_budget_s=args.time_budget)
     t_train = time.monotonic() - t1
     print(f"trained {engine.step_count} steps in {t_train:.1f} s: psnr {losses.get('psnr', float('nan')):.2f}, "

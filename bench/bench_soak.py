@@ -97,7 +97,10 @@ def plot(samples: list[dict], path: str, window_s: float) -> bool:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=32.0, help="length of the run (default 32; at least 30)")
-    ap.add_argument("--cap", type=int, default=40, help="the node's max_keyframes (default 40)")
+    ap.add_argument("--cap", type=int, default=24, help="the node's max_keyframes (default 24)")
+    ap.add_argument("--field-resolution", type=int, default=64, help="the node's field and embed resolution "
+                    "(default 64: the default 128 needs ~5 GiB, more than a shared machine may have)")
+    ap.add_argument("--train-max-width", type=int, default=160, help="the node's train_max_width (default 160)")
     ap.add_argument("--worker-nice", type=int, default=0,
                     help="the node's worker_nice (default 0: on a CPU shared with other work, niced workers starve)")
     ap.add_argument("--frames", type=int, default=300, help="frames per pass of the bag (default 300, 10 s)")
@@ -117,7 +120,9 @@ def main() -> int:
     write_bag(bag, args.frames)
     env = os.environ.copy()
     params = dict(min_keyframes=8, max_keyframes=args.cap, keyframe_queue_size=16, max_pending_images=64,
-                  sensor_queue_depth=60, ready_steps=20, torch_threads=1, worker_nice=args.worker_nice)
+                  sensor_queue_depth=60, ready_steps=20, torch_threads=1, worker_nice=args.worker_nice,
+                  field_resolution=args.field_resolution, embed_resolution=args.field_resolution,
+                  train_max_width=args.train_max_width)
     cmd = [sys.executable, "-m", "ros2_opennerf.node", "--ros-args"]
     for k, v in params.items():
         cmd += ["-p", f"{k}:={v}"]
@@ -185,7 +190,8 @@ def main() -> int:
     lo, hi, spread, n = flatness(samples, window)
     at_cap = [s for s in samples if s["t"] >= samples[-1]["t"] - window]
     rows = [
-        ("run", f"{samples[-1]['t'] / 60:.1f} min, keyframe cap {args.cap}, 640x480 at 30 Hz looped"),
+        ("run", f"{samples[-1]['t'] / 60:.1f} min, keyframe cap {args.cap}, 640x480 at 30 Hz looped, field "
+                f"{args.field_resolution}, keyframes at {args.train_max_width} px wide"),
         ("keyframes over the window (min / max)", f"{min(s['keyframes'] for s in at_cap)} / "
                                                   f"{max(s['keyframes'] for s in at_cap)}"),
         ("training steps over the window", f"{at_cap[0]['steps']} -> {at_cap[-1]['steps']}"),

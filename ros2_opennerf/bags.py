@@ -194,7 +194,7 @@ class _McapFile(_FileReader):
         seq = read = 0
 
         def take(record: Any) -> None:
-            nonlocal seq
+            nonlocal seq, read
             if isinstance(record, Schema):
                 schemas[record.id] = record
             elif isinstance(record, Channel):
@@ -205,6 +205,7 @@ class _McapFile(_FileReader):
                     return  # a message before (or without) its channel record: nothing says what it is
                 if counts is not None:
                     counts[channel.id] = counts.get(channel.id, 0) + 1
+                    read += 1
                     return
                 if wanted is not None and channel.topic not in wanted:
                     return
@@ -214,6 +215,7 @@ class _McapFile(_FileReader):
                 seq += 1
                 heapq.heappush(pending, (t, seq, schemas.get(channel.schema_id), channel, record))
 
+        data_end = False  # past the data section: what follows is the summary (index, statistics) and the footer
         with open(self.path, "rb") as f:
             records = StreamReader(f, emit_chunks=True, record_size_limit=self._size).records
             while True:
@@ -221,13 +223,21 @@ class _McapFile(_FileReader):
                 try:
                     record = next(records)
                 except StopIteration:
+                    if not data_end:
+                        self._damaged(offset, "the file ends without a data end record", "the rest of the file "
+                                      "(the recording was cut short)", read)
                     break
                 except Exception as exc:  # noqa: BLE001 - mcap raises many types for a cut or damaged record
-                    self._damaged(offset, _clip_reason(exc), f"the rest of the file ({self._size - offset} bytes)",
-                                  read)
+                    lost = ("the summary section (index and statistics; every message was read)" if data_end
+                            else f"the rest of the file ({self._size - offset} bytes)")
+                    self._damaged(offset, _clip_reason(exc), lost, read)
                     break
-                if isinstance(record, DataEnd | Footer):
+                if isinstance(record, Footer):
                     break
+                if isinstance(record, DataEnd):
+                    data_end = True
+                if data_end:
+                    continue
                 if isinstance(record, Chunk):
                     limit = int(record.message_start_time)
                     try:

@@ -16,7 +16,7 @@ import pytest
 
 from tests.helpers_ros import Spinner, isolate_ros, wait_for
 
-isolate_ros(52)
+isolate_ros(76)
 
 import rclpy  # noqa: E402
 
@@ -85,6 +85,28 @@ def test_play_publishes_stamped_messages_and_pose_from_tf(ros, scene_bag):
         ros.destroy_subscription(s)
 
 
+def test_play_loop_shifts_the_stamps_of_each_pass(ros, scene_bag):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image
+
+    path, frames, _ = scene_bag
+    got = []
+    sub = ros.create_subscription(Image, "/camera/image_raw", got.append,
+                                  QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
+    proc = opennerf("play", str(path), "--rate", "4", "--loop", "3", "--topics", "/camera/image_raw")
+    assert proc.returncode == 0, proc.stderr
+    wait_for(lambda: len(got) == 15, 10.0, what="three passes of images")
+    stamps = [msg_adapters.stamp_to_ns(m.header.stamp) for m in got]
+    first = [f.stamp_ns for f in frames]
+    period = stamps[5] - stamps[0]
+    assert stamps[:5] == first and all(b > a for a, b in zip(stamps, stamps[1:], strict=False))
+    assert stamps[5:10] == [s + period for s in first] and stamps[10:] == [s + 2 * period for s in first]
+    np.testing.assert_array_equal(msg_adapters.image_to_rgb(got[7]), frames[2].rgb)  # pixels unchanged
+    ros.destroy_subscription(sub)
+    proc = opennerf("play", str(path), "--loop", "-1")
+    assert proc.returncode == 2 and "--loop -1" in proc.stderr
+
+
 def test_play_refuses_bad_arguments(scene_bag):
     proc = opennerf("play", str(scene_bag[0]), "--rate", "0")
     assert proc.returncode == 2 and "--rate 0" in proc.stderr
@@ -94,6 +116,8 @@ def test_play_refuses_bad_arguments(scene_bag):
 
 def fake_query_service(node, name: str):
     """A Query service that answers 'mug' with a known cloud and image, and refuses anything else."""
+    from geometry_msgs.msg import Point
+
     from opennerf_interfaces.srv import Query
 
     xyz = np.array([[0.1, 0.2, 0.8], [0.12, 0.2, 0.8], [0.1, 0.22, 0.85]], np.float32)
@@ -109,6 +133,9 @@ def fake_query_service(node, name: str):
         response.centroid.x, response.centroid.y, response.centroid.z = (float(v) for v in xyz.mean(0))
         response.box_size.x = 0.05
         response.max_relevancy, response.level_used = 0.9, "object"
+        response.found, response.score = True, 0.71
+        response.candidate_centroids = [Point(x=1.0, y=2.0, z=0.5)]
+        response.candidate_scores = [0.42]
         if request.render_image:
             rel = np.linspace(0, 1, 12, dtype=np.float32).reshape(3, 4)
             response.relevancy = msg_adapters.numpy_to_image(rel, "32FC1")
@@ -125,9 +152,11 @@ def test_ask_prints_json_and_writes_outputs(ros, tmp_path):
     proc = opennerf("ask", "mug", "--service", "/fake/query", "--out", str(tmp_path), "--timeout", "20")
     assert proc.returncode == 0, proc.stderr
     line = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert set(line) == {"success", "message", "num_points", "centroid", "box_pose", "box_size", "max_relevancy",
-                         "level_used"}
+    assert set(line) == {"success", "message", "found", "score", "num_points", "centroid", "box_pose", "box_size",
+                         "max_relevancy", "level_used", "candidates"}
     assert line["success"] and line["num_points"] == 3 and line["level_used"] == "object"
+    assert line["found"] is True and line["score"] == pytest.approx(0.71)
+    assert line["candidates"] == [{"centroid": [1.0, 2.0, 0.5], "score": pytest.approx(0.42)}]
     np.testing.assert_allclose(line["centroid"], xyz.mean(0), atol=1e-6)
     cloud = read_ply(tmp_path / "cloud.ply")
     np.testing.assert_allclose(cloud["xyz"], xyz, atol=1e-6)

@@ -1,7 +1,11 @@
 """``opennerf ask TEXT``: call the node's Query service and print one JSON line (and write the outputs with --out).
 
-    {"success", "message", "num_points", "centroid": [x, y, z], "box_pose": {"position", "orientation"},
-     "box_size": [x, y, z], "max_relevancy", "level_used"}
+    {"success", "message", "found", "score", "num_points", "centroid": [x, y, z],
+     "box_pose": {"position", "orientation"}, "box_size": [x, y, z], "max_relevancy", "level_used",
+     "candidates": [{"centroid": [x, y, z], "score"}, ...]}
+
+``success`` says the query was answered; ``found`` whether the object is in the map (``score`` against the found
+threshold; when false the cloud is empty and the box zero).
 
 With ``--out DIR``: ``cloud.ply`` (x, y, z, rgb, relevancy), ``relevancy.png`` (heat map) and ``overlay.png``.
 Exit status 0 when the query succeeded, 1 when the node refused it (the JSON says why), 2 on a usage error or when
@@ -34,15 +38,20 @@ def add_parser(p: argparse.ArgumentParser) -> None:
 def response_summary(res) -> dict:
     """The JSON line of a Query response."""
     p, q = res.box_pose.position, res.box_pose.orientation
+    scores = list(res.candidate_scores)
     return {
         "success": bool(res.success),
         "message": res.message,
+        "found": bool(res.found),
+        "score": float(res.score),
         "num_points": int(res.num_points),
         "centroid": [res.centroid.x, res.centroid.y, res.centroid.z],
         "box_pose": {"position": [p.x, p.y, p.z], "orientation": [q.x, q.y, q.z, q.w]},
         "box_size": [res.box_size.x, res.box_size.y, res.box_size.z],
         "max_relevancy": float(res.max_relevancy),
         "level_used": res.level_used,
+        "candidates": [{"centroid": [c.x, c.y, c.z], "score": float(s)}
+                       for c, s in zip(res.candidate_centroids, scores, strict=False)],
     }
 
 

@@ -32,6 +32,7 @@ def atomic_write_file(path: str | os.PathLike, write: Callable[[str], None]) -> 
     _remove_orphaned_temporaries(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
+    os.chmod(tmp, _CREATE_MODE)  # mkstemp makes 0600; the result gets the permissions open() would give it
     try:
         write(tmp)
         with open(tmp, "rb+") as fh:
@@ -42,6 +43,20 @@ def atomic_write_file(path: str | os.PathLike, write: Callable[[str], None]) -> 
             os.unlink(tmp)
         raise
     _fsync_directory(path.parent)
+
+
+def _umask() -> int:
+    """The process umask, read without changing it (os.umask would, for every thread, for a moment)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0o022
+
+
+_CREATE_MODE = 0o666 & ~_umask()
 
 
 def _remove_orphaned_temporaries(path: Path) -> None:

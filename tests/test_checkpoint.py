@@ -177,6 +177,9 @@ def test_write_is_atomic_and_durable(tmp_path, monkeypatch):
     atomic_write_bytes(tmp_path / "x.bin", b"abc")
     assert events == [("fsync", "file"), ("replace", "x.bin"), ("fsync", "dir")]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.safetensors", "x.bin"]
+    umask = os.umask(0o022)
+    os.umask(umask)
+    assert (tmp_path / "c.safetensors").stat().st_mode & 0o777 == 0o666 & ~umask  # as open() creates, not 0600
 
 
 def test_flatten_keeps_tuples_dollar_keys_and_dtypes(tmp_path):

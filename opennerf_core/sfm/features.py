@@ -7,7 +7,9 @@ are the user's files.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -177,7 +179,7 @@ def match_features(prepared: PreparedImages, database_path: Path, options: SfmOp
         pairing.overlap = options.sequential_overlap
         pairing.quadratic_overlap = options.quadratic_overlap
         pairing.num_threads = options.num_threads
-        if options.loop_detection:
+        if options.loop_detection and n > 3 * options.sequential_overlap:  # shorter: the overlap covers it
             pairing.loop_detection = True
             pairing.loop_detection_period = options.loop_detection_period
             pairing.vocab_tree_path = options.vocab_tree_path or str(build_vocab_tree(database_path, workdir))
@@ -211,8 +213,23 @@ def build_vocab_tree(database_path: Path, workdir: Path, max_descriptors: int = 
     build = pycolmap.VisualIndex.BuildOptions()
     build.num_visual_words = int(min(4096, max(256, len(data) // 50)))
     build.num_iterations = 20
-    index.build(build, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT,
-                                                        data.astype(np.float32)))
+    with _stdout_to_devnull():  # faiss's k-means prints sample-size warnings on the C stdout
+        index.build(build, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT,
+                                                            data.astype(np.float32)))
     path = workdir / "vocab_tree.bin"
     index.write(path)
     return path
+
+
+@contextlib.contextmanager
+def _stdout_to_devnull():
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)

@@ -15,7 +15,8 @@ def add_sfm_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sfm-max-size", type=int, default=1024, metavar="PIXELS",
                    help="downscale images to this longer side for feature extraction and matching (default 1024)")
     p.add_argument("--sfm-matching", choices=("auto", "sequential", "exhaustive"), default="auto",
-                   help="auto: every pair up to 100 images, else sequential with loop detection (default)")
+                   help="auto (default): a bag sequentially with loop detection (video), a folder every pair up to "
+                   "100 images, else sequentially")
 
 
 def sfm_options(args: argparse.Namespace):

@@ -6,6 +6,7 @@ depth and annotations; its pose topic and TF are read only as a reference (metri
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -65,7 +66,13 @@ def load_frames(path: str | Path, topics=None, max_frames: int | None = None) ->
 
 def posed_by_sfm(loaded: LoadedFrames, options: SfmOptions, workdir: Path, model_dir: Path | None,
                  progress: bool = True) -> PosedFrames:
-    """Structure from motion over every loaded frame (their own poses, if any, are the reference)."""
+    """Structure from motion over every loaded frame (their own poses, if any, are the reference).
+
+    A bag is a video-like sequence: ``matching="auto"`` matches it sequentially (with loop detection) at any length.
+    Matching every pair of an orbit also pairs views half a turn apart, whose repeated texture (a checkered floor,
+    a checkered ball) passes geometric verification and folds the model (bench/bench_sfm.py)."""
+    if options.matching == "auto" and loaded.kind == "bag":
+        options = dataclasses.replace(options, matching="sequential")
     if len(loaded.frames) < options.min_registered:
         raise SourceError(f"{len(loaded.frames)} frames; structure from motion needs at least "
                           f"{options.min_registered}")

@@ -338,6 +338,23 @@ def test_a_malformed_message_of_every_subscribed_kind_is_counted_and_the_node_an
     assert node.context.ok()
 
 
+def test_a_programming_error_in_a_callback_is_reported_once_per_site_and_counted(world):
+    node = world["node"]
+    before = node.status()["rejected"].get("internal error", 0)
+    sites = len(node.error_sites)
+
+    def broken(msg):
+        return msg.no_such_field  # AttributeError: a bug, not a bad input
+
+    callback = node.guarded("/test/topic", broken)
+    for _ in range(3):
+        callback(object())  # returns: nothing reaches the executor
+    assert node.status()["rejected"]["internal error"] == before + 3
+    assert len(node.error_sites) == sites + 1  # one traceback logged for the three
+    site = next(s for s in node.error_sites if s[0] == "/test/topic")
+    assert site[1] == "AttributeError" and site[2].endswith("test_node.py")
+
+
 def test_bad_parameters_are_refused_with_a_reason(world):
     node = world["node"]
     results = node.set_parameters([Parameter("slop_s", value=-1.0)])

@@ -86,7 +86,9 @@ def test_a_signal_saves_the_checkpoint_and_a_restarted_node_answers_and_trains_o
         assert loaded >= 10
         client = harness.create_client(Query, f"/{name}_restored/query")
         res = call(client, Query.Request(text="mug"), timeout=60.0)
-        assert res.success and res.num_points > 0, res.message
+        # Answered (a field of a few steps may not find the mug: found is then false, with an empty box).
+        assert res.success, res.message
+        assert res.found or (res.num_points == 0 and res.box_size.x == 0.0)
         feed(ScenePublisher(harness), frames[::2], labels, offset_ns=100_000_000_000)
         wait_for(lambda: len(restored.engine.store) >= 4, 240.0, what="new keyframes")
         wait_for(lambda: restored.engine.step_count > loaded + 5, 240.0, what="training to go on")

@@ -1,0 +1,162 @@
+"""The robot's world: a map that grows (the explore scene: a table, a 4.5 m walk, a desk with other objects) and
+answers that can say "not here".
+
+    python bench/bench_robot_world.py explore                 # explore scene, with and without depth, and found
+    python bench/bench_robot_world.py found                   # the demo scene: present vs absent queries
+    python bench/bench_robot_world.py explore --steps 100 --frames 40 --quick-found   # smoke run
+
+``explore`` trains on 7 of every 8 frames (as ``opennerf replay`` does) and prints held-out AUPRC per object, with the
+means of the first table's objects and of the desk's (which enter the view only in the second half of the path),
+the map's memory, and the found decisions below. ``found`` (the demo scene; ``explore`` does the same) asks every
+object label, every object's second name (a paraphrase stored in the scene's labels, never used by the simulator)
+and its short description, and 20 everyday objects that are in neither scene (ABSENT below, fixed before any
+measurement), and prints how many are found.
+
+The simulated backend stands in for SAM and CLIP: its image embeddings are the labels' text embeddings blurred by
+simulated failures, so these numbers are an upper bound of what real models give on the same scenes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from opennerf_core.engine import Engine, EngineConfig  # noqa: E402
+from opennerf_core.evaluation import default_queries, evaluate  # noqa: E402
+from opennerf_core.scene.desk import DESK_OBJECTS  # noqa: E402
+from opennerf_core.scenes import SceneConfig, generate_frames  # noqa: E402
+
+ABSENT = (
+    "toothbrush", "umbrella", "scissors", "remote control", "pillow", "wristwatch", "headphones", "guitar", "bicycle",
+    "frying pan", "stapler", "hair dryer", "sunglasses", "wallet", "candle", "toaster", "telephone", "backpack",
+    "vacuum cleaner", "coat hanger",
+)
+"""20 everyday objects in neither generated scene (nor a name of one of their objects)."""
+
+SECOND_TABLE = set(DESK_OBJECTS) | {"desk"}
+HOLDOUT_EVERY = 8
+
+
+def train_engine(layout: str, depth: bool, steps: int, frames: int, seed: int) -> tuple[Engine, list, object, dict]:
+    config = SceneConfig(layout=layout, seed=0) if frames <= 0 else SceneConfig(layout=layout, seed=0,
+                                                                                  num_frames=frames)
+    rendered, labels = generate_frames(config)
+    rendered = list(rendered)
+    if not depth:
+        rendered = [dataclasses.replace(f, depth=None) for f in rendered]
+    train = [f for i, f in enumerate(rendered) if i % HOLDOUT_EVERY]
+    held = [f for i, f in enumerate(rendered) if i % HOLDOUT_EVERY == 0]
+    engine = Engine(EngineConfig(seed=seed))
+    engine.set_labels(labels)
+    t0 = time.monotonic()
+    for f in train:
+        engine.add_keyframe(f)
+    t_2d = time.monotonic() - t0
+    t0 = time.monotonic()
+    if not depth:
+        engine.triangulate_keyframes(window=0)
+    t_tri = time.monotonic() - t0
+    t0 = time.monotonic()
+    engine.train(steps)
+    engine.finish_cloud()
+    timings = {"2d_s": t_2d, "triangulate_s": t_tri, "train_s": time.monotonic() - t0}
+    return engine, held, labels, timings
+
+
+def run_explore(args) -> dict:
+    results = {}
+    for depth in (True, False):
+        engine, held, labels, timings = train_engine("explore", depth, args.steps, args.frames, args.seed)
+        queries = [q for q in default_queries(labels) if q.text not in ("floor", "wall", "ceiling")]
+        ev = evaluate(engine, held, queries, labels)
+        per = {q: float(v["auprc"]) for q, v in ev.per_query.items() if np.isfinite(v.get("auprc", np.nan))}
+        first = [v for q, v in per.items() if q not in SECOND_TABLE]
+        second = [v for q, v in per.items() if q in SECOND_TABLE]
+        results["with depth" if depth else "without depth"] = {
+            "per_query_auprc": per, "first_table_mean": float(np.mean(first)) if first else float("nan"),
+            "second_table_mean": float(np.mean(second)) if second else float("nan"),
+            "blocks": engine.model.blocks.num_blocks, "map_mb": engine.model.map_bytes() / 2**20,
+            "map_bound": engine.model.aabb.tolist(), "views": getattr(ev, "views", None), **timings,
+        }
+        print(f"\n== explore, {'with' if depth else 'without'} depth: {args.steps} steps ==")
+        for q, v in sorted(per.items(), key=lambda kv: (kv[0] in SECOND_TABLE, kv[0])):
+            print(f"  {'desk ' if q in SECOND_TABLE else 'table'}  {q:16s} AUPRC {100 * v:5.1f}")
+        r = results["with depth" if depth else "without depth"]
+        r["found"] = print_found("explore", engine, labels, args.steps)
+        print(f"  first table mean {100 * r['first_table_mean']:.1f}, desk mean {100 * r['second_table_mean']:.1f}; "
+              f"map {r['blocks']} blocks, {r['map_mb']:.0f} MB; 2D {timings['2d_s']:.0f} s, "
+              f"triangulation {timings['triangulate_s']:.0f} s, training {timings['train_s']:.0f} s")
+    return results
+
+
+def found_table(engine: Engine, labels) -> dict:
+    aliases = getattr(labels, "aliases", {}) or {}
+    rows = {"label": [], "second name": [], "description": [], "absent": []}
+    for gid, name in sorted(labels.objects.items()):
+        if name in ("floor", "wall", "ceiling"):
+            continue
+        rows["label"].append((name, engine.query(name, render_image=False)))
+        alt = aliases.get(gid, ())
+        if len(alt) > 0:
+            rows["second name"].append((alt[0], engine.query(alt[0], render_image=False)))
+        if len(alt) > 1:
+            rows["description"].append((alt[1], engine.query(alt[1], render_image=False)))
+    for text in ABSENT:
+        rows["absent"].append((text, engine.query(text, render_image=False)))
+    return rows
+
+
+def print_found(name: str, engine: Engine, labels, steps: int) -> dict:
+    rows = found_table(engine, labels)
+    print(f"\n== found decisions, {name} scene ({steps} steps) ==")
+    summary = {}
+    for kind, answers in rows.items():
+        hits = sum(r.found for _, r in answers) if kind != "absent" else sum(not r.found for _, r in answers)
+        summary[kind] = {"right": hits, "of": len(answers),
+                         "answers": {t: {"found": bool(r.found), "score": round(float(r.score), 4)}
+                                     for t, r in answers}}
+        verb = "not found" if kind == "absent" else "found"
+        print(f"  {kind:12s} {hits:2d} / {len(answers):2d} {verb}")
+        for t, r in answers:
+            if (kind == "absent") == bool(r.found):
+                print(f"      wrong: {t!r} found={r.found} score={r.score:.3f}")
+    present = [summary[k] for k in ("label", "second name")]
+    rate = sum(p["right"] for p in present) / max(1, sum(p["of"] for p in present))
+    print(f"  labels and second names found: {100 * rate:.0f} %; absent answered not found: "
+          f"{summary['absent']['right']} / {summary['absent']['of']}")
+    return summary
+
+
+def run_found(args) -> dict:
+    engine, _, labels, _ = train_engine("table", True, args.steps, args.frames, args.seed)
+    return {"table": print_found("demo (table)", engine, labels, args.steps)}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("what", choices=("explore", "found"))
+    p.add_argument("--steps", type=int, default=600, help="training steps (replay's default: 600)")
+    p.add_argument("--frames", type=int, default=0, help="frames of each scene (0: the layout's default)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default=None, help="write the results as JSON here")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    results = run_explore(args) if args.what == "explore" else run_found(args)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(results, indent=2, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

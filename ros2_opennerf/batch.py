@@ -321,9 +321,8 @@ def start_ray(address: str | None = None, num_cpus: int | None = None) -> None:
         # Ray's memory monitor judges the whole machine and kills a job for other programs' memory (seen on a shared
         # 24 GiB machine); the kernel still stops a job that exhausts memory, and the driver retries or reports it.
         os.environ.setdefault("RAY_memory_monitor_refresh_ms", "0")
-        # Ray marks its workers the kernel's first victims (oom_score_adj 1000); a job here is treated like the same
-        # replay run from a shell instead.
-        os.environ.setdefault("RAY_worker_oom_score_adjustment", "0")
+        # Ray's workers stay the kernel's first victims when memory runs out (oom_score_adj 1000): a killed job is
+        # retried or reported, which other programs on the machine cannot do.
     import ray
 
     kwargs = {"logging_level": logging.ERROR, "log_to_driver": False}

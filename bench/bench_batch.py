@@ -173,7 +173,7 @@ def main() -> None:
         print(f"  per-job overhead of a batch job                   {overhead:8.2f} s", flush=True)
 
     rows = []
-    for config in args.configs.split(","):
+    for config in filter(None, args.configs.split(",")):
         workers, threads = (int(x) for x in config.lower().split("x"))
         print(f"\nbatch {workers} worker(s) x {threads} thread(s) ...", flush=True)
         rows.append(run_config(bags, root / f"batch_{workers}x{threads}", workers, threads, replay_args))
@@ -181,6 +181,8 @@ def main() -> None:
         print(f"  wall {r['wall_s']:.1f} s, per job {r['job_s']:.1f} s, training {r['train_s']:.1f} s; {r['load']}",
               flush=True)
 
+    if not rows:
+        return
     base = rows[0]["wall_s"]
     print(f"\n{args.bags} bags, opennerf batch on this machine ({os.cpu_count()} CPUs):")
     print(f"{'workers':>8} {'threads':>8} {'wall s':>8} {'job s':>8} {'train s':>8} {'speed-up':>9} {'AUPRC %':>8} "

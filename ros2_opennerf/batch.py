@@ -445,7 +445,12 @@ def _drive(todo: list[Job], jobs: list[Job], records: dict[str, dict], out: Path
 
     try:
         while queue or in_flight:
-            slots = job_slots(config.cpus_per_job, config.gpus_per_job)  # again each time: a cluster may grow
+            try:
+                slots = job_slots(config.cpus_per_job, config.gpus_per_job)  # again each time: a cluster may change
+            except BatchError:
+                if not in_flight:
+                    raise
+                slots = 0  # a node left: finish what runs, then judge again
             while queue and len(in_flight) < slots:
                 job, attempt = queue.popleft()
                 ref = task.remote(job, str(out), config.replay_options, config.source_option, threads, attempt)

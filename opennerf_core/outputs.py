@@ -32,9 +32,10 @@ def atomic_write_file(path: str | os.PathLike, write: Callable[[str], None]) -> 
     _remove_orphaned_temporaries(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
-    os.chmod(tmp, _CREATE_MODE)  # mkstemp makes 0600; the result gets the permissions open() would give it
     try:
         write(tmp)
+        # mkstemp makes 0600 (and a writer may replace the file): the result gets the permissions open() gives
+        os.chmod(tmp, _CREATE_MODE)
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, path)

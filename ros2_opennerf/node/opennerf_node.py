@@ -97,6 +97,9 @@ class OpenNerfNode(GuardMixin, ParametersMixin, IngestMixin, WorkersMixin, Servi
         self.relevancy_pub = self.create_publisher(Image, "~/relevancy", _latched())
         self.overlay_pub = self.create_publisher(Image, "~/overlay", _latched())
         self.status_pub = self.create_publisher(String, "~/status", 10)
+        from ros2_opennerf.visualization import NodeVisualization  # ~/map_cloud, ~/markers, ~/relevancy/camera_info
+
+        self.visualization = NodeVisualization(self, self.engine, self.fixed_frame, callback_group=self._status_group)
         self.create_service(self._query_type(), "~/query", self._on_query, callback_group=self._query_group)
         self.create_service(Trigger, "~/save_checkpoint", self._on_save, callback_group=self._save_group)
         self._image_sub = self._pose_sub = None

@@ -149,6 +149,8 @@ class ServicesMixin:
         except ValueError as exc:
             response.success, response.message = False, str(exc)
             self.reject("query", f"~/query {str(request.text)[:60]!r} refused: {exc}")
+            if not str(request.text).strip():
+                self.visualization.clear()  # an empty query clears ~/markers
             return response
         except Exception as exc:  # noqa: BLE001 - a failed response, not a dead node
             self.internal_error("~/query", exc)
@@ -162,6 +164,7 @@ class ServicesMixin:
                 if result.image is not None:
                     self.relevancy_pub.publish(response.relevancy)
                     self.overlay_pub.publish(response.overlay)
+                self.visualization.publish_answer(request, result, response)
         self.query_seconds.append((t_answer, time.perf_counter() - t0))
         return response
 

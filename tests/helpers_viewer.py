@@ -8,15 +8,16 @@ from pathlib import Path
 from conftest import make_fast_backend, tiny_field_config
 
 
-def small_engine(small_scene, n_frames: int = 5, steps: int = 3):
-    """An engine trained a few steps on frames 1..n of the small scene, with frames 0 and 8 as held-out views."""
+def small_engine(small_scene, n_frames: int = 5, steps: int = 3, fast_text: bool = True):
+    """An engine trained a few steps on frames 1..n of the small scene, with frames 0 and 8 as held-out views
+    (``fast_text`` False: the configured simulated backend with its real text encoder, as a node rebuilds it)."""
     from opennerf_core.engine import Engine, EngineConfig
     from opennerf_core.evaluation import held_out_views
     from opennerf_core.training import TrainerConfig
 
     frames, labels = small_scene
     engine = Engine(EngineConfig(field=tiny_field_config(), trainer=TrainerConfig(rays_per_step=256), device="cpu"),
-                    backend=make_fast_backend(labels))
+                    backend=make_fast_backend(labels) if fast_text else None)
     engine.set_labels(labels)
     for f in frames[1 : 1 + n_frames]:
         engine.add_keyframe(f)

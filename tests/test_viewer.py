@@ -151,3 +151,58 @@ def test_the_live_source_asks_the_service_and_follows_the_map_cloud():
             node.destroy_node()
     finally:
         rclpy.try_shutdown()
+
+
+def test_live_viewer_follows_the_node(small_scene, tmp_path):
+    """`opennerf view --live` against the real node (loaded from a checkpoint): the map comes from ~/map_cloud, an
+    answer from ~/query is drawn, and the node's ~/markers carry that answer's box; an empty query clears them."""
+    from tests.helpers_ros import Spinner, call, isolate_ros, wait_for
+    from tests.helpers_viewer import small_engine
+
+    isolate_ros(87)
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    from msg_adapters import pose_to_matrix
+    from opennerf_interfaces.srv import Query
+    from ros2_opennerf.node import OpenNerfNode
+    from ros2_opennerf.viewer.app import ViewerApp
+    from ros2_opennerf.viewer.sources import LiveSource
+
+    path = tmp_path / "checkpoint.safetensors"
+    small_engine(small_scene, fast_text=False).save_checkpoint(str(path))
+    rclpy.init()
+    spinner = Spinner(6)
+    try:
+        node = spinner.add(OpenNerfNode(parameter_overrides=[
+            Parameter("load_checkpoint", value=str(path)), Parameter("max_train_steps", value=0),
+            Parameter("torch_threads", value=1), Parameter("worker_nice", value=0)]))
+        harness = spinner.add(rclpy.create_node("harness"))
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        markers = []
+        harness.create_subscription(MarkerArray, "/opennerf/markers", markers.append, latched)
+        app = ViewerApp(LiveSource("/opennerf", timeout_s=60), port=0)
+        try:
+            wait_for(lambda: app.map_points == len(node.engine.cloud) > 0, 30, what="the map from ~/map_cloud")
+            shown = app.ask("table", "auto", 0.0)
+            expected = node.engine.query("table", render_image=False)
+            assert shown is not None and shown.answer.found == expected.found
+            np.testing.assert_allclose(shown.answer.points, expected.points, atol=1e-6)
+            if expected.found:
+                np.testing.assert_allclose(shown.answer.box.center, expected.box.center, atol=1e-5)
+                cube = wait_for(lambda: markers and markers[-1].markers[1], 20, what="the answer's markers")
+                np.testing.assert_allclose(pose_to_matrix(cube.pose)[:3, 3], expected.box.center, atol=1e-5)
+            n = len(markers)
+            client = harness.create_client(Query, "/opennerf/query")
+            assert not call(client, Query.Request(text="  ")).success  # refused, and it clears the markers
+            wait_for(lambda: len(markers) > n, 20, what="the clearing array")
+            assert [m.action for m in markers[-1].markers] == [Marker.DELETEALL]
+        finally:
+            app.close()
+            node.shutdown()
+    finally:
+        spinner.shutdown()
+        rclpy.try_shutdown()

@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         posed = posed_by_sfm(loaded, options, workdir=out / "sfm_work", model_dir=out / "colmap",
                              progress=not args.quiet)
     except (SfmError, SourceError, BagError, FileNotFoundError) as exc:
-        raise CliError(f"{args.source}: {exc}") from None
+        raise CliError(_named(args.source, exc)) from None
     if posed.warning:
         print(f"opennerf poses: warning: {posed.warning}", file=sys.stderr, flush=True)
     frames = posed.frames
@@ -87,3 +87,9 @@ def run(args: argparse.Namespace) -> int:
     (out / "poses.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(f"wrote {tum}, {posed.sfm.model_dir}/ (COLMAP binary model), {out / 'poses.json'}")
     return 0
+
+
+def _named(source, exc: Exception) -> str:
+    """The error, starting with the source's path (once)."""
+    text = str(exc)
+    return text if text.startswith(str(source)) else f"{source}: {text}"

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ros2_opennerf.cli import CliError
-from ros2_opennerf.commands.poses import add_sfm_arguments, sfm_options
+from ros2_opennerf.commands.poses import _named, add_sfm_arguments, sfm_options
 
 
 def add_pose_arguments(p: argparse.ArgumentParser) -> None:
@@ -80,7 +80,7 @@ def replay_source(args: argparse.Namespace, topics, out: Path) -> tuple[object, 
                       f"{a.scale:.4f}", flush=True)
             frames = posed.frames
     except (SfmError, SourceError, BagError, FileNotFoundError) as exc:
-        raise CliError(f"{path}: {exc}") from None
+        raise CliError(_named(path, exc)) from None
     source = loaded.bag_source if loaded.bag_source is not None else _FolderSource(labels=loaded.labels)
     return source, frames
 

@@ -18,8 +18,10 @@ from ros2_opennerf.sources.nerfstudio import read_transforms_json
 def is_bag(path: str | Path) -> bool:
     """An .mcap / .db3 file or a rosbag2 folder (metadata.yaml, or .mcap / .db3 files in it)."""
     path = Path(path)
+    if path.suffix in (".mcap", ".db3"):
+        return True  # even when missing: the bag reader says so
     if path.is_file():
-        return path.suffix in (".mcap", ".db3")
+        return False
     if path.is_dir():
         return (path / "metadata.yaml").is_file() or any(p.suffix in (".mcap", ".db3") for p in path.iterdir())
     return False

@@ -36,6 +36,8 @@ def main() -> int:
     ap.add_argument("--clients", type=int, default=10, help="planner processes (default 10)")
     ap.add_argument("--queries", type=int, default=100, help="queries per planner (default 100)")
     ap.add_argument("--frames", type=int, default=300, help="frames per pass of the played bag (default 300)")
+    ap.add_argument("--field-resolution", type=int, default=64, help="the node's field and embed resolution "
+                    "(default 64; the default 128 needs ~5 GiB)")
     ap.add_argument("--client", metavar="VIEWS_NPZ", help=argparse.SUPPRESS)  # one planner process (internal)
     args = ap.parse_args()
     if args.client:
@@ -50,7 +52,7 @@ def main() -> int:
 
     tmp = tempfile.TemporaryDirectory(prefix="bench_clients_")
     bag = Path(tmp.name) / "clients.mcap"
-    write_bag(bag, args.frames)
+    write_bag(bag, args.frames, rendered=30)
     frames, _ = generate_frames(SceneConfig(num_frames=12, width=640, height=480, rate_hz=30.0))
     frames = list(frames)
     views = Path(tmp.name) / "views.npz"
@@ -62,7 +64,9 @@ def main() -> int:
         Parameter("min_keyframes", value=8), Parameter("max_keyframes", value=60), Parameter("ready_steps", value=20),
         Parameter("keyframe_queue_size", value=16), Parameter("max_pending_images", value=64),
         Parameter("sensor_queue_depth", value=60), Parameter("torch_threads", value=1),
-        Parameter("worker_nice", value=0), Parameter("query_threads", value=args.clients)])
+        Parameter("worker_nice", value=0), Parameter("query_threads", value=args.clients),
+        Parameter("field_resolution", value=args.field_resolution),
+        Parameter("embed_resolution", value=args.field_resolution)])
     spinner = Spinner(num_threads=node.executor_threads())
     spinner.add(node)
     env = os.environ.copy()
@@ -95,7 +99,8 @@ def main() -> int:
     p50, p99 = percentiles(times)
     a50, a99 = percentiles(a for a, _ in node.query_seconds)
     asked = args.clients * args.queries
-    table(f"{args.clients} planner processes x {args.queries} queries while a 640x480 bag streams at 30 Hz", [
+    table(f"{args.clients} planner processes x {args.queries} queries while a 640x480 bag streams at 30 Hz "
+          f"(field {args.field_resolution})", [
         ("answered", f"{len(times)} of {asked}" + (f" (failed planners: {failures})" if failures else "")),
         ("round trip p50 / p99", f"{p50:.1f} ms / {p99:.1f} ms"),
         ("engine answer p50 / p99 (in the node)", f"{a50:.1f} ms / {a99:.1f} ms"),

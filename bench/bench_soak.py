@@ -44,11 +44,12 @@ def process_rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def write_bag(path: Path, frames_in_bag: int) -> None:
+def write_bag(path: Path, frames_in_bag: int, rendered: int = 60) -> None:
+    """``frames_in_bag`` 640x480 frames at 30 Hz: ``rendered`` views of the demo orbit, then again 1 cm higher."""
     from opennerf_core.scenes import SceneConfig, generate_frames
     from ros2_opennerf.bag_writer import write_scene_bag
 
-    rendered = min(frames_in_bag, 60)
+    rendered = min(frames_in_bag, rendered)
     print(f"rendering {rendered} frames of 640x480 ...", flush=True)
     frames, labels = generate_frames(SceneConfig(num_frames=rendered, width=640, height=480, rate_hz=30.0))
     frames = list(frames)

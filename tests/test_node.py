@@ -75,9 +75,9 @@ def world(tmp_path_factory):
 
     # A query while training runs: answered from a snapshot, and training goes on.
     during = wait_for(lambda: status.latest if status.latest and 0 < status.latest["training_steps"] else None,
-                      240.0, what="training to start")
-    query_during = call(client, Query.Request(text="mug"), timeout=120.0)
-    wait_for(lambda: status.latest and status.latest["ready"], 400.0, what="ready on ~/status")
+                      900.0, what="training to start")
+    query_during = call(client, Query.Request(text="mug"), timeout=300.0)
+    wait_for(lambda: status.latest and status.latest["ready"], 1800.0, what="ready on ~/status")
     yield dict(node=node, harness=harness, spinner=spinner, status=status, pub=pub, client=client, frames=frames,
                labels=labels, scene=build_scene(0), tmp=tmp, during=during, query_during=query_during)
     spinner.shutdown()

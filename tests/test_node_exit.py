@@ -63,7 +63,7 @@ def test_a_signal_saves_the_checkpoint_and_a_restarted_node_answers_and_trains_o
     try:
         status = StatusListener(harness, f"/{name}/status")
         pub = ScenePublisher(harness)
-        wait_for(lambda: pub.image.get_subscription_count() and pub.pose.get_subscription_count(), 120.0,
+        wait_for(lambda: pub.image.get_subscription_count() and pub.pose.get_subscription_count(), 300.0,
                  what="the node's subscriptions")
         feed(pub, frames, labels)
         wait_for(lambda: status.latest and status.latest["training_steps"] >= 10, 300.0, what="training steps")

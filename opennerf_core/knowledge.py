@@ -117,8 +117,10 @@ class KnowledgeBase:
         self._next_untracked = int(state["next_untracked"])
 
 
-def extract_knowledge(frame: Frame, backend: Backend2D, kb: KnowledgeBase) -> KeyframeKnowledge:
-    """Run the 2D stage on one frame (frames must arrive in order: trackers keep state)."""
+def extract_knowledge(frame: Frame, backend: Backend2D, kb: KnowledgeBase,
+                      pixel_frame: Frame | None = None) -> KeyframeKnowledge:
+    """Run the 2D stage on one frame (frames must arrive in order: trackers keep state); the per-pixel features
+    come from ``pixel_frame`` when given (the same view at another resolution)."""
     cfg = kb.config
     rows: dict[str, np.ndarray] = {}
     num_masks: dict[str, int] = {}
@@ -151,50 +153,36 @@ def extract_knowledge(frame: Frame, backend: Backend2D, kb: KnowledgeBase) -> Ke
         rows[level] = level_rows
         num_masks[level] = int(len(masks))
         votes[level] = track_ids
-    background = np.asarray(backend.pixel_features.extract(frame), dtype=cfg.background_dtype)
+    background = np.asarray(backend.pixel_features.extract(pixel_frame or frame), dtype=cfg.background_dtype)
     return KeyframeKnowledge(frame.index, rows, background, num_masks, votes)
 
 
-def _unit_rows(x: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(x, axis=-1, keepdims=True)
-    return np.divide(x, n, out=np.zeros_like(x), where=n > 0)
-
-
-def resample_knowledge(knowledge: KeyframeKnowledge, height: int, width: int,
-                       background_grid: tuple[int, int] | None = None) -> KeyframeKnowledge:
-    """The maps of a keyframe's knowledge at another image size: row (id) maps nearest-neighbour to [height, width];
-    the background grid, when ``background_grid`` (h, w) is given and differs, area-averaged to it and
-    re-normalised (its features are unit vectors)."""
+def resample_knowledge(knowledge: KeyframeKnowledge, height: int, width: int) -> KeyframeKnowledge:
+    """The row (id) maps of a keyframe's knowledge nearest-neighbour resampled to [height, width] (the background
+    grid is sampled by relative position in training, whatever its size, so it is kept)."""
     rows = {lv: resize_image(r, width, height, "nearest") for lv, r in knowledge.rows.items()}
-    background = knowledge.background
-    if background_grid is not None and tuple(background_grid) != background.shape[:2]:
-        gh, gw = (int(v) for v in background_grid)
-        averaged = resize_image(background.astype(np.float32), gw, gh, "area")
-        background = _unit_rows(averaged).astype(background.dtype)
-    return dataclasses.replace(knowledge, rows=rows, background=background)
+    return dataclasses.replace(knowledge, rows=rows)
 
 
 def prepare_keyframe(frame: Frame, backend: Backend2D, kb: KnowledgeBase, knowledge_max_width: int,
                      train_max_width: int) -> tuple[Frame, KeyframeKnowledge]:
     """A keyframe as the camera saw it -> (the frame at training resolution, its knowledge at that resolution).
 
-    Proposals, masks, crops for the image encoder, tracking and the per-pixel features run on the frame at up to
-    ``knowledge_max_width`` (the camera's own width when smaller), independent of the field's training resolution
-    (``train_max_width``); the maps are then resampled to the training frame (nearest for ids). Backends whose
-    pixel-feature grid follows the image size (a ``grid_shape(height, width)`` method, as the simulated one has) get
-    the grid they would give at training resolution, so a keyframe costs the same memory as before; fixed grids
-    (a ViT's patches) are kept.
+    Proposals, masks, crops for the image encoder and tracking run on the frame at up to ``knowledge_max_width``
+    (the camera's own width when smaller), independent of the field's training resolution (``train_max_width``);
+    their id maps are then resampled to the training frame (nearest). The per-pixel (background) features run on
+    the knowledge frame too, except for backends whose feature grid follows the image size (a
+    ``grid_shape(height, width)`` method, as the simulated one has): they run on the training frame, which gives
+    such a grid at the density training samples it (and a keyframe keeps its memory); fixed grids (a ViT's patches)
+    gain from the sharper input.
     """
     if knowledge_max_width < 1 or train_max_width < 1:
         raise ValueError(f"knowledge_max_width, train_max_width: expected >= 1, got {knowledge_max_width}, "
                          f"{train_max_width}")
     seen = resize_frame(frame, knowledge_max_width)
-    knowledge = extract_knowledge(seen, backend, kb)
-    if seen.width == min(frame.width, train_max_width):  # the 2D stage already ran at the training resolution
-        return seen, knowledge
+    if seen.width == min(frame.width, train_max_width):  # the 2D stage runs at the training resolution
+        return seen, extract_knowledge(seen, backend, kb)
     train = resize_frame(frame, train_max_width)  # from the camera's frame: one resampling of the colour, not two
-    grid_shape = getattr(backend.pixel_features, "grid_shape", None)
-    grid = None
-    if grid_shape is not None and tuple(grid_shape(seen.height, seen.width)) == knowledge.background.shape[:2]:
-        grid = tuple(grid_shape(train.height, train.width))
-    return train, resample_knowledge(knowledge, train.height, train.width, grid)
+    follows_image = hasattr(backend.pixel_features, "grid_shape")
+    knowledge = extract_knowledge(seen, backend, kb, pixel_frame=train if follows_image else None)
+    return train, resample_knowledge(knowledge, train.height, train.width)

@@ -226,21 +226,26 @@ class ViewerApp:
         self.map_points = len(state.points)
 
     def _place_camera(self, state: MapState, views: list[CameraView]) -> None:
-        """Where a new page looks from: behind the first keyframe's camera (or from above a corner of the map)
-        towards the map's centre."""
+        """Where a new page looks from: above the map, from between the keyframes, towards the map's centre."""
         if not len(state.points):
             return
         center = np.median(state.points, axis=0).astype(np.float64)
         radius = float(np.percentile(np.linalg.norm(state.points - center, axis=1), 90)) or 1.0
         self._scale = radius
-        direction = np.array([1.0, -1.0, 0.8])
-        if views:  # the first keyframe's side of the map, turned 40 degrees so that its frustum is not in the way
-            d = np.asarray(views[0].c2w[:3, 3], np.float64) - center
-            c, s = math.cos(math.radians(40)), math.sin(math.radians(40))
-            direction = np.array([c * d[0] - s * d[1], s * d[0] + c * d[1], max(d[2], 0.5 * np.linalg.norm(d[:2]))])
+        # From the side where no keyframe's frustum stands in the way: of 24 azimuths 30 degrees up, the one
+        # farthest in angle from every keyframe's direction (the keyframes look at the map from around it).
+        azimuths = np.radians(np.arange(0, 360, 15))
+        candidates = np.stack([np.cos(azimuths), np.sin(azimuths), np.full_like(azimuths, math.tan(math.radians(30)))],
+                              axis=1)
+        candidates /= np.linalg.norm(candidates, axis=1, keepdims=True)
+        direction = candidates[3]
+        if views:
+            towards = np.stack([np.asarray(v.c2w[:3, 3], np.float64) - center for v in views])
+            towards /= np.maximum(np.linalg.norm(towards, axis=1, keepdims=True), 1e-9)
+            direction = candidates[int(np.argmin((candidates @ towards.T).max(axis=1)))]
         direction /= max(np.linalg.norm(direction), 1e-9)
         self.server.initial_camera.look_at = center
-        self.server.initial_camera.position = center + direction * 2.6 * radius
+        self.server.initial_camera.position = center + direction * 2.0 * radius
         self.server.initial_camera.up = (0.0, 0.0, 1.0)
 
     def _draw_views(self, views: list[CameraView]) -> None:

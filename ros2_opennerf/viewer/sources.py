@@ -27,6 +27,8 @@ class CheckpointSource:
         self.engine = engine
         self._snapshot = engine.snapshot()
         self.levels = ("auto", *engine.config.field.levels)
+        # The first query loads the text encoder and whatever the answer's score needs: do it now, not on a click.
+        engine.query("object", render_image=False, snapshot=self._snapshot)
 
     @classmethod
     def from_checkpoint(cls, path: str, device: str = "cpu") -> CheckpointSource:

@@ -48,7 +48,8 @@ def densify(engine, target: int, seed: int = 0) -> int:
     rng = np.random.default_rng(seed)
     extra = target - n
     pick = rng.integers(0, n, extra)
-    voxel = float(engine.cloud_voxel) if hasattr(engine, "cloud_voxel") else 0.01
+    voxel = engine.cloud_voxel
+    voxel = float(voxel() if callable(voxel) else voxel)
     new_points = points[pick] + rng.uniform(-0.5, 0.5, (extra, 3)).astype(points.dtype) * voxel
     engine.cloud.set(np.concatenate([points, new_points]), np.concatenate([colors, colors[pick]]))
     engine._snapshot = None  # the next snapshot reads the features at every point
@@ -95,6 +96,28 @@ def start_training_load(workdir: Path, bag: str | None) -> subprocess.Popen:
                              "--quiet"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
+class Rows(list):
+    """The table's rows, each also printed as soon as it is measured (a later failure keeps the earlier ones)."""
+
+    def append(self, row: tuple[str, str]) -> None:
+        super().append(row)
+        print(f"  {row[0]}: {row[1]}", flush=True)
+
+    def measure(self, key: str, fn) -> None:
+        """A browser measurement: a browser that stops answering is reported in the row, not a crash."""
+        from ros2_opennerf.viewer.browser import BrowserError
+
+        try:
+            self.append((key, fn()))
+        except (BrowserError, TimeoutError) as exc:
+            self.append((key, f"failed: {exc}"))
+
+    def print_all(self) -> None:
+        width = max(len(k) for k, _ in self)
+        for key, value in self:
+            print(f"  {key:<{width}}  {value}")
+
+
 def fmt(values: list[float]) -> str:
     if not values:
         return "-"
@@ -133,10 +156,9 @@ def main() -> int:
     t0 = time.perf_counter()
     app = ViewerApp(source, port=0)
     t_start = time.perf_counter() - t0
-    rows: list[tuple[str, str]] = [
-        ("map", f"{n} points ({original} in the checkpoint, densified); snapshot {t_snapshot:.1f} s; "
-                f"viewer start {t_start:.1f} s"),
-    ]
+    rows = Rows()
+    rows.append(("map", f"{n} points ({original} in the checkpoint, densified); snapshot {t_snapshot:.1f} s; "
+                        f"viewer start {t_start:.1f} s"))
     try:
         fresh = [f"{t} {i}" for i, t in enumerate(texts)]  # new texts: the text embedding is computed each time
         rows.append(("engine query, new texts (ms)", fmt(time_source(source, fresh))))
@@ -145,16 +167,16 @@ def main() -> int:
         rows.append(("viewer answer, repeated texts (ms)", fmt(time_answers(app, texts))))
         browser = None
         if not args.no_browser and find_chromium():
-            browser = Chromium(width=1280, height=800)
+            browser = Chromium(width=1280, height=800, timeout_s=180)
             browser.start()
             t0 = time.perf_counter()
             browser.open(app.url)
             browser.wait_for("document.body.innerText.includes('Ask')", 120, "the panel")
             rows.append(("page load to panel (s)", f"{time.perf_counter() - t0:.1f}"))
             time.sleep(3.0)
-            rows.append(("page frame interval, idle (ms)", fmt(browser.frame_intervals(5.0))))
-            rows.append(("click Ask -> answer in panel, idle (ms)", fmt(browser_round_trips(browser, app,
-                                                                                          texts[:8]))))
+            rows.measure("page frame interval, idle (ms)", lambda: fmt(browser.frame_intervals(5.0)))
+            rows.measure("click Ask -> answer in panel, idle (ms)", lambda: fmt(browser_round_trips(browser, app,
+                                                                                                  texts[:8])))
         if not args.no_load:
             with tempfile.TemporaryDirectory(prefix="bench_viewer_") as tmp:
                 load = start_training_load(Path(tmp), args.bag)
@@ -168,9 +190,10 @@ def main() -> int:
                     rows.append(("viewer answer while training (ms)",
                                  fmt(time_answers(app, [f"{t}?" for t in texts]))))
                     if browser is not None:
-                        rows.append(("page frame interval while training (ms)", fmt(browser.frame_intervals(5.0))))
-                        rows.append(("click Ask -> answer in panel while training (ms)",
-                                     fmt(browser_round_trips(browser, app, [f"{t} ?" for t in texts[:8]]))))
+                        rows.measure("page frame interval while training (ms)",
+                                     lambda: fmt(browser.frame_intervals(5.0)))
+                        rows.measure("click Ask -> answer in panel while training (ms)",
+                                     lambda: fmt(browser_round_trips(browser, app, [f"{t} ?" for t in texts[:8]])))
                 finally:
                     load.terminate()
                     load.wait(timeout=30)
@@ -178,10 +201,8 @@ def main() -> int:
             browser.close()
     finally:
         app.close()
-    width = max(len(k) for k, _ in rows)
     print(f"\nbench_viewer: {args.checkpoint} ({os.cpu_count()} CPUs; other processes may share them)")
-    for key, value in rows:
-        print(f"  {key:<{width}}  {value}")
+    rows.print_all()
     verdict = "met" if percentile(answers, 95) <= 300 else "NOT met"
     print(f"  target: a viewer answer in <= 300 ms at {n} points (new texts, idle): p95 "
           f"{percentile(answers, 95):.0f} ms, {verdict}")

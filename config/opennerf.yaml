@@ -78,7 +78,11 @@ opennerf:
     device: "auto"
     # Seed of ray sampling and the simulated backend.
     seed: 0
-    # Voxels along the scene box's longest side (density, colour).
+    # Cap on the map's block memory (MiB, every layer with its optimiser state); at the cap the least recently
+    # observed regions are dropped from the field (their objects stay in the fused table). 0 = no cap.
+    max_map_memory_mb: 3072.0
+    # Voxels along the longest side of the first keyframes' bound: fixes the voxel size of the map, which then grows
+    # wherever the cameras look (density, colour).
     field_resolution: 128
     # Voxels along the longest side of the finest embedding grid (coarser levels: 1/2 and 1/4 of it).
     embed_resolution: 128

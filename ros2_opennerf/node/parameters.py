@@ -158,7 +158,12 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               check=lambda v: v in ("auto", "cpu") or v.startswith("cuda"), expected="auto, cpu or cuda[:N]"),
     ParamSpec("seed", 0, "Seed of ray sampling and the simulated backend.", check=lambda v: v >= 0,
               expected="an integer >= 0"),
-    ParamSpec("field_resolution", 128, "Voxels along the scene box's longest side (density, colour).",
+    ParamSpec("max_map_memory_mb", 3072.0, "Cap on the map's block memory (MiB, every layer with its optimiser "
+              "state); at the cap the least recently observed regions are dropped from the field (their objects "
+              "stay in the fused table). 0 = no cap.", check=lambda v: v >= 0 and v == v,
+              expected="a finite value >= 0"),
+    ParamSpec("field_resolution", 128, "Voxels along the longest side of the first keyframes' bound: fixes the voxel "
+              "size of the map, which then grows wherever the cameras look (density, colour).",
               check=lambda v: 8 <= v <= 1024, expected="an integer in [8, 1024]"),
     ParamSpec("embed_resolution", 128, "Voxels along the longest side of the finest embedding grid (coarser levels: "
               "1/2 and 1/4 of it).",

@@ -13,6 +13,8 @@ import time
 
 from ros2_opennerf.keyframes import keyframe_nbytes
 
+TRIANGULATE_EVERY = 8
+"""Keyframes without depth between two triangulations over the latest ones (Engine.triangulate_window)."""
 ERROR_PAUSE_S = 1.0
 """A worker waits this long after an error, so a persistent fault is reported, not spun on."""
 
@@ -21,6 +23,7 @@ class WorkersMixin:
     """The 2D-stage and training workers of the node."""
 
     def _start_workers(self) -> None:
+        self._without_depth_since = 0
         self._workers = [
             threading.Thread(target=self._keyframe_worker, name="opennerf-2d", daemon=True),
             threading.Thread(target=self._training_worker, name="opennerf-train", daemon=True),
@@ -80,6 +83,13 @@ class WorkersMixin:
         for position in self.buffer.evictions():
             self.engine.remove_keyframe(position)
             self.count("keyframes_dropped_at_cap")
+        if kept.depth is None:
+            # No depth camera: every TRIANGULATE_EVERY new keyframes, triangulate the latest ones with their poses
+            # (sparse geometry; pycolmap runs without the engine lock, so training goes on meanwhile).
+            self._without_depth_since += 1
+            if self._without_depth_since >= TRIANGULATE_EVERY:
+                self._without_depth_since = 0
+                self.engine.triangulate_keyframes()
 
     def can_train(self) -> bool:
         p = self._params

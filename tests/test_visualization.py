@@ -185,3 +185,45 @@ def test_node_visualization_publishes_map_answer_and_clear(ros, answers):
     vis.clear()
     wait_for(lambda: len(got["markers"]) == 2, 20, what="the clearing array")
     assert [m.action for m in got["markers"][-1].markers] == [Marker.DELETEALL]
+
+
+def test_rviz_and_foxglove_configs_name_only_topics_that_exist():
+    """config/opennerf.rviz and config/opennerf.foxglove.json show the node's result topics (or results.mcap's):
+    every topic they name is one the node publishes or replay's results bag has, and the map, the answer's cloud
+    and box and the overlay are all there."""
+    import json
+    from pathlib import Path
+
+    import yaml
+
+    from ros2_opennerf.results_bag import FIXED_TOPICS
+
+    config = Path(__file__).resolve().parents[1] / "config"
+    node_topics = {f"/opennerf/{t}" for t in ("map_cloud", "markers", "relevancy/camera_info", "segmented_cloud",
+                                              "relevancy", "overlay", "status")}
+    bag_topics = {topic for topic, _ in FIXED_TOPICS.values()}
+
+    rviz = yaml.safe_load((config / "opennerf.rviz").read_text())
+    rviz_topics = {d["Topic"]["Value"] for d in rviz["Visualization Manager"]["Displays"] if "Topic" in d}
+    assert rviz_topics == {"/opennerf/map_cloud", "/opennerf/segmented_cloud", "/opennerf/markers",
+                           "/opennerf/overlay"}
+    durability = {d["Topic"]["Value"]: d["Topic"]["Durability Policy"]
+                  for d in rviz["Visualization Manager"]["Displays"] if "Topic" in d}
+    assert set(durability.values()) == {"Transient Local"}  # the node's result topics are latched
+    assert rviz["Visualization Manager"]["Global Options"]["Fixed Frame"] == "world"
+
+    fox = json.loads((config / "opennerf.foxglove.json").read_text())
+    panels = fox["configById"]
+    fox_topics = set(panels["3D!opennerf"]["topics"])
+    for panel in panels.values():
+        mode = panel.get("imageMode") or {}
+        fox_topics |= {mode[k] for k in ("imageTopic", "calibrationTopic") if k in mode}
+        if "topicPath" in panel:
+            fox_topics.add(panel["topicPath"].split(".")[0])
+    assert fox_topics <= node_topics | bag_topics, fox_topics - node_topics - bag_topics
+    assert {"/opennerf/map_cloud", "/opennerf/segmented_cloud", "/opennerf/markers", "/opennerf/overlay"} <= fox_topics
+
+    def panel_ids(node):
+        return [node] if isinstance(node, str) else panel_ids(node["first"]) + panel_ids(node["second"])
+
+    assert sorted(panel_ids(fox["layout"])) == sorted(panels)  # every configured panel is on screen

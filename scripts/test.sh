@@ -18,6 +18,8 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 export ROS_LOCALHOST_ONLY=1
 
 status=0
+# The viewer's browser test needs Chromium: installed where apt-get is permitted (otherwise that test skips, saying why).
+bash scripts/install_chromium.sh
 "$VENV/bin/ruff" check . || { echo "test.sh: ruff check failed" >&2; status=1; }
 
 "$VENV/bin/python" -m pytest -q "$@"

@@ -1,0 +1,230 @@
+"""The live node in a growing world, driven by `opennerf play` from another process (ROS_DOMAIN_ID 54, localhost).
+
+    python bench/bench_node_world.py explore               # explore bag (table, 4.5 m walk, desk), with depth
+    python bench/bench_node_world.py explore --no-depth    # the same bag without its depth topic
+    python bench/bench_node_world.py memory                # the explore layout 4 times along a 31 m corridor
+
+``explore``: after the bag ends, every ``--every`` seconds for ``--minutes``, the node is asked for each desk object
+(which the camera sees only in the second half of the bag) and for each first-table object; printed: found and the
+distance of the answer's centroid from the object's true centroid (the mean of its surface points in every frame,
+back-projected from the renderer's depth and ids), target <= 10 cm within 2 minutes of the bag's end.
+
+``memory``: the node's resident memory and map memory against the distance the camera has travelled, with
+``max_map_memory_mb`` set low enough that the cap is reached; the map levels off at the cap while the robot drives
+on. Queries (a 256x192 relevancy image and cloud of the latest view) are timed through the engine's query path in
+the node's process while the bag plays; target p99 <= 100 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from tests.helpers_ros import Spinner, isolate_ros, wait_for  # noqa: E402
+
+isolate_ros(54)
+
+import rclpy  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+
+
+def rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def true_centroids(frames) -> dict[int, np.ndarray]:
+    """Object id -> mean of its surface points over every frame (back-projected ground-truth depth and ids)."""
+    from opennerf_core.geometry import backproject_depth
+
+    sums: dict[int, np.ndarray] = {}
+    counts: dict[int, int] = {}
+    for f in frames:
+        pts, pix = backproject_depth(f.depth, f.K, f.pose_c2w, stride=2)
+        ids = f.gt_objects[pix[:, 0], pix[:, 1]]
+        for gid in np.unique(ids):
+            if gid == 0:
+                continue
+            sel = ids == gid
+            sums[int(gid)] = sums.get(int(gid), 0) + pts[sel].sum(axis=0)
+            counts[int(gid)] = counts.get(int(gid), 0) + int(sel.sum())
+    return {g: sums[g] / counts[g] for g in sums}
+
+
+def start_node(overrides: list[Parameter]):
+    from ros2_opennerf.node import OpenNerfNode
+
+    spinner = Spinner()
+    node = spinner.add(OpenNerfNode(parameter_overrides=[
+        Parameter("min_keyframes", value=8), Parameter("max_pending_images", value=64),
+        Parameter("sensor_queue_depth", value=60), Parameter("ready_steps", value=20),
+        Parameter("torch_threads", value=1), *overrides]))
+    return spinner, node
+
+
+def play(bag: Path, rate: float) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "ros2_opennerf.cli", "play", str(bag), "--rate", str(rate),
+                             "--wait", "30"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=os.environ.copy())
+
+
+def run_explore(args) -> dict:
+    from opennerf_core.scene.desk import DESK_OBJECTS
+    from opennerf_core.scenes import SceneConfig, generate_frames
+    from ros2_opennerf.bag_writer import write_scene_bag
+
+    frames, labels = generate_frames(SceneConfig(layout="explore", num_frames=args.frames))
+    frames = list(frames)
+    truth = true_centroids(frames)
+    tmp = tempfile.TemporaryDirectory(prefix="bench_node_world_")
+    bag = Path(tmp.name) / "explore.mcap"
+    bag_frames = frames if not args.no_depth else [dataclasses.replace(f, depth=None) for f in frames]
+    write_scene_bag(bag, iter(bag_frames), labels, rate_hz=10.0, progress=False)
+    overrides = [Parameter("depth_topic", value="")] if args.no_depth else []
+    spinner, node = start_node(overrides)
+    t0 = time.monotonic()
+    player = play(bag, 1.0)
+    out, err = player.communicate()
+    if player.returncode != 0:
+        raise SystemExit(f"opennerf play failed ({player.returncode}): {err[-2000:]}")
+    t_end = time.monotonic()
+    print(f"bag played in {t_end - t0:.1f} s; {node.status()['keyframes']} keyframes so far", flush=True)
+    desk = [(g, n) for g, n in sorted(labels.objects.items()) if n in DESK_OBJECTS]
+    table = [(g, n) for g, n in sorted(labels.objects.items())
+             if n not in DESK_OBJECTS and n not in ("desk", "table", "floor", "wall", "ceiling")]
+    rows = []
+    deadline = t_end + 60.0 * args.minutes
+    while time.monotonic() < deadline:
+        wait = t_end + args.every * (len(rows) + 1) - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        when = time.monotonic() - t_end
+        answers = {}
+        for gid, name in desk + table:
+            r = node.engine.query(name, render_image=False)
+            err_m = float(np.linalg.norm(r.centroid - truth[gid])) if r.found and gid in truth else float("nan")
+            answers[name] = {"found": bool(r.found), "error_m": err_m, "desk": name in DESK_OBJECTS}
+        ok = sum(a["found"] and a["error_m"] <= 0.10 for a in answers.values() if a["desk"])
+        ok_t = sum(a["found"] and a["error_m"] <= 0.10 for a in answers.values() if not a["desk"])
+        st = node.status()
+        rows.append({"after_s": when, "desk_within_10cm": ok, "table_within_10cm": ok_t, "answers": answers,
+                     "steps": st["training_steps"], "keyframes": st["keyframes"]})
+        print(f"+{when:5.0f} s after the bag: desk {ok}/{len(desk)} within 10 cm, first table {ok_t}/{len(table)}; "
+              f"{st['training_steps']} steps, {st['keyframes']} keyframes, map "
+              f"{node.engine.map.memory_bytes() / 2**20:.0f} MB", flush=True)
+    last = rows[-1]["answers"] if rows else {}
+    for name, a in last.items():
+        print(f"   {'desk ' if a['desk'] else 'table'} {name:14s} found={a['found']!s:5s} error "
+              f"{100 * a['error_m']:.1f} cm")
+    spinner.shutdown()
+    node.shutdown()
+    tmp.cleanup()
+    return {"depth": not args.no_depth, "rows": rows}
+
+
+def run_memory(args) -> dict:
+    from opennerf_core.scenes import SceneConfig, generate_frames
+    from ros2_opennerf.bag_writer import write_scene_bag
+
+    frames, labels = generate_frames(SceneConfig(layout="explore", repeat=args.repeat, num_frames=args.frames))
+    frames = list(frames)
+    tmp = tempfile.TemporaryDirectory(prefix="bench_node_memory_")
+    bag = Path(tmp.name) / "corridor.mcap"
+    write_scene_bag(bag, iter(frames), labels, rate_hz=10.0, progress=False)
+    centres = np.stack([f.pose_c2w[:3, 3] for f in frames])
+    travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centres, axis=0), axis=1))])
+    spinner, node = start_node([Parameter("max_map_memory_mb", value=float(args.cap_mb)),
+                                Parameter("keyframe_queue_size", value=len(frames))])
+    samples, query_s, stop = [], [], threading.Event()
+
+    def sample() -> None:
+        from opennerf_core.geometry import scale_intrinsics
+
+        while not stop.is_set():
+            store = node.engine.store
+            if len(store):
+                pos = store.keyframes[-1].frame.pose_c2w[:3, 3]
+                dist = float(travelled[int(np.argmin(np.linalg.norm(centres - pos, axis=1)))])
+                samples.append((dist, rss_mb(), node.engine.map.memory_bytes() / 2**20, len(node.engine.cloud)))
+                if node.engine.model is not None:
+                    f = store.keyframes[-1].frame
+                    K = scale_intrinsics(f.K, 256 / f.width, 192 / f.height)
+                    t = time.perf_counter()
+                    node.engine.query("laptop", view=(K, f.pose_c2w, 256, 192))
+                    query_s.append(time.perf_counter() - t)
+            stop.wait(1.0)
+
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    player = play(bag, 1.0)
+    _, err = player.communicate()
+    if player.returncode != 0:
+        raise SystemExit(f"opennerf play failed ({player.returncode}): {err[-2000:]}")
+
+    def drained() -> bool:
+        c = node.counters
+        done = len(node.engine.store) + c["keyframes_dropped_behind"] + c["keyframes_dropped_at_cap"]
+        return node._keyframes.empty() and done >= c["keyframes_selected"]
+
+    wait_for(drained, 3600.0, step=1.0, what="the 2D stage")
+    time.sleep(5.0)
+    stop.set()
+    th.join()
+    print(f"\nmemory against distance travelled (corridor {travelled[-1]:.1f} m of path, cap "
+          f"{args.cap_mb:.0f} MB, {node.engine.map.evicted_blocks} blocks evicted)")
+    print(f"{'distance m':>10s} {'RSS MiB':>9s} {'map MB':>8s} {'cloud pts':>10s}")
+    step = max(1, len(samples) // 25)
+    for dist, rss, mb, pts in samples[::step] + samples[-1:]:
+        print(f"{dist:10.1f} {rss:9.0f} {mb:8.0f} {pts:10d}")
+    q = np.asarray(query_s) * 1e3
+    if q.size:
+        print(f"query (latest view, 256x192 image + cloud) while driving: p50 {np.percentile(q, 50):.1f} ms, "
+              f"p99 {np.percentile(q, 99):.1f} ms over {q.size} queries (target p99 <= 100 ms)")
+    result = {"samples": samples, "query_ms": q.tolist(), "cap_mb": args.cap_mb,
+              "evictions": node.engine.map.evictions[-5:], "path_m": float(travelled[-1])}
+    spinner.shutdown()
+    node.shutdown()
+    tmp.cleanup()
+    return result
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("what", choices=("explore", "memory"))
+    p.add_argument("--no-depth", action="store_true", help="explore: the bag without its depth topic")
+    p.add_argument("--frames", type=int, default=120, help="frames of the bag (explore: 120; memory: 480)")
+    p.add_argument("--minutes", type=float, default=2.0, help="explore: ask for this long after the bag ends")
+    p.add_argument("--every", type=float, default=20.0, help="explore: seconds between two rounds of questions")
+    p.add_argument("--repeat", type=int, default=4, help="memory: copies of the explore layout (9 m apart)")
+    p.add_argument("--cap-mb", type=float, default=1024.0, help="memory: the node's max_map_memory_mb")
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    if args.what == "memory" and args.frames == 120:
+        args.frames = 120 * args.repeat
+    rclpy.init()
+    try:
+        result = run_explore(args) if args.what == "explore" else run_memory(args)
+    finally:
+        rclpy.try_shutdown()
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(result, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

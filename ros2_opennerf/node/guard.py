@@ -88,6 +88,8 @@ class GuardMixin:
             except ValueError as exc:
                 self.reject("invalid message", f"{where}: {exc}")
             except Exception as exc:  # noqa: BLE001 - the point: no input may end the node
+                if not self.context.ok():
+                    return  # the node is stopping (a signal shut the context down): publishing fails, nothing else
                 self.internal_error(where, exc)
 
         callback.__name__ = f"guarded_{getattr(handle, '__name__', 'callback')}"

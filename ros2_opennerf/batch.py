@@ -327,8 +327,12 @@ def start_ray(address: str | None = None, num_cpus: int | None = None) -> None:
 
     kwargs = {"logging_level": logging.ERROR, "log_to_driver": False}
     if address is None:
-        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False,
-                 object_store_memory=LOCAL_OBJECT_STORE_BYTES, **kwargs)
+        try:
+            ray.init(address="local", num_cpus=num_cpus, include_dashboard=False,
+                     object_store_memory=LOCAL_OBJECT_STORE_BYTES, **kwargs)
+        except Exception as exc:  # Ray's daemons did not come up (e.g. a start-up timeout on an overloaded machine)
+            message = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            raise BatchError(f"the local Ray did not start ({type(exc).__name__}: {message}); run again") from None
         node_ip = ray.util.get_node_ip_address()
         if node_ip != "127.0.0.1":
             ray.shutdown()

@@ -106,7 +106,7 @@ def test_two_results_one_failure_then_a_second_run_skips_the_finished(bags, tmp_
 
     mtimes = {n: (out / n / MARKER).stat().st_mtime_ns for n in ("kitchen", "office")}
     again = run_batch_cli(sources, out, "--num-cpus", "2", "--retries", "0", "--eval")
-    assert again.returncode == 1, again.stderr[-3000:]
+    assert again.returncode == 1 and "Traceback" not in again.stderr, again.stdout[-3000:] + again.stderr[-3000:]
     records = summary(out)
     assert [records[n]["status"] for n in ("kitchen", "damaged", "office")] == ["skipped", "failed", "skipped"]
     assert records["damaged"]["attempts"] == 1  # --retries 0

@@ -208,7 +208,7 @@ def test_relevancy_images_reuse_the_views_z_buffer_until_the_cloud_changes(small
     version = snap.cloud_version
     first = engine.query("mug", view=view, snapshot=snap)
     again = engine.query("bowl", view=view, snapshot=snap)
-    assert len(engine._splat_cache) == 1  # one view, one z-buffer, two texts
+    assert len(engine._splats._cache) == 1  # one view, one z-buffer, two texts
     np.testing.assert_allclose(first.image, uncached(first, snap), rtol=1e-5, atol=1e-6)
     assert np.isnan(again.image).sum() == np.isnan(first.image).sum()
     # A new keyframe changes the cloud: the next query's z-buffer is rebuilt for the new points.
@@ -218,7 +218,7 @@ def test_relevancy_images_reuse_the_views_z_buffer_until_the_cloud_changes(small
     assert snap.cloud_version > version
     later = engine.query("mug", view=view, snapshot=snap)
     np.testing.assert_allclose(later.image, uncached(later, snap), rtol=1e-5, atol=1e-6)
-    assert len(engine._splat_cache) == 2
+    assert len(engine._splats._cache) == 2
 
 
 def test_a_waiting_keyframe_gets_the_lock_before_the_next_training_step(small_scene):

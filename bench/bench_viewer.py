@@ -204,7 +204,7 @@ def main() -> int:
     print(f"\nbench_viewer: {args.checkpoint} ({os.cpu_count()} CPUs; other processes may share them)")
     rows.print_all()
     verdict = "met" if percentile(answers, 95) <= 300 else "NOT met"
-    print(f"  target: a viewer answer in <= 300 ms at {n} points (new texts, idle): p95 "
+    print(f"  target: a viewer answer in <= 300 ms at {n} points (new texts, no training run of ours): p95 "
           f"{percentile(answers, 95):.0f} ms, {verdict}")
     return 0
 

@@ -135,14 +135,7 @@ def answer_query(
 ) -> QueryResult:
     """Segment the snapshot's surface points relevant to ``text`` into one answer (see ``Engine.query``):
     ``embed`` gives a text's embedding, ``vocabulary(text)`` the found vocabulary's embeddings and which of its
-    names equal the text."""
-    text = (text or "").strip()
-    if not text:
-        raise ValueError("query text is empty: expected a phrase such as 'mug'")
-    if len(text) > 500:
-        raise ValueError(f"query text is {len(text)} characters long: expected at most 500")
-    if level not in ("auto", *levels):
-        raise ValueError(f"query level {level!r}: expected one of auto, {', '.join(levels)}")
+    names equal the text. ``text`` and ``level`` are checked by the caller."""
     t = embed(text)
     qc = config
     if level == "auto":

@@ -34,3 +34,23 @@ def small_checkpoint_engine(small_scene, directory: Path):
     path = Path(directory) / "checkpoint.safetensors"
     small_engine(small_scene).save_checkpoint(str(path))
     return Engine.load_checkpoint(str(path), backend=make_fast_backend(small_scene[1])), path
+
+
+CANDIDATE_TEXTS = ("table", "book", "mug", "donut", "water bottle", "floor", "bowl", "apple", "toy car",
+                   "soccer ball", "traffic cone", "zebra", "spaceship", "submarine", "volcano")
+"""Texts to pick a found and a not-found answer from: which ones a tiny field finds depends on its few training
+steps and the found rule, so tests pick them at run time instead of naming them."""
+
+
+def found_and_missing(engine, count: int = 1) -> tuple[list[str], str]:
+    """``count`` texts the engine finds and one it does not (AssertionError when the engine gives neither)."""
+    found, missing = [], None
+    for text in CANDIDATE_TEXTS:
+        result = engine.query(text, render_image=False)
+        if result.found and len(found) < count:
+            found.append(text)
+        elif not result.found and missing is None:
+            missing = text
+        if len(found) == count and missing is not None:
+            return found, missing
+    raise AssertionError(f"of {CANDIDATE_TEXTS}, found {found} and not found {missing}: expected {count} and one")

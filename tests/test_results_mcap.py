@@ -10,15 +10,14 @@ from rosbags.highlevel import AnyReader
 
 from msg_adapters import pointcloud2_to_arrays, pose_to_matrix, transform_to_matrix
 from msg_adapters.schemas import ros2msg_schema
+from opennerf_core.outputs import safe_name
 from ros2_opennerf import cli
 from ros2_opennerf.results_bag import VIEW_FRAME, write_results_mcap
 from ros2_opennerf.visualization import BOX_MARKER_ID, MARKER_CUBE, MARKER_TEXT_VIEW_FACING
-from tests.helpers_viewer import small_engine
+from tests.helpers_viewer import found_and_missing, small_engine
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
-QUERIES = ["table", "book", "spaceship"]
-"""Two the tiny field finds and one it does not."""
 
 
 def read_bag(path) -> tuple[dict, dict]:
@@ -35,19 +34,21 @@ def read_bag(path) -> tuple[dict, dict]:
 @pytest.fixture(scope="module")
 def written(small_scene, tmp_path_factory):
     engine = small_engine(small_scene)
+    found, missing = found_and_missing(engine, count=2)
+    queries = [*found, missing]  # two the tiny field finds and one it does not
     path = tmp_path_factory.mktemp("results") / "results.mcap"
-    summary = write_results_mcap(path, engine, QUERIES, frame_id="world", start_ns=10**18)
-    return engine, summary, *read_bag(path)
+    summary = write_results_mcap(path, engine, queries, frame_id="world", start_ns=10**18)
+    return engine, queries, summary, *read_bag(path)
 
 
 def test_every_topic_is_listed_with_its_type_and_full_schema(written):
-    _, summary, topics, messages = written
+    _, queries, summary, topics, messages = written
     expected = {"/opennerf/map_cloud": "sensor_msgs/msg/PointCloud2",
                 "/opennerf/markers": "visualization_msgs/msg/MarkerArray",
                 "/opennerf/views/image": "sensor_msgs/msg/Image",
                 "/opennerf/views/camera_info": "sensor_msgs/msg/CameraInfo",
                 "/tf": "tf2_msgs/msg/TFMessage"}
-    for q in ("table", "book", "spaceship"):
+    for q in (safe_name(t) for t in queries):
         expected[f"/opennerf/queries/{q}/cloud"] = "sensor_msgs/msg/PointCloud2"
         expected[f"/opennerf/queries/{q}/overlay"] = "sensor_msgs/msg/Image"
     print("results.mcap topics (rosbags):", *(f"{t}  {ty}  {len(messages[t])}" for t, (ty, _) in
@@ -60,7 +61,7 @@ def test_every_topic_is_listed_with_its_type_and_full_schema(written):
 
 
 def test_map_and_answers_match_the_engine(written):
-    engine, _, _, messages = written
+    engine, queries, _, _, messages = written
     snap = engine.snapshot()
     ((t0, cloud),) = messages["/opennerf/map_cloud"]
     arrays = pointcloud2_to_arrays(cloud)
@@ -71,18 +72,19 @@ def test_map_and_answers_match_the_engine(written):
     by_ns: dict[str, list] = {}
     for m in markers.markers:
         by_ns.setdefault(m.ns, []).append(m)
-    assert set(by_ns) == set(QUERIES)
-    for text in QUERIES:
+    assert set(by_ns) == {safe_name(t) for t in queries}
+    for text in queries:
         result = engine.query(text, render_image=False)
-        ((_, segment),) = messages[f"/opennerf/queries/{text}/cloud"]
+        ((_, segment),) = messages[f"/opennerf/queries/{safe_name(text)}/cloud"]
         got = pointcloud2_to_arrays(segment)
         np.testing.assert_allclose(got["xyz"], result.points, atol=1e-6)
         np.testing.assert_allclose(got["relevancy"], result.relevancy, atol=1e-6)
-        label = next(m for m in by_ns[text] if m.type == MARKER_TEXT_VIEW_FACING)
+        ours = by_ns[safe_name(text)]
+        label = next(m for m in ours if m.type == MARKER_TEXT_VIEW_FACING)
         if not result.found:
-            assert [m.type for m in by_ns[text]] == [MARKER_TEXT_VIEW_FACING] and "not found" in label.text
+            assert [m.type for m in ours] == [MARKER_TEXT_VIEW_FACING] and "not found" in label.text
             continue
-        cube = next(m for m in by_ns[text] if m.id == BOX_MARKER_ID)
+        cube = next(m for m in ours if m.id == BOX_MARKER_ID)
         assert cube.type == MARKER_CUBE and f"{text}: found" in label.text
         T = pose_to_matrix(cube.pose)
         np.testing.assert_allclose(T[:3, 3], result.box.center, atol=1e-6)
@@ -91,7 +93,7 @@ def test_map_and_answers_match_the_engine(written):
 
 
 def test_views_come_with_camera_info_tf_and_one_overlay_per_query(written):
-    engine, summary, _, messages = written
+    engine, queries, summary, _, messages = written
     views = engine.extra_views
     assert summary.num_views == len(views) == 2
     stamps = [t for t, _ in messages["/opennerf/views/image"]]
@@ -107,12 +109,12 @@ def test_views_come_with_camera_info_tf_and_one_overlay_per_query(written):
         _, image = messages["/opennerf/views/image"][vi]
         np.testing.assert_array_equal(np.frombuffer(image.data, np.uint8).reshape(image.height, image.width, 3),
                                       view["rgb"])
-        for text in QUERIES:
-            t_overlay, overlay = messages[f"/opennerf/queries/{text}/overlay"][vi]
+        for text in queries:
+            t_overlay, overlay = messages[f"/opennerf/queries/{safe_name(text)}/overlay"][vi]
             assert t_overlay == t and overlay.encoding == "rgb8" and overlay.header.frame_id == VIEW_FRAME
     # The overlay of a found query differs from the plain view where its points are.
     _, plain = messages["/opennerf/views/image"][0]
-    _, over = messages["/opennerf/queries/table/overlay"][0]
+    _, over = messages[f"/opennerf/queries/{safe_name(queries[0])}/overlay"][0]
     assert np.count_nonzero(np.frombuffer(over.data, np.uint8) != np.frombuffer(plain.data, np.uint8)) > 50
 
 

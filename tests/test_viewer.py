@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from conftest import run_cli
 
-from tests.helpers_viewer import small_checkpoint_engine
+from tests.helpers_viewer import found_and_missing, small_checkpoint_engine
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
@@ -19,6 +19,7 @@ def app(small_scene, tmp_path_factory):
 
     engine, _ = small_checkpoint_engine(small_scene, tmp_path_factory.mktemp("viewer"))
     viewer = ViewerApp(CheckpointSource(engine), port=0)
+    viewer.found_texts, viewer.missing_text = found_and_missing(engine, count=2)
     yield viewer
     viewer.close()
 
@@ -34,8 +35,9 @@ def test_an_answer_highlights_its_points_by_relevancy_with_its_box_and_label(app
     from ros2_opennerf.visualization import box_edges
 
     engine = app.source.engine
-    shown = app.ask("mug", "auto", 0.0)
-    expected = engine.query("mug", render_image=False)
+    text = app.found_texts[0]
+    shown = app.ask(text, "auto", 0.0)
+    expected = engine.query(text, render_image=False)
     points, segments, label = shown.handles
     np.testing.assert_allclose(points.points, expected.points, atol=1e-6)
     # Brightest where the relevancy is highest, in the query's own colour.
@@ -45,14 +47,14 @@ def test_an_answer_highlights_its_points_by_relevancy_with_its_box_and_label(app
     assert tuple(points.colors[order[-1]]) == shown.color
     np.testing.assert_allclose(segments.points, box_edges(expected.box.center, expected.box.rotation,
                                                           np.maximum(expected.box.size, 1e-4)), atol=1e-5)
-    assert label.text.startswith("mug: found")
+    assert label.text.startswith(f"{text}: found")
     assert "found" in app.status.content and "points" in app.status.content
 
 
 def test_queries_stack_in_their_own_colours_and_are_removed_again(app):
     app._jobs.put(("clear",))
-    first = app.ask("table", "object", 0.0)
-    second = app.ask("book", "auto", 0.0)
+    first = app.ask(app.found_texts[0], "auto", 0.0)
+    second = app.ask(app.found_texts[1], "auto", 0.0)
     assert first.color != second.color
     assert set(app.shown) >= {first.answer_id, second.answer_id}
     app._remove(first.answer_id)
@@ -62,11 +64,12 @@ def test_queries_stack_in_their_own_colours_and_are_removed_again(app):
 
 
 def test_not_found_shows_its_score_and_no_points_or_box(app):
-    expected = app.source.engine.query("spaceship", render_image=False)
-    assert not expected.found  # the tiny field's hash embedding of this text matches nothing
-    shown = app.ask("spaceship", "auto", 0.0)
+    text = app.missing_text
+    expected = app.source.engine.query(text, render_image=False)
+    assert not expected.found
+    shown = app.ask(text, "auto", 0.0)
     assert [h.name for h in shown.handles] == [f"/answers/{shown.answer_id}/label"]
-    assert shown.handles[0].text == f"spaceship: not found (score {expected.score:.2f})"
+    assert shown.handles[0].text == f"{text}: not found (score {expected.score:.2f})"
     assert "not found" in app.status.content
 
 
@@ -74,7 +77,7 @@ def test_a_refused_query_is_shown_and_draws_nothing(app):
     before = set(app.shown)
     assert app.ask("   ") is None
     assert "empty" in app.status.content
-    assert app.ask("mug", level="nonsense") is None
+    assert app.ask(app.found_texts[0], level="nonsense") is None
     assert "level" in app.status.content and "nonsense" in app.status.content
     assert set(app.shown) == before
 

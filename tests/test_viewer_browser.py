@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from tests.helpers_viewer import small_checkpoint_engine
+from tests.helpers_viewer import found_and_missing, small_checkpoint_engine
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
@@ -46,6 +46,7 @@ def test_a_typed_query_highlights_its_points_in_the_browser(browser, small_scene
     from ros2_opennerf.viewer.sources import CheckpointSource
 
     engine, _ = small_checkpoint_engine(small_scene, tmp_path)
+    (text,), _ = found_and_missing(engine)
     app = ViewerApp(CheckpointSource(engine), port=0)
     try:
         browser.open(app.url)
@@ -54,13 +55,13 @@ def test_a_typed_query_highlights_its_points_in_the_browser(browser, small_scene
         before = browser.screenshot(tmp_path / "before.png")
         app.answered.clear()
         # Click the Query box, type, click Ask, wait for the answer's line in the panel (the page's state).
-        ask_through_page(browser, "table", lambda: app.query_text.value, timeout_s=60)
+        ask_through_page(browser, text, lambda: app.query_text.value, timeout_s=60)
         assert app.answered.is_set()
         page = browser.text()
-        assert "1. table" in page and "table: found" in page and "points" in page
+        assert f"1. {text}" in page and f"{text}: found" in page and "points" in page
         # The server's scene state: the highlighted points, box and label of that answer.
         (shown,) = app.shown.values()
-        expected = engine.query("table", render_image=False)
+        expected = engine.query(text, render_image=False)
         assert shown.answer.found and len(shown.handles[0].points) == len(expected.points) > 0
         lit_before = colour_mask(before, shown.color)
         deadline = time.monotonic() + 45  # software WebGL on a busy CPU may take a while to draw them

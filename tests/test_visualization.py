@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tests.helpers_ros import Spinner, isolate_ros, wait_for
-from tests.helpers_viewer import small_engine
+from tests.helpers_viewer import found_and_missing, small_engine
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
@@ -16,8 +16,8 @@ pytestmark = pytest.mark.usefixtures("torch_one_thread")
 @pytest.fixture(scope="module")
 def answers(small_scene):
     engine = small_engine(small_scene)
-    found, missing = engine.query("table"), engine.query("spaceship")
-    assert found.found and not missing.found
+    (found_text,), missing_text = found_and_missing(engine)
+    found, missing = engine.query(found_text), engine.query(missing_text)
     return engine, found, missing
 
 
@@ -78,10 +78,10 @@ def test_the_marker_arrays_box_is_the_answers_box(ros, answers):
     from ros2_opennerf.visualization import answer_markers, box_edges
 
     _, result, _ = answers
-    msg = round_trip(ros, MarkerArray, "/opennerf/markers", answer_markers(result, "world", 123, ns="table"))
+    msg = round_trip(ros, MarkerArray, "/opennerf/markers", answer_markers(result, "world", 123, ns="answer"))
     delete, cube, outline, label = msg.markers
     assert delete.action == Marker.DELETEALL
-    assert (cube.type, cube.ns, cube.header.frame_id) == (Marker.CUBE, "table", "world")
+    assert (cube.type, cube.ns, cube.header.frame_id) == (Marker.CUBE, "answer", "world")
     T = pose_to_matrix(cube.pose)
     np.testing.assert_allclose(T[:3, 3], result.box.center, atol=1e-6)
     np.testing.assert_allclose(T[:3, :3], result.box.rotation, atol=1e-6)
@@ -89,7 +89,7 @@ def test_the_marker_arrays_box_is_the_answers_box(ros, answers):
     assert outline.type == Marker.LINE_LIST and len(outline.points) == 24
     ends = np.array([[p.x, p.y, p.z] for p in outline.points]).reshape(12, 2, 3)
     np.testing.assert_allclose(ends, box_edges(result.box.center, result.box.rotation, result.box.size), atol=1e-6)
-    assert label.type == Marker.TEXT_VIEW_FACING and label.text == f"table: found (score {result.score:.2f})"
+    assert label.type == Marker.TEXT_VIEW_FACING and label.text == f"{result.text}: found (score {result.score:.2f})"
     assert label.pose.position.z > result.box.center[2]
 
 
@@ -169,11 +169,11 @@ def test_node_visualization_publishes_map_answer_and_clear(ros, answers):
     wait_for(lambda: got["map"], 20, what="~/map_cloud")
     assert got["map"][0].width == len(engine.cloud)
 
-    result = engine.query("table")  # with the latest view's relevancy image
+    result = answers[1]  # with the latest view's relevancy image
     response = Query.Response()
     response.relevancy = msg_adapters.numpy_to_image(result.image.astype(np.float32), "32FC1", 42_000_000_007,
                                                      "world")
-    vis.publish_answer(Query.Request(text="table"), result, response)
+    vis.publish_answer(Query.Request(text=result.text), result, response)
     wait_for(lambda: got["markers"] and got["info"], 20, what="the answer's markers and camera_info")
     cube = got["markers"][-1].markers[1]
     np.testing.assert_allclose([cube.scale.x, cube.scale.y, cube.scale.z], result.box.size, atol=1e-6)

@@ -88,8 +88,11 @@ opennerf:
     embed_resolution: 128
     # Rays per training step.
     rays_per_step: 4096
-    # Keyframes wider than this are downscaled for the 2D stage and training.
+    # Keyframes wider than this are downscaled for training (the field's rays).
     train_max_width: 320
+    # Region proposals, masks, crops and tracking run on keyframes at up to this width (or the camera's, if smaller),
+    # independent of train_max_width; their maps are then resampled for training.
+    knowledge_max_width: 640
     # sys.setswitchinterval of the node's process (ms; 0 keeps Python's 5 ms): short turns let callbacks and queries
     # in between the training thread's Python work.
     python_switch_interval_ms: 0.5

@@ -108,10 +108,11 @@ def valid_depth(depth: np.ndarray | None, shape: tuple[int, int], who: str = "de
 def backproject_pixels(
     rows: np.ndarray, cols: np.ndarray, depth: np.ndarray, K: np.ndarray, c2w: np.ndarray
 ) -> np.ndarray:
-    """Pixels ``rows, cols [N]`` with z-depth ``depth [N]`` -> world points ``[N, 3]`` (pixel centres)."""
+    """Pixels ``rows, cols [N]`` with z-depth ``depth [N]`` -> world points ``[N, 3]`` (pixel centres at integer
+    coordinates, as in K: the project's ROS/OpenCV convention)."""
     K = np.asarray(K, np.float64)
-    x = (cols + 0.5 - K[0, 2]) / K[0, 0] * depth
-    y = (rows + 0.5 - K[1, 2]) / K[1, 1] * depth
+    x = (cols - K[0, 2]) / K[0, 0] * depth
+    y = (rows - K[1, 2]) / K[1, 1] * depth
     cam = np.stack([x, y, depth], axis=-1)  # [N, 3]
     return cam @ np.asarray(c2w, np.float64)[:3, :3].T + np.asarray(c2w, np.float64)[:3, 3]
 
@@ -138,9 +139,9 @@ def project_visible(
     front = z > 1e-6
     zs = np.where(front, z, 1.0)
     K = np.asarray(K, np.float64)
-    # Pixel centres sit at +0.5 (as in backproject_pixels), so floor() of the continuous coordinate is the pixel.
-    u = np.floor(cam[:, 0] / zs * K[0, 0] + K[0, 2])
-    v = np.floor(cam[:, 1] / zs * K[1, 1] + K[1, 2])
+    # Pixel centres sit at integer coordinates (as in backproject_pixels): the nearest centre is the pixel.
+    u = np.floor(cam[:, 0] / zs * K[0, 0] + K[0, 2] + 0.5)
+    v = np.floor(cam[:, 1] / zs * K[1, 1] + K[1, 2] + 0.5)
     inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
     idx = np.where(inside, v * w + u, 0).astype(np.int64)
     if depth is not None:

@@ -42,6 +42,9 @@ def add_parser(p: argparse.ArgumentParser) -> None:
 
     add_pose_arguments(p)  # --poses topic|colmap|colmap:DIR, --sfm-max-size, --sfm-matching
     p.add_argument("--seed", type=int, default=0, help="seed of sampling and the simulated backend")
+    p.add_argument("--knowledge-max-width", type=int, default=None, metavar="PX",
+                   help="the 2D stage (proposals, masks, crops, tracking) runs at up to this width (default 640; "
+                        "training at 320)")
     p.add_argument("--max-map-memory-mb", type=float, default=None, metavar="MB",
                    help="cap on the map's block memory; at the cap the least recently observed regions are dropped "
                         "(default: MapConfig's, 3072; 0: no cap)")
@@ -94,6 +97,10 @@ def run(args: argparse.Namespace) -> int:
         config.backend = "onnx"
         config.backend_options = {"models_dir": args.models}
     config.backend_options.update(_backend_options(args.backend_option))
+    if args.knowledge_max_width is not None:
+        if args.knowledge_max_width < 16:
+            raise CliError(f"--knowledge-max-width {args.knowledge_max_width}: expected at least 16 pixels")
+        config.knowledge_max_width = args.knowledge_max_width
     if args.max_map_memory_mb is not None:
         if args.max_map_memory_mb < 0:
             raise CliError(f"--max-map-memory-mb {args.max_map_memory_mb}: expected 0 (no cap) or a positive size")

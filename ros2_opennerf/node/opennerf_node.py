@@ -139,7 +139,8 @@ class OpenNerfNode(GuardMixin, ParametersMixin, IngestMixin, WorkersMixin, Servi
             field=FieldConfig(resolution=p["field_resolution"], color_levels=pyramid(p["field_resolution"]),
                               embed_levels=pyramid(p["embed_resolution"])),
             trainer=TrainerConfig(rays_per_step=p["rays_per_step"]), query=QueryConfig(**query),
-            train_max_width=p["train_max_width"], map=MapConfig(max_map_memory_mb=p["max_map_memory_mb"]),
+            train_max_width=p["train_max_width"], knowledge_max_width=p["knowledge_max_width"],
+            map=MapConfig(max_map_memory_mb=p["max_map_memory_mb"]),
             # The training thread refreshes the query snapshot, so a query never waits for a training step.
             snapshot_every=max(1, int(p["snapshot_max_age_steps"]) // 2),
         )

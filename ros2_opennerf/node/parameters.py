@@ -170,8 +170,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               check=lambda v: 8 <= v <= 1024, expected="an integer in [8, 1024]"),
     ParamSpec("rays_per_step", 4096, "Rays per training step.", check=lambda v: 16 <= v <= 1 << 20,
               expected="an integer in [16, 1048576]"),
-    ParamSpec("train_max_width", 320, "Keyframes wider than this are downscaled for the 2D stage and training.",
+    ParamSpec("train_max_width", 320, "Keyframes wider than this are downscaled for training (the field's rays).",
               check=lambda v: 16 <= v <= 8192, expected="an integer in [16, 8192]"),
+    ParamSpec("knowledge_max_width", 640, "Region proposals, masks, crops and tracking run on keyframes at up to "
+              "this width (or the camera's, if smaller), independent of train_max_width; their maps are then "
+              "resampled for training.", check=lambda v: 16 <= v <= 8192, expected="an integer in [16, 8192]"),
     ParamSpec("python_switch_interval_ms", 0.5, "sys.setswitchinterval of the node's process (ms; 0 keeps Python's "
               "5 ms): short turns let callbacks and queries in between the training thread's Python work.",
               check=lambda v: 0 <= v <= 100, expected="a number of milliseconds in [0, 100]"),

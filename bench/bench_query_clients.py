@@ -65,7 +65,9 @@ def main() -> int:
         Parameter("keyframe_queue_size", value=16), Parameter("max_pending_images", value=64),
         Parameter("sensor_queue_depth", value=60), Parameter("torch_threads", value=1),
         Parameter("worker_nice", value=0), Parameter("query_threads", value=args.clients),
-        Parameter("field_resolution", value=args.field_resolution),
+        # A keyframe at most every second: the 2D stage then leaves the CPU to training between keyframes (every
+        # frame of the orbit moves enough to be one, and the 2D stage goes ahead of training).
+        Parameter("keyframe_min_interval_s", value=1.0), Parameter("field_resolution", value=args.field_resolution),
         Parameter("embed_resolution", value=args.field_resolution)])
     spinner = Spinner(num_threads=node.executor_threads())
     spinner.add(node)

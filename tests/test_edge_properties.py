@@ -329,3 +329,30 @@ def test_query_request_fields_through_a_real_message():
     req.camera.width, req.camera.height = 64, 48
     with pytest.raises(QueryRejected, match="camera.k"):
         parse_request(req, LEVELS)
+
+
+def test_odometry_child_frame_is_mapped_by_the_extrinsic_or_refused():
+    from ros2_opennerf.node import parse_extrinsic
+
+    T_child = np.eye(4)
+    T_child[:3, 3] = [1.0, 2.0, 0.0]
+    # The camera 10 cm above the child frame, rotated 90 degrees about z.
+    camera = edge.OdometryCamera(parse_extrinsic("0 0 0.1 0 0 0.7071068 0.7071068"))
+    T = camera.camera_pose(T_child, "base_link")
+    np.testing.assert_allclose(T[:3, 3], [1.0, 2.0, 0.1], atol=1e-9)
+    np.testing.assert_allclose(T[:3, 0], [0.0, 1.0, 0.0], atol=1e-6)
+    unmapped = edge.OdometryCamera(None)
+    with pytest.raises(edge.InputRejected, match="no image yet"):
+        unmapped.camera_pose(T_child, "base_link")
+    unmapped.camera_frame = "camera_optical_frame"
+    with pytest.raises(edge.InputRejected, match="camera_frame_extrinsic"):
+        unmapped.camera_pose(T_child, "base_link")
+    np.testing.assert_array_equal(unmapped.camera_pose(T_child, "camera_optical_frame"), T_child)
+    np.testing.assert_array_equal(unmapped.camera_pose(T_child, ""), T_child)
+    # /tf_static joining the child frame to the camera's.
+    E = parse_extrinsic("0.2 0 0 0 0 0 1")
+    unmapped.static_tf.add("base_link", "camera_optical_frame", 0, E, static=True)
+    np.testing.assert_allclose(unmapped.camera_pose(T_child, "base_link")[:3, 3], [1.2, 2.0, 0.0], atol=1e-9)
+    for bad in ("1 2 3", "0 0 0 0 0 0 0", "a b c d e f g", "0 0 nan 0 0 0 1"):
+        with pytest.raises(ValueError, match="camera_frame_extrinsic"):
+            parse_extrinsic(bad)

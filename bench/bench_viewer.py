@@ -159,13 +159,13 @@ def main() -> int:
     rows = Rows()
     rows.append(("map", f"{n} points ({original} in the checkpoint, densified); snapshot {t_snapshot:.1f} s; "
                         f"viewer start {t_start:.1f} s"))
+    browser = None
     try:
         fresh = [f"{t} {i}" for i, t in enumerate(texts)]  # new texts: the text embedding is computed each time
         rows.append(("engine query, new texts (ms)", fmt(time_source(source, fresh))))
         answers = time_answers(app, [f"{t}!" for t in fresh])
         rows.append(("viewer answer, new texts (ms)", fmt(answers)))
         rows.append(("viewer answer, repeated texts (ms)", fmt(time_answers(app, texts))))
-        browser = None
         if not args.no_browser and find_chromium():
             browser = Chromium(width=1280, height=800, timeout_s=180)
             browser.start()
@@ -197,9 +197,9 @@ def main() -> int:
                 finally:
                     load.terminate()
                     load.wait(timeout=30)
-        if browser is not None:
-            browser.close()
     finally:
+        if browser is not None:
+            browser.close()  # also when a measurement failed: no Chromium left behind
         app.close()
     print(f"\nbench_viewer: {args.checkpoint} ({os.cpu_count()} CPUs; other processes may share them)")
     rows.print_all()

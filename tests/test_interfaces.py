@@ -35,6 +35,10 @@ RESPONSE_FIELDS = [
     ("box_pose", "geometry_msgs/Pose"),
     ("box_size", "geometry_msgs/Vector3"),
     ("num_points", "uint32"),
+    ("found", "bool"),
+    ("score", "float32"),
+    ("candidate_centroids", "geometry_msgs/Point[]"),
+    ("candidate_scores", "float32[]"),
 ]
 
 

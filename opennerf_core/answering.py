@@ -74,6 +74,8 @@ class Snapshot:
     heads: dict[str, tuple[np.ndarray, np.ndarray]]  # level -> (A [D, C], b [D])
     latest_view: tuple[np.ndarray, np.ndarray, int, int, np.ndarray] | None  # K, c2w, w, h, rgb
     cloud_version: int = -1  # SurfaceCloud.version the points were copied at (-1: unknown, nothing is cached)
+    objects: np.ndarray | None = None
+    """[K, D] the fused table's object embeddings (zero rows: unused), to tell instances of different objects apart"""
 
     def point_relevancy(self, text: np.ndarray, level: str) -> np.ndarray:
         """Relevancy of each surface point's embedding e(x) = A f(x) + b with the text embedding [D]."""
@@ -117,6 +119,20 @@ class SplatCache:
         return index
 
 
+def fused_object_of(snap: Snapshot, selected: np.ndarray) -> np.ndarray | None:
+    """[S] the fused object whose embedding is closest to each selected point's object-level embedding (None
+    without a fused table)."""
+    if snap.objects is None or "object" not in snap.heads or selected.size == 0:
+        return None
+    used = np.flatnonzero(np.linalg.norm(snap.objects, axis=1) > 0)
+    if used.size == 0:
+        return None
+    A, b = snap.heads["object"]
+    proj = snap.objects[used] @ A  # [K, C]: the dot product with each object, through the head, per feature
+    scores = snap.features[selected] @ proj.T + snap.objects[used] @ b  # [S, K]
+    return used[np.argmax(scores, axis=1)]
+
+
 def answer_query(
     snap: Snapshot,
     text: str,
@@ -154,7 +170,11 @@ def answer_query(
     # One answer is one object: group what the threshold selects into instances; the most relevant instance
     # that the query names better than the found vocabulary does is the answer, the other such are candidates.
     cell = qc.instance_cell_voxels * cloud_voxel
-    instances = rank_instances(snap.points, np.flatnonzero(rel >= thr), rel, cell, qc.min_instance_points)
+    selected = np.flatnonzero(rel >= thr)
+    groups = fused_object_of(snap, selected)
+    if groups is not None:  # pieces of one fused object join across small gaps; different objects never join
+        cell *= qc.same_object_cell_factor
+    instances = rank_instances(snap.points, selected, rel, cell, qc.min_instance_points, groups)
     instances = instances[: qc.max_instances]
     vocab, same = vocabulary(text)
     A, b = snap.heads[level]

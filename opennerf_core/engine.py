@@ -519,8 +519,10 @@ class Engine:
             for s in range(0, len(points), 65536):
                 feats.append(model.embedding_features(pts_t[s : s + 65536]).cpu())
             features = torch.cat(feats).numpy() if feats else np.zeros((0, model.config.embed_channels))
+        objects = (self.kb.dense_table("object", model.embedding_dim)
+                   if "object" in self.kb.config.levels and self.kb.num_rows("object") else None)
         snap = Snapshot(self.step_count, points, colors, features, self.heads(), self._latest_view,
-                        self.cloud.version)
+                        self.cloud.version, objects)
         self._snapshot = snap
         return snap
 

@@ -36,6 +36,9 @@ class QueryConfig:
     """Instances (by relevancy) whose vocabulary rank is checked: the answer and its candidates come from these."""
     instance_cell_voxels: float = 3.0
     """Selected points are grouped into instances by connectivity over cells of this many surface-cloud voxels."""
+    same_object_cell_factor: float = 3.0
+    """Points that the fused table assigns to the same object are grouped over cells this many times larger (a
+    hole in the selection does not split one mug into two answers; points of different objects never join)."""
     min_instance_points: int = 10
     """Instances with fewer points are noise, never an answer."""
 
@@ -183,12 +186,17 @@ class Instance:
 
 
 def rank_instances(points: np.ndarray, selected: np.ndarray, relevancy: np.ndarray, cell: float,
-                   min_points: int) -> list[Instance]:
-    """Group the selected points ([S] indices) into instances, best median ``relevancy`` [P] first. Instances with
-    fewer than ``min_points`` points are noise and dropped."""
+                   min_points: int, groups: np.ndarray | None = None) -> list[Instance]:
+    """Group the selected points ([S] indices) into instances, best median ``relevancy`` [P] first; with ``groups``
+    [S] (e.g. the fused object of each point) only points of one group join. Instances with fewer than
+    ``min_points`` points are noise and dropped."""
     if selected.size == 0:
         return []
-    labels = group_instances(points[selected], cell)
+    pts = np.asarray(points[selected], np.float64)
+    if groups is not None:  # move each group far from the others: connectivity cannot cross groups
+        span = float(np.ptp(pts, axis=0).max()) + 10.0 * cell
+        pts = pts + np.outer(np.asarray(groups, np.float64), [span, 0.0, 0.0])
+    labels = group_instances(pts, cell)
     order = np.argsort(labels, kind="stable")
     bounds = np.flatnonzero(np.diff(labels[order])) + 1
     out = []

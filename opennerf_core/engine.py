@@ -426,11 +426,22 @@ class Engine:
         return hit
 
     def _vocabulary(self, text: str) -> tuple[np.ndarray, np.ndarray]:
-        """The found vocabulary's embeddings [V, D] (computed once) and which names equal ``text`` [V]."""
+        """The found vocabulary's embeddings [V, D] (computed once) and which names stand for ``text`` itself [V]:
+        the name equal to it and its synonym, the vocabulary name nearest to it when it is also that name's nearest
+        text ("doughnut" and "donut": a query must not lose to its own synonym). Both tests are ranks, so they
+        hold in any embedding space."""
         if self._vocab is None:
             self._vocab = np.stack([self.text_embedding(n) for n in FOUND_VOCABULARY])
+            sims = self._vocab @ self._vocab.T
+            np.fill_diagonal(sims, -np.inf)
+            self._vocab_nearest = sims.max(axis=1)  # [V] each name's similarity to its nearest other name
         key = text.strip().lower()
-        return self._vocab, np.array([n == key for n in FOUND_VOCABULARY])
+        same = np.array([n == key for n in FOUND_VOCABULARY])
+        to_query = self._vocab @ self.text_embedding(text)
+        j = int(np.argmax(np.where(same, -np.inf, to_query)))
+        if to_query[j] > self._vocab_nearest[j]:
+            same[j] = True
+        return self._vocab, same
 
     # --- rendering whole views (offline evaluation; on a CPU this is seconds per view) ---
     @torch.no_grad()

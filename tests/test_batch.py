@@ -147,7 +147,8 @@ def test_a_run_killed_after_the_first_bag_finishes_the_rest_on_restart(bags, tmp
         assert proc.returncode == 130, output[-3000:]
         assert "run the same command again" in output and "Traceback" not in output
         records = summary(out)
-        assert records[first]["status"] == "done" and records[second]["status"] == "interrupted", records
+        # The second is interrupted, or still pending when Ctrl-C came between the first's marker and its start.
+        assert records[first]["status"] == "done" and records[second]["status"] in ("interrupted", "pending"), records
     assert not (out / second / MARKER).exists()
     marker_mtime = (out / first / MARKER).stat().st_mtime_ns
 

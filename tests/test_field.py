@@ -38,7 +38,8 @@ def test_the_bound_is_allocated_in_blocks_and_nothing_else():
     lo, hi = np.floor(AABB[0] / bs), np.floor(AABB[1] / bs)
     assert model.blocks.num_blocks == int(np.prod(hi - lo + 1))
     box = model.aabb.numpy()
-    assert np.all(box[0] <= AABB[0]) and np.all(box[1] >= AABB[1]) and np.all(box[1] - box[0] < AABB[1] - AABB[0] + 2 * bs)
+    assert np.all(box[0] <= AABB[0]) and np.all(box[1] >= AABB[1])
+    assert np.all(box[1] - box[0] < AABB[1] - AABB[0] + 2 * bs)
 
 
 def test_parameter_groups_are_disjoint_and_cover_the_field():
@@ -135,7 +136,8 @@ def test_state_round_trip_answers_identically():
     rebuilt = field_from_state(state)
     assert rebuilt.config == model.config
     skeleton = field_skeleton(state)  # the JSON part alone gives every tensor's shape
-    assert {k: v.shape for k, v in skeleton.state_dict().items()} == {k: v.shape for k, v in state["state_dict"].items()}
+    shapes = {k: v.shape for k, v in state["state_dict"].items()}
+    assert {k: v.shape for k, v in skeleton.state_dict().items()} == shapes
     pts = torch.rand(30, 3) * 0.4
     dirs = torch.nn.functional.normalize(torch.randn(30, 3), dim=-1)
     torch.testing.assert_close(rebuilt.density(pts), model.density(pts), rtol=0, atol=0)

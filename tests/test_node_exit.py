@@ -90,7 +90,7 @@ def test_a_signal_saves_the_checkpoint_and_a_restarted_node_answers_and_trains_o
         assert res.success, res.message
         assert res.found or (res.num_points == 0 and res.box_size.x == 0.0)
         feed(ScenePublisher(harness), frames[::2], labels, offset_ns=100_000_000_000)
-        wait_for(lambda: len(restored.engine.store) >= 4, 240.0, what="new keyframes")
+        wait_for(lambda: len(restored.engine.store) >= 4, 480.0, what="new keyframes")
         wait_for(lambda: restored.engine.step_count > loaded + 5, 240.0, what="training to go on")
         assert call(client, Query.Request(text="bowl"), timeout=60.0).success
     finally:

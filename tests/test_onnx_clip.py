@@ -272,6 +272,17 @@ def test_a_wrong_file_is_refused_naming_it_and_the_expected_signature(tiny, tmp_
     for name in ("manifest.json", "clip_bpe_vocab.txt.gz", "clip_image.onnx"):
         shutil.copy(models_dir / name, tmp_path / name)
     shutil.copy(models_dir / "clip_image.onnx", tmp_path / "clip_text.onnx")  # an image tower posing as text
+    # Its manifest entry is made to match, so the checksum check (tested in test_models_cli) lets it through to the
+    # signature check: a wrong model with a right checksum is still refused by its signature.
+    import json
+
+    from opennerf_core.backends.manifest import sha256_file
+
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    for entry in manifest["models"].values():
+        if entry.get("file") == "clip_text.onnx":
+            entry["sha256"] = sha256_file(tmp_path / "clip_text.onnx")
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
     encoder = ClipTextEncoder(tmp_path)
     with pytest.raises(ModelSignatureError, match=r"clip_text\.onnx: missing input input_ids int64\[N,L\]") as err:
         encoder.encode_text(["a cat"])

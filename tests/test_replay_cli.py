@@ -130,7 +130,10 @@ def test_query_command_answers_from_the_checkpoint(replay_out, tmp_path):
     answers = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
     assert [a["query"] for a in answers] == ["mug", "coffee cup"]
     for a in answers:
-        assert a["level_used"] in ("object", "part") and a["num_points"] > 0
+        assert a["level_used"] in ("object", "part") and 0.0 <= a["score"] <= 1.0
+        # A short replay's field may not name the mug well enough to be found: then no points and no box.
+        assert (a["num_points"] > 0 and a["box"] is not None) if a["found"] else (a["num_points"] == 0
+                                                                                    and a["box"] is None)
         assert Path(a["files"]["cloud"]).is_file()
     assert (out / "mug.ply").is_file()
     # The checkpoint holds replay's held-out views: the same heat maps and overlays as replay's, view by view.

@@ -18,9 +18,9 @@ from opennerf_core.query import (
     OrientedBox,
     QueryConfig,
     background_threshold,
-    calibrated_relevancy,
     choose_level,
     oriented_box,
+    pairwise_relevancy,
     rank_instances,
     vocabulary_rank_score,
 )
@@ -163,7 +163,8 @@ def answer_query(
         rel = snap.point_relevancy(t, level)
     negs = list(negatives or DEFAULT_NEGATIVES)
     neg = np.stack([snap.point_relevancy(embed(n), level) for n in negs], axis=-1)
-    calibrated = calibrated_relevancy(rel, neg, qc.pairwise_temperature)
+    # LERF pairwise relevancy against the canonical negatives: < 0.5 where a negative describes a point better
+    calibrated = pairwise_relevancy(rel, neg, qc.pairwise_temperature)
     if qc.mode == "pairwise" or negatives:
         rel = calibrated
     thr = background_threshold(rel, calibrated, qc.relative_threshold, threshold)

@@ -130,13 +130,6 @@ def oriented_box(points: np.ndarray, up: np.ndarray | None = None) -> OrientedBo
 
 
 # --- answers: instances and "not here" ---
-def calibrated_relevancy(pos: np.ndarray, neg: np.ndarray, temperature: float) -> np.ndarray:
-    """[P] probability-like score per point that the query describes it better than every canonical negative:
-    LERF's pairwise relevancy (0.5 = as well as the closest negative). It is a comparison inside one embedding
-    space, so its scale does not depend on how large that model's raw dot products are."""
-    return pairwise_relevancy(pos, neg, temperature)
-
-
 def group_instances(points: np.ndarray, cell: float) -> np.ndarray:
     """[N, 3] points -> [N] instance label (0..K-1): 3D connected regions of occupied ``cell``-sized voxels
     (26-neighbourhood), so a gap narrower than a cell does not split an object and two objects a few cells apart

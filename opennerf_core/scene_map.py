@@ -189,14 +189,5 @@ class SceneMap:
         blocks = self.field.blocks
         return (blocks.lookup(blocks.block_coords_of(points)) >= 0).numpy()
 
-    def state(self) -> dict:
-        points, colors = self.cloud.arrays()
-        return {"points": points, "colors": colors, "frustum_range": self.frustum_range, "max_depth": self.max_depth}
-
-    def load(self, state: dict) -> None:
-        self.cloud.set(state["points"], state["colors"])
-        self.frustum_range = float(state.get("frustum_range", self.frustum_range))
-        self.max_depth = float(state.get("max_depth", self.max_depth))
-
 
 __all__ = ["MapConfig", "SceneMap"]

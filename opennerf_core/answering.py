@@ -19,6 +19,7 @@ from opennerf_core.query import (
     QueryConfig,
     background_threshold,
     choose_level,
+    merge_touching,
     oriented_box,
     pairwise_relevancy,
     rank_instances,
@@ -28,6 +29,8 @@ from opennerf_core.surface import fill_splat, splat_index
 
 SPLAT_CACHE_VIEWS = 8
 """Views whose splat z-buffer is kept (per cloud version)."""
+SEE_THROUGH_RADIUS = 3
+"""Pixels around a relevancy image's pixel whose nearer depth hides a point seen through a gap of the cloud."""
 
 
 @dataclass
@@ -103,7 +106,7 @@ class SplatCache:
 
     def index(self, snap: Snapshot, K: np.ndarray, c2w: np.ndarray, w: int, h: int):
         if snap.cloud_version < 0:
-            return splat_index(snap.points, K, c2w, w, h)
+            return splat_index(snap.points, K, c2w, w, h, occlusion_radius=SEE_THROUGH_RADIUS)
         key = (snap.cloud_version, len(snap.points), np.asarray(K, np.float64).tobytes(),
                np.asarray(c2w, np.float64).tobytes(), w, h)
         with self._lock:
@@ -111,7 +114,7 @@ class SplatCache:
             if index is not None:
                 self._cache.move_to_end(key)
                 return index
-        index = splat_index(snap.points, K, c2w, w, h)
+        index = splat_index(snap.points, K, c2w, w, h, occlusion_radius=SEE_THROUGH_RADIUS)
         with self._lock:
             self._cache[key] = index
             while len(self._cache) > self.views:
@@ -182,7 +185,9 @@ def answer_query(
     for inst in instances:
         emb = A @ snap.features[inst.indices].mean(axis=0) + b
         inst.score = vocabulary_rank_score(emb, t, vocab, same)
-    found_list = [inst for inst in instances if inst.score >= qc.found_threshold]
+    # Found pieces that touch are one object (a fused object split by the tracker); other instances stay apart.
+    found_list = merge_touching(snap.points, [inst for inst in instances if inst.score >= qc.found_threshold], rel,
+                                qc.instance_cell_voxels * cloud_voxel)
     found = bool(found_list)
     best = found_list[0] if found else (max(instances, key=lambda i: i.score) if instances else None)
     score = best.score if best is not None else 0.0

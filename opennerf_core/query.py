@@ -202,6 +202,48 @@ def rank_instances(points: np.ndarray, selected: np.ndarray, relevancy: np.ndarr
     return out
 
 
+def merge_touching(points: np.ndarray, instances: list[Instance], relevancy: np.ndarray,
+                   cell: float) -> list[Instance]:
+    """Join instances whose points touch (3D connected at ``cell``): the pieces of one object that the tracker
+    split into two fused objects (two tracks of one mug) are one answer. Instances apart stay apart (two mugs on a
+    table are two). A joined instance keeps the best member's score; the list is ranked again by median
+    relevancy."""
+    if len(instances) < 2:
+        return list(instances)
+    member = np.concatenate([np.full(len(inst.indices), k) for k, inst in enumerate(instances)])
+    region = group_instances(points[np.concatenate([inst.indices for inst in instances])], cell)
+    # Union-find over instances that share a connected region.
+    parent = list(range(len(instances)))
+
+    def root(k: int) -> int:
+        while parent[k] != k:
+            parent[k] = parent[parent[k]]
+            k = parent[k]
+        return k
+
+    first_member: dict[int, int] = {}
+    for r, k in zip(region.tolist(), member.tolist(), strict=True):
+        if r in first_member:
+            a, b = root(first_member[r]), root(k)
+            if a != b:
+                parent[max(a, b)] = min(a, b)
+        else:
+            first_member[r] = k
+    joined: dict[int, list[Instance]] = {}
+    for k, inst in enumerate(instances):
+        joined.setdefault(root(k), []).append(inst)
+    out = []
+    for parts in joined.values():
+        if len(parts) == 1:
+            out.append(parts[0])
+            continue
+        idx = np.concatenate([inst.indices for inst in parts])
+        out.append(Instance(idx, float(np.median(relevancy[idx])), points[idx].mean(axis=0),
+                            score=max(inst.score for inst in parts)))
+    out.sort(key=lambda inst: -inst.relevancy)
+    return out
+
+
 def vocabulary_rank_score(embedding: np.ndarray, text: np.ndarray, vocabulary: np.ndarray,
                           same_as_text: np.ndarray | None = None) -> float:
     """Fraction of the vocabulary's names [V, D] that describe ``embedding`` [D] less well than ``text`` [D] does

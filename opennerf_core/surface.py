@@ -123,8 +123,14 @@ def project_to_pixels(
     return u, v, z, front
 
 
+SEE_THROUGH_DEPTH_RATIO = 1.1
+"""A splatted pixel whose depth exceeds this factor times the nearest depth around it is a point seen through a
+gap of the cloud (:func:`splat_index`'s ``occlusion_radius``)."""
+
+
 def splat_index(
-    points: np.ndarray, K: np.ndarray, c2w: np.ndarray, width: int, height: int, radius: int = 1
+    points: np.ndarray, K: np.ndarray, c2w: np.ndarray, width: int, height: int, radius: int = 1,
+    occlusion_radius: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The z-buffer of a splat: ``(pixels [M] flat indices, points [M] indices)``, the nearest point of each pixel
     that any point's (2 radius + 1)^2 footprint reaches; footprint pixels farther from the centre lose to the centre
@@ -134,7 +140,12 @@ def splat_index(
     Two passes instead of one over every footprint pixel (9x fewer scattered writes at radius 1): the nearest point
     centred on each pixel of the image padded by ``radius``, then each pixel takes the nearest of its neighbours'
     with the footprint's depth penalty. The penalty scales depth, so this picks the same point as splatting whole
-    footprints."""
+    footprints.
+
+    ``occlusion_radius`` > 0: a sampled surface has gaps between its points, and a point behind the surface shows
+    through them. Such a pixel is left empty: one whose depth is more than :data:`SEE_THROUGH_DEPTH_RATIO` times
+    the nearest depth within ``occlusion_radius`` pixels of it (background pixels that close to a nearer object's
+    outline are left empty too)."""
     r = int(radius)
     u, v, z, front = project_to_pixels(points, K, c2w)
     keep = front & (u >= -r) & (u < width + r) & (v >= -r) & (v < height + r)
@@ -161,6 +172,12 @@ def splat_index(
             closer = cand < best
             np.minimum(best, cand, out=best)
             np.copyto(owner, centre[ys, xs], where=closer)
+    if occlusion_radius > 0:
+        import cv2
+
+        size = 2 * int(occlusion_radius) + 1
+        nearest = cv2.erode(best.astype(np.float32), np.ones((size, size), np.uint8), borderType=cv2.BORDER_REPLICATE)
+        owner[best > SEE_THROUGH_DEPTH_RATIO * nearest] = -1
     owner = owner.ravel()
     hit = np.flatnonzero(owner >= 0)
     return hit, owner[hit]
@@ -190,9 +207,12 @@ def splat_points(
     width: int,
     height: int,
     radius: int = 1,
+    occlusion_radius: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Project points with a z-buffer: the nearest point wins each pixel of a (2 radius + 1)^2 footprint.
+    """Project points with a z-buffer: the nearest point wins each pixel of a (2 radius + 1)^2 footprint (points
+    seen through gaps of a nearer surface left out with ``occlusion_radius``, see :func:`splat_index`).
 
     Returns (values image [H, W] float32 with NaN where no point lands, colour image [H, W, 3] uint8).
     """
-    return fill_splat(splat_index(points, K, c2w, width, height, radius), values, colors, width, height)
+    index = splat_index(points, K, c2w, width, height, radius, occlusion_radius)
+    return fill_splat(index, values, colors, width, height)

@@ -12,10 +12,19 @@ import numpy as np
 
 
 def isolate_ros(domain_id: int) -> None:
-    """Localhost-only discovery on the test module's own domain (call before rclpy.init)."""
+    """Localhost-only discovery on the test module's own domain (call before rclpy.init, in the module's fixture:
+    a call at import time would be overwritten by the next module pytest collects)."""
     os.environ["ROS_DOMAIN_ID"] = str(domain_id)
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     os.environ["ROS_LOCALHOST_ONLY"] = "1"
+
+
+def init_ros(domain_id: int) -> None:
+    """rclpy.init on the module's own domain; subprocesses started afterwards inherit it through the environment."""
+    import rclpy
+
+    isolate_ros(domain_id)
+    rclpy.init(domain_id=domain_id)
 
 
 class Spinner:

@@ -83,3 +83,21 @@ def test_instances_are_connected_regions():
     labels = group_instances(np.concatenate([a, b]), cell=0.03)
     assert len(set(labels[:100])) == 1 and len(set(labels[100:])) == 1 and labels[0] != labels[100]
     assert len(group_instances(np.zeros((0, 3)), 0.03)) == 0
+
+
+def test_touching_pieces_of_one_object_are_one_answer_and_objects_apart_stay_apart():
+    from opennerf_core.query import Instance, merge_touching
+
+    # One mug split by the tracker into two fused objects (two touching halves), another mug 0.5 m away.
+    left, right, other = blob([0, 0, 0], n=100), blob([0.04, 0, 0], n=100, seed=1), blob([0.5, 0, 0], n=100, seed=2)
+    points = np.concatenate([left, right, other])
+    rel = np.concatenate([np.full(100, 0.9), np.full(100, 0.8), np.full(100, 0.7)])
+    pieces = [Instance(np.arange(k * 100, (k + 1) * 100), float(rel[k * 100]), points[k * 100:(k + 1) * 100].mean(0),
+                       score=s) for k, s in enumerate([1.0, 0.99, 0.995])]
+    merged = merge_touching(points, pieces, rel, cell=0.03)
+    assert len(merged) == 2
+    mug = merged[0]
+    assert sorted(mug.indices.tolist()) == list(range(200)) and mug.score == 1.0
+    np.testing.assert_allclose(mug.centroid, points[:200].mean(0))
+    assert sorted(merged[1].indices.tolist()) == list(range(200, 300))
+    assert merge_touching(points, pieces[:1], rel, 0.03) == pieces[:1] and merge_touching(points, [], rel, 0.03) == []

@@ -16,9 +16,10 @@ import time
 import numpy as np
 import pytest
 
-from tests.helpers_ros import ScenePublisher, Spinner, StatusListener, call, isolate_ros, wait_for
+from tests.helpers_ros import ScenePublisher, Spinner, StatusListener, call, init_ros, wait_for
 
-isolate_ros(70)
+DOMAIN_ID = 70
+"""This module's ROS domain."""
 
 import rclpy  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
@@ -52,7 +53,7 @@ def node_parameters(**extra) -> list[Parameter]:
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-    rclpy.init()
+    init_ros(DOMAIN_ID)
     spinner = Spinner()
     tmp = tmp_path_factory.mktemp("node")
     node = spinner.add(OpenNerfNode(parameter_overrides=node_parameters(
@@ -172,8 +173,10 @@ def test_queries_segment_the_right_objects(world):
         # The relevancy image peaks on the object.
         rel = msg_adapters.image_to_numpy(res.relevancy)
         assert res.relevancy.encoding == "32FC1" and rel.shape == (frame.height, frame.width)
+        # Within 2 pixels: the hottest point may lie on the object's outline, in a pixel whose centre ray just misses
+        # the object, and its 3x3 splat footprint reaches one pixel further.
         v, u = np.unravel_index(int(np.nanargmax(rel)), rel.shape)
-        near = frame.gt_objects[max(v - 1, 0): v + 2, max(u - 1, 0): u + 2]
+        near = frame.gt_objects[max(v - 2, 0): v + 3, max(u - 2, 0): u + 3]
         assert oid in near, (text, frame.gt_objects[v, u])
         assert res.overlay.encoding == "rgb8" and res.overlay.width == frame.width
     print("precision, recall per query:", report)

@@ -13,9 +13,10 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers_ros import ScenePublisher, Spinner, StatusListener, call, isolate_ros, wait_for
+from tests.helpers_ros import ScenePublisher, Spinner, StatusListener, call, init_ros, wait_for
 
-isolate_ros(74)
+DOMAIN_ID = 74
+"""This module's ROS domain."""
 
 import rclpy  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
@@ -30,7 +31,7 @@ SMALL = dict(min_keyframes=6, keyframe_queue_size=64, ready_steps=10, field_reso
 
 @pytest.fixture(scope="module")
 def ros():
-    rclpy.init()
+    init_ros(DOMAIN_ID)
     spinner = Spinner()
     harness = spinner.add(rclpy.create_node("exit_harness"))
     frames, labels = generate_frames(SceneConfig(num_frames=12, width=80, height=60))
@@ -89,8 +90,15 @@ def test_a_signal_saves_the_checkpoint_and_a_restarted_node_answers_and_trains_o
         # Answered (a field of a few steps may not find the mug: found is then false, with an empty box).
         assert res.success, res.message
         assert res.found or (res.num_points == 0 and res.box_size.x == 0.0)
-        feed(ScenePublisher(harness), frames[::2], labels, offset_ns=100_000_000_000)
-        wait_for(lambda: len(restored.engine.store) >= 4, 480.0, what="new keyframes")
+        # A new publisher: messages sent before it has matched the restored node's subscriptions are lost.
+        again = ScenePublisher(harness)
+        wait_for(lambda: all(pub.get_subscription_count() for pub in (again.image, again.pose, again.objects)), 60.0,
+                 what="the restored node's subscriptions")
+        feed(again, frames[::2], labels, offset_ns=100_000_000_000)
+        try:
+            wait_for(lambda: len(restored.engine.store) >= 4, 240.0, what="new keyframes")
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}; the restored node's status: {restored.status()}") from None
         wait_for(lambda: restored.engine.step_count > loaded + 5, 240.0, what="training to go on")
         assert call(client, Query.Request(text="bowl"), timeout=60.0).success
     finally:

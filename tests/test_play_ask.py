@@ -14,9 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.helpers_ros import Spinner, isolate_ros, wait_for
+from tests.helpers_ros import Spinner, init_ros, wait_for
 
-isolate_ros(76)
+DOMAIN_ID = 76
+"""This module's ROS domain."""
 
 import rclpy  # noqa: E402
 
@@ -34,7 +35,7 @@ def opennerf(*argv: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def ros():
-    rclpy.init()
+    init_ros(DOMAIN_ID)
     spinner = Spinner(num_threads=2)
     node = spinner.add(rclpy.create_node("play_ask_test"))
     yield node

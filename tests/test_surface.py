@@ -154,6 +154,21 @@ def test_splat_index_equals_splatting_every_footprint_pixel(radius):
     np.testing.assert_allclose(scaled, ref.ravel()[pix], rtol=1e-6)
 
 
+def test_a_point_seen_through_a_gap_of_a_nearer_surface_is_left_out():
+    # A wall of points 1 m away every 3 pixels (gaps the 3x3 footprint does not close), a point 2 m away behind it.
+    fx = K[0, 0]
+    us, vs = np.meshgrid(np.arange(0, 40, 4), np.arange(0, 30, 4))
+    wall = np.stack([(us.ravel() - K[0, 2]) / fx, (vs.ravel() - K[1, 2]) / K[1, 1], np.ones(us.size)], 1)
+    hidden = np.array([[(18 - K[0, 2]) / fx * 2.0, (14 - K[1, 2]) / K[1, 1] * 2.0, 2.0]])
+    pts = np.concatenate([wall, hidden])
+    pix, owner = splat_index(pts, K, np.eye(4), 40, 30, 1)
+    assert len(pts) - 1 in owner  # plain splatting shows it through the gap
+    pix, owner = splat_index(pts, K, np.eye(4), 40, 30, 1, occlusion_radius=3)
+    assert len(pts) - 1 not in owner and set(owner) == set(range(len(pts) - 1))
+    # Alone, it is seen.
+    assert np.array_equal(splat_index(hidden, K, np.eye(4), 40, 30, 1, occlusion_radius=3)[1], [0] * 9)
+
+
 @pytest.mark.parametrize("span", [50, 1 << 20, 1 << 40])  # packed keys; at the 21-bit edge; the fallback
 def test_voxel_groups_equal_a_row_unique(span):
     rng = np.random.default_rng(span % 97)

@@ -4,11 +4,27 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import cv2
 import numpy as np
 
 from opennerf_core.sfm.alignment import umeyama
 from opennerf_core.sfm.errors import SfmError
 from opennerf_core.sfm.points import TriangulatedPoints
+
+DEPTH_SMOOTH_RATIO = 1.05
+"""A depth sample counts when the 3x3 neighbourhood's largest valid depth is within this factor of its smallest."""
+
+
+def _smooth_depth_mask(depth: np.ndarray) -> np.ndarray:
+    """Pixels whose 3x3 neighbourhood is valid and nearly flat in depth. Keypoints gather on object outlines, where
+    the sensor pixel a keypoint rounds to often belongs to the background: those samples are left out, or the
+    median ratio is biased upward."""
+    d = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+    kernel = np.ones((3, 3), np.uint8)
+    hi = cv2.dilate(d, kernel)
+    big = np.float32(1e30)  # stands for "no valid depth" under the erosion (cv2 pads with the largest value)
+    lo = cv2.erode(np.where(d > 0, d, big), kernel).astype(np.float64)
+    return (d > 0) & (lo < big) & (hi <= DEPTH_SMOOTH_RATIO * lo)
 
 
 def scale_from_depth(
@@ -17,13 +33,15 @@ def scale_from_depth(
     depths: Sequence[np.ndarray | None],
     min_samples: int = 20,
 ) -> tuple[float, int]:
-    """Median of sensor depth / model depth over every observed point (the sensor depth at the observed pixel,
-    metres; 0 / NaN invalid). Returns ``(scale, number of ratios)``: model units x scale = metres.
+    """Median of sensor depth / model depth over the observed points (the sensor depth at the observed pixel,
+    metres; 0 / NaN invalid) that lie on smooth depth, away from depth edges. Returns ``(scale, number of
+    ratios)``: model units x scale = metres.
 
-    The median ignores outliers (depth edges, wrong matches); raises SfmError when fewer than ``min_samples``
-    observations have a valid sensor depth."""
+    The median ignores the remaining outliers (wrong matches). Where fewer than ``min_samples`` observations lie
+    on smooth depth, every valid one counts; raises SfmError when fewer than ``min_samples`` observations have a
+    valid sensor depth at all."""
     poses = np.asarray(poses_c2w, dtype=np.float64).reshape(-1, 4, 4)
-    ratios = []
+    ratios, smooth = [], []
     for i, (uv, index) in enumerate(tri.observations):
         depth = depths[i] if i < len(depths) else None
         if depth is None or not len(index) or not np.all(np.isfinite(poses[i])):
@@ -36,7 +54,11 @@ def scale_from_depth(
         d = depth[v, u].astype(np.float64)
         ok = np.isfinite(d) & (d > 0) & (z > 0)
         ratios.append(d[ok] / z[ok])
+        smooth.append(_smooth_depth_mask(depth)[v, u][ok])
     r = np.concatenate(ratios) if ratios else np.zeros(0)
+    flat = np.concatenate(smooth) if smooth else np.zeros(0, dtype=bool)
+    if flat.sum() >= min_samples:
+        r = r[flat]
     if len(r) < min_samples:
         raise SfmError(f"scale from depth: only {len(r)} observed points have a valid sensor depth; expected at "
                        f"least {min_samples}")

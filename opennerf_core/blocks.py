@@ -180,9 +180,10 @@ class BlockMap:
             index[o[0] : o[0] + s[0], o[1] : o[1] + s[1], o[2] : o[2] + s[2]] = self.index
         self.index, self.lo = index, lo
 
-    def _grow_capacity(self, needed: int) -> None:
+    def _grow_capacity(self, needed: int, exact: bool = False) -> None:
+        """Room for ``needed`` blocks: at least twice the old capacity (and 64), or ``exact``ly ``needed``."""
         old = self.capacity
-        capacity = max(needed, 2 * old, 64)
+        capacity = max(needed, old) if exact else max(needed, 2 * old, 64)
         self.coords = torch.cat([self.coords, torch.zeros((capacity - old, 3), dtype=torch.int64)])
         self.used = torch.cat([self.used, torch.zeros(capacity - old, dtype=torch.bool)])
         self.last_seen = torch.cat([self.last_seen, torch.zeros(capacity - old, dtype=torch.int64)])
@@ -206,7 +207,7 @@ class BlockMap:
         """Rebuild from :meth:`state` (the grids' rows stay where their slots say)."""
         capacity = int(state["capacity"])
         if capacity > self.capacity:
-            self._grow_capacity(capacity)
+            self._grow_capacity(capacity, exact=True)
         slots = torch.as_tensor(np.asarray(state["slots"]), dtype=torch.int64)
         coords = torch.as_tensor(np.asarray(state["coords"]), dtype=torch.int64).reshape(-1, 3)
         if len(slots) != len(coords) or (len(slots) and (slots.min() < 0 or slots.max() >= self.capacity)):

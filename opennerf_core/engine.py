@@ -572,7 +572,7 @@ class Engine:
             return {
                 "views": list(self.extra_views),
                 "version": CHECKPOINT_VERSION,
-                "engine_config": _config_to_dict(self.config),
+                "engine_config": self._config_with_map_ranges(),
                 "field": field_state(model),
                 "knowledge": self.kb.state_dict(),
                 "cloud": {"points": points, "colors": colors},
@@ -580,6 +580,16 @@ class Engine:
                 "step": self.step_count,
                 "latest_view": self._latest_view,
             }
+
+    def _config_with_map_ranges(self) -> dict:
+        """The config with the map's resolved depth limit and frustum range (chosen from the first keyframes when
+        left automatic), so a map loaded from the checkpoint allocates as the saved one did."""
+        config = _config_to_dict(self.config)
+        for key in ("max_depth", "frustum_range"):
+            value = float(getattr(self.map, key))
+            if value > 0:
+                config["map"][key] = value
+        return config
 
     def save_checkpoint(self, path: str) -> None:
         """Write the field, the fused table and the surface cloud as one safetensors file (arrays as tensors, the

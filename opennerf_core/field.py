@@ -99,7 +99,7 @@ class EmbeddingField(nn.Module):
         self.embedding_dim = int(embedding_dim)
         self.blocks = BlockMap(voxel, config.block_voxels)
         if capacity:
-            self.blocks._grow_capacity(int(capacity))
+            self.blocks._grow_capacity(int(capacity), exact=True)
         self.density_grid = SparseBlockGrid(self.blocks, 1, 1, init=config.density_init)
 
         def grids(levels: tuple[int, ...], channels: int, noise: float) -> nn.ModuleList:
@@ -263,13 +263,26 @@ class EmbeddingField(nn.Module):
 def field_state(field: EmbeddingField) -> dict:
     """Everything needed to rebuild a field (config, voxel size, embedding size, block map, weights): nested dicts
     whose numpy/tensor leaves are data and whose other leaves are JSON values."""
+    # Compacted: the used blocks become slots 0..B-1 and only their rows (and each grid's null row) are kept, so a
+    # checkpoint grows with the map, not with the capacity the block map has reserved for growth.
+    used = torch.nonzero(field.blocks.used, as_tuple=True)[0]
+    blocks = {**field.blocks.state(), "slots": np.arange(len(used), dtype=np.int64), "capacity": int(len(used))}
+    grids = {f"{name}.weight": grid for name, grid in field.named_modules() if isinstance(grid, SparseBlockGrid)}
+    state_dict = {}
+    for key, value in field.state_dict().items():
+        grid = grids.get(key)
+        if grid is not None:
+            null = torch.tensor([value.shape[0] - 1], device=grid.slot_rows(used).device)
+            state_dict[key] = value[torch.cat([grid.slot_rows(used), null])].detach().cpu()  # a gather: a copy
+        else:
+            # clone: on the CPU .cpu() is a view, and training may keep changing the weights while they are written
+            state_dict[key] = value.detach().cpu().clone()
     return {
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(field.config).items()},
         "voxel": field.voxel_size,
         "embedding_dim": field.embedding_dim,
-        "blocks": field.blocks.state(),
-        # clone: on the CPU .cpu() is a view, and training may keep changing the weights while they are written
-        "state_dict": {k: v.detach().cpu().clone() for k, v in field.state_dict().items()},
+        "blocks": blocks,
+        "state_dict": state_dict,
     }
 
 

@@ -118,7 +118,13 @@ def test_round_trip_answers_identically_and_trains_on(engine, small_scene, tmp_p
     assert [p.name for p in path.parent.iterdir()] == [CHECKPOINT_FILENAME]  # no temp file left
     frames, labels = small_scene
     loaded = load(path, make_fast_backend(labels))
-    assert loaded.config == engine.config and loaded.step_count == engine.step_count
+    # The config, with the map's automatic depth limit and frustum range as the saved map resolved them.
+    resolved = dataclasses.replace(engine.config.map, max_depth=engine.map.max_depth,
+                                   frustum_range=engine.map.frustum_range)
+    assert engine.map.max_depth > 0 and engine.config.map.max_depth == 0
+    assert loaded.config == dataclasses.replace(engine.config, map=resolved)
+    assert (loaded.map.max_depth, loaded.map.frustum_range) == (engine.map.max_depth, engine.map.frustum_range)
+    assert loaded.step_count == engine.step_count
     assert loaded.labels.objects == engine.labels.objects and loaded.labels.parts == engine.labels.parts
     for text, level in (("mug", "auto"), ("toy car", "object"), ("wheel", "part"), ("table", "background")):
         assert_same_result(engine.query(text, level=level), loaded.query(text, level=level))

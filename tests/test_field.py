@@ -149,3 +149,26 @@ def test_state_round_trip_answers_identically():
         for p in model.parameters():
             p.add_(1.0)
     assert all(torch.equal(saved[k], v) for k, v in state["state_dict"].items())
+
+
+def test_a_saved_state_holds_the_used_blocks_only_and_the_rebuilt_field_grows_on():
+    model = make_field(seed=5)
+    blocks = model.blocks
+    used = torch.nonzero(blocks.used, as_tuple=True)[0]
+    blocks.free(used[1::3])  # holes, as eviction leaves them
+    blocks._grow_capacity(blocks.capacity * 4)  # room reserved for growth
+    state = field_state(model)
+    kept = int(blocks.used.sum())
+    per = model.density_grid.n ** 3
+    assert state["blocks"]["capacity"] == kept < blocks.capacity
+    assert state["state_dict"]["density_grid.weight"].shape[0] == kept * per + 1
+    rebuilt = field_from_state(state)
+    assert rebuilt.blocks.capacity == kept and rebuilt.blocks.num_blocks == kept
+    pts = torch.rand(400, 3) * 0.4
+    torch.testing.assert_close(rebuilt.density(pts), model.density(pts), rtol=0, atol=0)
+    torch.testing.assert_close(rebuilt.embedding_features(pts), model.embedding_features(pts), rtol=0, atol=0)
+    # Growing after the load keeps what was loaded.
+    far = torch.tensor([[3.0, 3.0, 3.0]])
+    rebuilt.blocks.allocate(rebuilt.blocks.block_coords_of(far))
+    assert rebuilt.blocks.num_blocks == kept + 1
+    torch.testing.assert_close(rebuilt.density(pts), model.density(pts), rtol=0, atol=0)

@@ -13,21 +13,24 @@ training for longer than its copy.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 
 from opennerf_core.answering import QueryResult, Snapshot, SplatCache, answer_query
 from opennerf_core.backends.base import Backend2D, make_backend
-from opennerf_core.field import EmbeddingField, FieldConfig, field_from_state, field_state
+from opennerf_core.engine_checkpoint import CHECKPOINT_VERSION as CHECKPOINT_VERSION  # imported from here too
+from opennerf_core.engine_checkpoint import engine_state, load_engine, save_engine
+from opennerf_core.engine_config import EngineConfig as EngineConfig
+from opennerf_core.engine_config import dataclass_from_dict as dataclass_from_dict
+from opennerf_core.engine_config import resolve_device
+from opennerf_core.field import EmbeddingField
 from opennerf_core.geometry import (
     backproject_depth,
     image_rays,
@@ -36,85 +39,18 @@ from opennerf_core.geometry import (
     scene_box_from_points,
 )
 from opennerf_core.imaging import resize_frame as resize_frame  # moved there; evaluation and tests import it here
-from opennerf_core.knowledge import KeyframeKnowledge, KnowledgeBase, KnowledgeConfig, prepare_keyframe
+from opennerf_core.knowledge import KeyframeKnowledge, KnowledgeBase, prepare_keyframe
 from opennerf_core.query import (
-    QueryConfig,
     choose_level,
 )
 from opennerf_core.rendering import estimate_surface, render_rays
-from opennerf_core.scene_map import MapConfig, SceneMap
+from opennerf_core.scene_map import SceneMap
 from opennerf_core.surface import SurfaceCloud
-from opennerf_core.training import Keyframe, RayStore, Trainer, TrainerConfig
+from opennerf_core.training import Keyframe, RayStore, Trainer
 from opennerf_core.types import Frame, SceneLabels
 from opennerf_core.vocabulary import FOUND_VOCABULARY
 
 log = logging.getLogger("opennerf_core.engine")
-CHECKPOINT_VERSION = 2
-"""Schema of :meth:`Engine.save_checkpoint` (2: safetensors + JSON; 1 was a torch pickle, now refused)."""
-
-
-@dataclass
-class EngineConfig:
-    """Everything that shapes one pipeline."""
-
-    backend: str = "simulated"
-    """2D backend by name ("simulated", "onnx")."""
-    backend_options: dict = dataclasses.field(default_factory=dict)
-    """Keyword options of the backend factory (e.g. models_dir for "onnx")."""
-    knowledge: KnowledgeConfig = dataclasses.field(default_factory=KnowledgeConfig)
-    """The 2D stage (integration on/off)."""
-    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
-    """The embedding field."""
-    trainer: TrainerConfig = dataclasses.field(default_factory=TrainerConfig)
-    """Optimisation."""
-    query: QueryConfig = dataclasses.field(default_factory=QueryConfig)
-    """Relevancy and decomposition."""
-    device: str = "auto"
-    """"auto" (CUDA when available), "cpu" or "cuda[:N]"."""
-    train_max_width: int = 320
-    """Keyframes wider than this are downscaled for training and the 2D stage's maps."""
-    knowledge_max_width: int = 640
-    """The 2D stage (proposals, masks, crops, tracking) sees keyframes at up to this width (the camera's own when
-    narrower), independent of ``train_max_width``; its maps are then resampled to the training resolution."""
-    map: MapConfig = dataclasses.field(default_factory=MapConfig)
-    """How the map grows (block allocation, memory cap, eviction) and what joins the surface cloud."""
-    scene_box: tuple[float, ...] | None = None
-    """Box (xmin, ymin, zmin, xmax, ymax, zmax) in the fixed frame allocated when the field is built (it fixes the
-    voxel size with ``field.resolution``); None: bound the first keyframes. The map grows beyond it either way."""
-    focus_radius: float = 0.6
-    """Automatic first bound: when the cameras look at a common point, keep depth within this factor of the median
-    camera distance from it (0: bound all depth)."""
-    cloud_stride: int = 2
-    """Pixel stride when back-projecting keyframe depth into the surface cloud."""
-    triangulate: bool = True
-    """Keyframes without sensor depth get sparse geometry from feature matches triangulated with their known poses
-    (pycolmap): density seeds, DS-NeRF depth targets weighted by reprojection error, and map blocks around them."""
-    triangulate_window: int = 32
-    """Triangulate over at most this many of the latest keyframes without depth at a time (the node runs it
-    incrementally, off the callback threads)."""
-    rendered_cloud_after_steps: int = 200
-    """Keyframes without sensor depth join the surface cloud with rendered depth after this many training steps."""
-    tracker_rendered_depth: bool = False
-    """Give trackers that warp masks between views (the onnx backend's) depth rendered from the field for frames
-    without sensor depth. A whole-view render: seconds per keyframe on a CPU, so off by default; turn on with CUDA."""
-    eval_chunk: int = 8192
-    """Rays per chunk when rendering a whole view (offline evaluation)."""
-    eval_coarse_samples: int = 128
-    """Density-only samples per ray that locate the surface before the rendering pass (views without depth)."""
-    snapshot_every: int = 0
-    """Refresh the query snapshot every this many training steps from the training thread (0: only on demand;
-    the node sets it)."""
-    seed: int = 0
-    """Seed of ray sampling and the backend."""
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(name)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {name!r} requested but CUDA is not available; use 'auto' or 'cpu'")
-    return dev
 
 
 class Engine:
@@ -564,40 +500,15 @@ class Engine:
                             self.cloud_voxel(), self._splats, level=level, threshold=threshold, negatives=negatives,
                             max_points=max_points, view=view, render_image=render_image)
 
-    # --- checkpoints ---
+    # --- checkpoints (opennerf_core.engine_checkpoint) ---
     def state_dict(self) -> dict:
-        model = self.ensure_field()
-        points, colors = self.cloud.arrays()
-        with self.locked():
-            return {
-                "views": list(self.extra_views),
-                "version": CHECKPOINT_VERSION,
-                "engine_config": self._config_with_map_ranges(),
-                "field": field_state(model),
-                "knowledge": self.kb.state_dict(),
-                "cloud": {"points": points, "colors": colors},
-                "labels": self.labels.to_json(),
-                "step": self.step_count,
-                "latest_view": self._latest_view,
-            }
-
-    def _config_with_map_ranges(self) -> dict:
-        """The config with the map's resolved depth limit and frustum range (chosen from the first keyframes when
-        left automatic), so a map loaded from the checkpoint allocates as the saved one did."""
-        config = _config_to_dict(self.config)
-        for key in ("max_depth", "frustum_range"):
-            value = float(getattr(self.map, key))
-            if value > 0:
-                config["map"][key] = value
-        return config
+        return engine_state(self)
 
     def save_checkpoint(self, path: str) -> None:
         """Write the field, the fused table and the surface cloud as one safetensors file (arrays as tensors, the
         rest as JSON in its header; :mod:`opennerf_core.checkpoint`), atomically: temp file, fsync, rename, fsync of
         the directory. A writer killed at any moment leaves the previous file at ``path`` intact."""
-        from opennerf_core.checkpoint import write_checkpoint
-
-        write_checkpoint(path, self.state_dict(), CHECKPOINT_VERSION)
+        save_engine(self, path)
 
     @classmethod
     def load_checkpoint(
@@ -611,60 +522,4 @@ class Engine:
         is a ``CheckpointNotFoundError``, also a FileNotFoundError; an old ``.pt`` a ``LegacyCheckpointError`` that
         says how to regenerate it).
         """
-        from opennerf_core.checkpoint import CheckpointError, read_engine_checkpoint
-
-        state = read_engine_checkpoint(path, CHECKPOINT_VERSION)
-        where = f"checkpoint {path}"
-        # The state is validated; what remains are values of the right types that the builders may still refuse
-        # (a device name, a labels text): their errors become the checkpoint's.
-        try:
-            config = _config_from_dict(state["engine_config"], config_overrides or {})
-            engine = cls(config, backend=backend)
-        except (ValueError, TypeError, RuntimeError) as exc:
-            raise CheckpointError(f"{where}: engine_config: {exc}") from None
-        try:
-            engine.labels = SceneLabels.from_json(state["labels"])
-        except (ValueError, TypeError, AttributeError) as exc:
-            raise CheckpointError(f"{where}: labels: {exc}") from None
-        try:
-            engine.kb.load_state_dict(state["knowledge"])
-            engine.model = field_from_state(state["field"], engine.device)
-        except (ValueError, RuntimeError) as exc:
-            raise CheckpointError(f"{where}: {exc}") from None
-        if backend is not None and backend.embedding_dim != engine.model.embedding_dim:
-            raise CheckpointError(f"{where}: the field's embeddings have {engine.model.embedding_dim} dimensions, "
-                                  f"the backend's {backend.embedding_dim}")
-        engine.trainer = Trainer(engine.model, engine.kb, engine.store, config.trainer, seed=config.seed)
-        engine.trainer.step_count = int(state["step"])
-        engine.trainer._initialised = True
-        engine.cloud.set(state["cloud"]["points"], state["cloud"]["colors"])
-        engine._latest_view = state["latest_view"]
-        engine.extra_views = list(state["views"])
-        return engine
-
-
-def _config_to_dict(config: EngineConfig) -> dict:
-    return asdict(config)
-
-
-def dataclass_from_dict(cls: type, data: dict) -> object:
-    """Rebuild a (nested) config dataclass from :func:`dataclasses.asdict` output; unknown keys are ignored (a
-    checkpoint from a newer version still loads) and lists become tuples where the field's default is a tuple."""
-    kwargs = {}
-    defaults = cls()
-    for f in dataclasses.fields(cls):
-        if f.name not in data:
-            continue
-        value, current = data[f.name], getattr(defaults, f.name)
-        if dataclasses.is_dataclass(current) and isinstance(value, dict):
-            value = dataclass_from_dict(type(current), value)
-        elif isinstance(current, tuple) and isinstance(value, list):
-            value = tuple(value)
-        elif f.name == "scene_box" and value is not None:
-            value = tuple(value)
-        kwargs[f.name] = value
-    return cls(**kwargs)
-
-
-def _config_from_dict(data: dict, overrides: dict) -> EngineConfig:
-    return dataclass_from_dict(EngineConfig, {**data, **overrides})  # type: ignore[return-value]
+        return load_engine(cls, path, config_overrides, backend)

@@ -193,6 +193,7 @@ def test_resolve_device_and_config_round_trip():
 
 
 def test_relevancy_images_reuse_the_views_z_buffer_until_the_cloud_changes(small_scene):
+    from opennerf_core.answering import SEE_THROUGH_RADIUS
     from opennerf_core.surface import splat_points
 
     frames, _ = small_scene
@@ -202,7 +203,8 @@ def test_relevancy_images_reuse_the_views_z_buffer_until_the_cloud_changes(small
 
     def uncached(result, snap):
         rel = snap.point_relevancy(engine.text_embedding("mug"), result.level_used)
-        return splat_points(snap.points, rel, snap.colors, f.K, f.pose_c2w, f.width, f.height)[0]
+        return splat_points(snap.points, rel, snap.colors, f.K, f.pose_c2w, f.width, f.height,
+                            occlusion_radius=SEE_THROUGH_RADIUS)[0]
 
     snap = engine.snapshot()
     version = snap.cloud_version

@@ -1,0 +1,109 @@
+"""The engine's configuration: one dataclass of everything that shapes a pipeline, its device, and its round trip
+through plain dicts (checkpoints carry it as JSON)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import asdict, dataclass
+
+import torch
+
+from opennerf_core.field import FieldConfig
+from opennerf_core.knowledge import KnowledgeConfig
+from opennerf_core.query import QueryConfig
+from opennerf_core.scene_map import MapConfig
+from opennerf_core.training import TrainerConfig
+
+
+@dataclass
+class EngineConfig:
+    """Everything that shapes one pipeline."""
+
+    backend: str = "simulated"
+    """2D backend by name ("simulated", "onnx")."""
+    backend_options: dict = dataclasses.field(default_factory=dict)
+    """Keyword options of the backend factory (e.g. models_dir for "onnx")."""
+    knowledge: KnowledgeConfig = dataclasses.field(default_factory=KnowledgeConfig)
+    """The 2D stage (integration on/off)."""
+    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
+    """The embedding field."""
+    trainer: TrainerConfig = dataclasses.field(default_factory=TrainerConfig)
+    """Optimisation."""
+    query: QueryConfig = dataclasses.field(default_factory=QueryConfig)
+    """Relevancy and decomposition."""
+    device: str = "auto"
+    """"auto" (CUDA when available), "cpu" or "cuda[:N]"."""
+    train_max_width: int = 320
+    """Keyframes wider than this are downscaled for training and the 2D stage's maps."""
+    knowledge_max_width: int = 640
+    """The 2D stage (proposals, masks, crops, tracking) sees keyframes at up to this width (the camera's own when
+    narrower), independent of ``train_max_width``; its maps are then resampled to the training resolution."""
+    map: MapConfig = dataclasses.field(default_factory=MapConfig)
+    """How the map grows (block allocation, memory cap, eviction) and what joins the surface cloud."""
+    scene_box: tuple[float, ...] | None = None
+    """Box (xmin, ymin, zmin, xmax, ymax, zmax) in the fixed frame allocated when the field is built (it fixes the
+    voxel size with ``field.resolution``); None: bound the first keyframes. The map grows beyond it either way."""
+    focus_radius: float = 0.6
+    """Automatic first bound: when the cameras look at a common point, keep depth within this factor of the median
+    camera distance from it (0: bound all depth)."""
+    cloud_stride: int = 2
+    """Pixel stride when back-projecting keyframe depth into the surface cloud."""
+    triangulate: bool = True
+    """Keyframes without sensor depth get sparse geometry from feature matches triangulated with their known poses
+    (pycolmap): density seeds, DS-NeRF depth targets weighted by reprojection error, and map blocks around them."""
+    triangulate_window: int = 32
+    """Triangulate over at most this many of the latest keyframes without depth at a time (the node runs it
+    incrementally, off the callback threads)."""
+    rendered_cloud_after_steps: int = 200
+    """Keyframes without sensor depth join the surface cloud with rendered depth after this many training steps."""
+    tracker_rendered_depth: bool = False
+    """Give trackers that warp masks between views (the onnx backend's) depth rendered from the field for frames
+    without sensor depth. A whole-view render: seconds per keyframe on a CPU, so off by default; turn on with CUDA."""
+    eval_chunk: int = 8192
+    """Rays per chunk when rendering a whole view (offline evaluation)."""
+    eval_coarse_samples: int = 128
+    """Density-only samples per ray that locate the surface before the rendering pass (views without depth)."""
+    snapshot_every: int = 0
+    """Refresh the query snapshot every this many training steps from the training thread (0: only on demand;
+    the node sets it)."""
+    seed: int = 0
+    """Seed of ray sampling and the backend."""
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} requested but CUDA is not available; use 'auto' or 'cpu'")
+    return dev
+
+
+def config_to_dict(config: EngineConfig) -> dict:
+    return asdict(config)
+
+
+def dataclass_from_dict(cls: type, data: dict) -> object:
+    """Rebuild a (nested) config dataclass from :func:`dataclasses.asdict` output; unknown keys are ignored (a
+    checkpoint from a newer version still loads) and lists become tuples where the field's default is a tuple."""
+    kwargs = {}
+    defaults = cls()
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        value, current = data[f.name], getattr(defaults, f.name)
+        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+            value = dataclass_from_dict(type(current), value)
+        elif isinstance(current, tuple) and isinstance(value, list):
+            value = tuple(value)
+        elif f.name == "scene_box" and value is not None:
+            value = tuple(value)
+        kwargs[f.name] = value
+    return cls(**kwargs)
+
+
+def config_from_dict(data: dict, overrides: dict) -> EngineConfig:
+    return dataclass_from_dict(EngineConfig, {**data, **overrides})  # type: ignore[return-value]
+
+
+__all__ = ["EngineConfig", "config_from_dict", "config_to_dict", "dataclass_from_dict", "resolve_device"]

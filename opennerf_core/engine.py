@@ -248,16 +248,10 @@ class Engine:
         v, u = v.reshape(-1), u.reshape(-1)
         o, d, _ = pixel_rays(torch.as_tensor(frame.K, dtype=torch.float32),
                              torch.as_tensor(frame.pose_c2w, dtype=torch.float32), u, v)
-        t = self._estimate_surface(model, o.to(self.device), d.to(self.device)).cpu()
+        t = estimate_surface(model, o.to(self.device), d.to(self.device), self.config.eval_coarse_samples).cpu()
         ok = torch.isfinite(t)
         pts = (o[ok] + d[ok] * t[ok, None]).numpy()
         self.map.add_surface(pts, frame.rgb[v[ok].numpy(), u[ok].numpy()])
-
-    def _estimate_surface(self, model: EmbeddingField, origins: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
-        c = self.config
-        return estimate_surface(model, origins, dirs, c.eval_coarse_samples,
-                                max_step=c.eval_coarse_step_voxels * model.voxel_size,
-                                max_samples=c.eval_coarse_max_samples)
 
     def triangulate_keyframes(self, progress: bool = False, window: int | None = None) -> int:
         """Sparse geometry for keyframes without sensor depth that have none yet, over the latest ``window`` of them
@@ -398,7 +392,7 @@ class Engine:
                 sl = slice(s, s + self.config.eval_chunk)
                 oc, dc = o[sl].to(self.device), d[sl].to(self.device)
                 # Two passes, as without sensor depth: find the surface from density, then sample around it.
-                surface = self._estimate_surface(model, oc, dc)
+                surface = estimate_surface(model, oc, dc, self.config.eval_coarse_samples)
                 r = render_rays(model, oc, dc, surface, self.config.trainer.sampling, jitter=False)
                 outs["rgb"].append(r.rgb.cpu())
                 outs["depth"].append((r.depth * cos[sl].to(self.device)).cpu())

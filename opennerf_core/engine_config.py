@@ -63,11 +63,6 @@ class EngineConfig:
     """Rays per chunk when rendering a whole view (offline evaluation)."""
     eval_coarse_samples: int = 128
     """Density-only samples per ray that locate the surface before the rendering pass (views without depth)."""
-    eval_coarse_step_voxels: float = 2.0
-    """The density-only samples are at most this many finest voxels apart on the longest ray (more samples in a
-    map metres across, up to ``eval_coarse_max_samples``): a surface a few voxels thick is not stepped over."""
-    eval_coarse_max_samples: int = 1024
-    """See ``eval_coarse_step_voxels``."""
     snapshot_every: int = 0
     """Refresh the query snapshot every this many training steps from the training thread (0: only on demand;
     the node sets it)."""

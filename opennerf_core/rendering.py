@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import torch
@@ -151,18 +150,11 @@ def render_rays(
 
 @torch.no_grad()
 def estimate_surface(model: EmbeddingField, origins: Tensor, dirs: Tensor, num_samples: int = 128,
-                     near: float = 0.05, max_range: float = SamplingConfig.max_range, max_step: float = 0.0,
-                     max_samples: int = 1024) -> Tensor:
+                     near: float = 0.05, max_range: float = SamplingConfig.max_range) -> Tensor:
     """Distance [N] where each ray's transmittance falls below 0.5, from density alone (NaN: the ray stays
-    transparent). Used as the surface for a second, band-limited pass when no sensor depth is given.
-
-    ``max_step`` > 0: at least as many samples (up to ``max_samples``) as keep them at most that far apart on the
-    longest ray, so that a surface a few voxels thick is not stepped over in a map metres across."""
+    transparent). Used as the surface for a second, band-limited pass when no sensor depth is given."""
     t_near, t_far = ray_box_intersection(origins, dirs, model.aabb, near, max_range)
     n = t_near.shape[0]
-    if max_step > 0 and n:
-        span = float((t_far - t_near).clamp_min(0).max())
-        num_samples = int(min(max(num_samples, math.ceil(span / max_step)), max(max_samples, num_samples)))
     base = (torch.arange(num_samples, dtype=origins.dtype, device=origins.device) + 0.5) / num_samples
     far = torch.maximum(t_far, t_near + 1e-3)
     ts = t_near[:, None] + (far - t_near)[:, None] * base[None, :]

@@ -175,18 +175,3 @@ def test_estimate_surface_finds_the_slab_and_nan_where_transparent():
     assert torch.all((x_hit > -0.16) & (x_hit < 0.0)), x_hit
     empty = tiny_field_config().setup(AABB, DIM)
     assert torch.all(torch.isnan(estimate_surface(empty, o, d)))
-
-
-
-def test_estimate_surface_does_not_step_over_a_thin_surface_with_max_step():
-    def thin(points):  # a 1 cm sheet at x = 0.25, between the 8 evenly spaced samples of a ray along x
-        return torch.where((points[:, 0] - 0.25).abs() < 0.005, 5000.0, 0.0) * (points.abs() <= 0.5).all(dim=-1)
-
-    model = make_field()
-    model.density = thin
-    o = torch.tensor([[-1.5, 0.0, 0.0], [-1.5, 0.1, -0.2], [-1.5, -0.3, 0.2]])
-    d = torch.tensor([[1.0, 0.0, 0.0]]).expand(3, 3)
-    assert torch.isnan(estimate_surface(model, o, d, num_samples=8)).all()  # stepped over
-    t = estimate_surface(model, o, d, num_samples=8, max_step=0.004)
-    x_hit = o[:, 0] + d[:, 0] * t
-    assert torch.all((x_hit > 0.24) & (x_hit < 0.26)), x_hit

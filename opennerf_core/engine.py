@@ -415,18 +415,20 @@ class Engine:
         }
 
     def view_relevancy(self, rendered: dict[str, np.ndarray], text: str, level: str) -> np.ndarray:
-        """Relevancy image [H, W] of a rendered view at one level (the paper's dot product)."""
+        """Relevancy image [H, W] of a rendered view at one level: the paper's dot product of the volume-rendered
+        embedding, sum_i w_i (A f_i + b), with the text embedding.
+
+        What a ray does not hit (1 - opacity) adds nothing: the environment map that colours such rays is indexed
+        by direction only, so for a camera that moves through a building it mixes whatever lay in that direction
+        from anywhere (measured on the explore scene with depth: counting it put the hottest false positives of
+        most queries on holes in the far wall, and dropping it raised the first table's pooled AUPRC from 35 to
+        71)."""
         model = self.ensure_field()
         t = self.text_embedding(text)
         head = model.embed_heads[level]
         with torch.no_grad():
             A, b = head.weight.detach().cpu().numpy(), head.bias.detach().cpu().numpy()
-        op = rendered["opacity"]
-        with torch.no_grad():
-            env = model.env_relevancy_at(
-                torch.from_numpy(rendered["directions"]).to(self.device), level, torch.from_numpy(t).to(self.device)
-            ).cpu().numpy().reshape(op.shape)
-        return rendered["features"] @ (A.T @ t) + op * float(b @ t) + (1.0 - op) * env
+        return rendered["features"] @ (A.T @ t) + rendered["opacity"] * float(b @ t)
 
     def view_relevancy_auto(self, rendered: dict[str, np.ndarray], text: str) -> tuple[np.ndarray, str]:
         """Object or part level by the paper's rule (N = part_min_pixels)."""

@@ -124,8 +124,13 @@ def test_view_relevancy_matches_the_decoded_embedding(engine, small_scene):
             torch.from_numpy(rendered["features"].reshape(-1, rendered["features"].shape[-1])), "object",
             torch.from_numpy(rendered["opacity"].reshape(-1)), torch.from_numpy(rendered["directions"]),
         )
-    ref = (emb.numpy() @ t).reshape(rel.shape)
+        rest = torch.from_numpy(1.0 - rendered["opacity"].reshape(-1))[:, None]
+        env = engine.model.env_embedding_at(torch.from_numpy(rendered["directions"]), "object")
+    # The rendered embedding less what the environment map adds for the part of each ray that hits nothing.
+    ref = ((emb - rest * env).numpy() @ t).reshape(rel.shape)
     np.testing.assert_allclose(rel, ref, atol=1e-3)
+    empty = {**rendered, "features": np.zeros_like(rendered["features"]), "opacity": np.zeros_like(rendered["opacity"])}
+    assert np.all(engine.view_relevancy(empty, "bowl", "object") == 0.0)  # a ray that hits nothing: no evidence
     auto, level = engine.view_relevancy_auto(rendered, "bowl")
     assert level in ("object", "part") and auto.shape == rel.shape
 

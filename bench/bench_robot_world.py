@@ -47,8 +47,9 @@ HOLDOUT_EVERY = 8
 
 
 def train_engine(layout: str, depth: bool, steps: int, frames: int, seed: int) -> tuple[Engine, list, object, dict]:
-    config = SceneConfig(layout=layout, seed=0) if frames <= 0 else SceneConfig(layout=layout, seed=0,
-                                                                                  num_frames=frames)
+    if frames <= 0:  # what `opennerf make-scene --layout LAYOUT` writes: 120 frames for explore, 72 for the table
+        frames = 120 if layout == "explore" else 72
+    config = SceneConfig(layout=layout, seed=0, num_frames=frames)
     rendered, labels = generate_frames(config)
     rendered = list(rendered)
     if not depth:
@@ -145,7 +146,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("what", choices=("explore", "found"))
     p.add_argument("--steps", type=int, default=600, help="training steps (replay's default: 600)")
-    p.add_argument("--frames", type=int, default=0, help="frames of each scene (0: the layout's default)")
+    p.add_argument("--frames", type=int, default=0,
+                   help="frames of each scene (0: make-scene's default, 120 for explore and 72 for the table)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=None, help="write the results as JSON here")

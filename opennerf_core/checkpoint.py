@@ -15,8 +15,8 @@ carries: the field's tensors against a skeleton built on torch's ``meta`` device
 :func:`opennerf_core.field.field_skeleton` (so the check follows the field's own layout, whatever it is). Every
 problem is a :class:`CheckpointError` (a ValueError) naming the file and the key.
 
-Writes are atomic (:func:`opennerf_core.outputs.atomic_write_file`): a temporary file beside the target, fsynced,
-renamed over it, and the directory fsynced; a writer killed at any moment leaves the previous checkpoint intact.
+Writes are atomic (:func:`opennerf_core.outputs.atomic_write_file`): a temporary file in a directory beside the target,
+fsynced, renamed over it, and the directory fsynced; a writer killed at any moment leaves the old checkpoint intact.
 """
 
 from __future__ import annotations

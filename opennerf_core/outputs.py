@@ -6,6 +6,7 @@ import contextlib
 import glob
 import json
 import os
+import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -22,27 +23,28 @@ _HEAT = np.array(
 def atomic_write_file(path: str | os.PathLike, write: Callable[[str], None]) -> None:
     """Run ``write(temporary_path)``, then make the result ``path`` atomically and durably.
 
-    The temporary file lies beside ``path`` (same file system, hidden ``.NAME.*.tmp``); it is fsynced, renamed over
-    ``path``, and the directory is fsynced so that the rename itself survives a power loss. A writer killed at any
-    moment (kill -9 included) leaves ``path`` as it was: the old content or the new, never a partial file. A killed
-    writer's temporary file (named with its process id) is removed by the next write to ``path``.
+    The temporary file lies in a directory beside ``path`` (same file system, hidden ``.NAME.PID.*.tmp/``); it is
+    fsynced, renamed over ``path``, and the directory of ``path`` is fsynced so that the rename itself survives a
+    power loss. A writer killed at any moment (kill -9 included) leaves ``path`` as it was: the old content or the
+    new, never a partial file. A killed writer's temporary directory (named with its process id) is removed by the
+    next write to ``path``.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     _remove_orphaned_temporaries(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
+    # A private directory beside ``path`` holds the temporary file: writers that make their own temporary files
+    # beside their target (safetensors' ``.tmpXXXXXX``) leave them in it, and it goes as one when orphaned.
+    tmpdir = tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
+    tmp = os.path.join(tmpdir, path.name)
     try:
         write(tmp)
-        # mkstemp makes 0600 (and a writer may replace the file): the result gets the permissions open() gives
+        # the result gets the permissions open() gives (a writer may have made it 0600)
         os.chmod(tmp, _CREATE_MODE)
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    finally:
+        shutil.rmtree(tmpdir, ignore_errors=True)
     _fsync_directory(path.parent)
 
 
@@ -69,8 +71,11 @@ def _remove_orphaned_temporaries(path: Path) -> None:
         try:
             os.kill(int(pid), 0)
         except ProcessLookupError:  # its writer is gone: nobody will rename it
-            with contextlib.suppress(OSError):
-                tmp.unlink()
+            if tmp.is_dir() and not tmp.is_symlink():
+                shutil.rmtree(tmp, ignore_errors=True)
+            else:
+                with contextlib.suppress(OSError):
+                    tmp.unlink()
         except OSError:  # alive under another user, or not ours to judge
             pass
 

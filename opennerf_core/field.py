@@ -272,8 +272,9 @@ def field_state(field: EmbeddingField) -> dict:
     for key, value in field.state_dict().items():
         grid = grids.get(key)
         if grid is not None:
-            null = torch.tensor([value.shape[0] - 1], device=grid.slot_rows(used).device)
-            state_dict[key] = value[torch.cat([grid.slot_rows(used), null])].detach().cpu()  # a gather: a copy
+            rows = grid.slot_rows(used)
+            null = torch.tensor([value.shape[0] - 1], device=rows.device)
+            state_dict[key] = value[torch.cat([rows, null])].detach().cpu()  # a gather: a copy
         else:
             # clone: on the CPU .cpu() is a view, and training may keep changing the weights while they are written
             state_dict[key] = value.detach().cpu().clone()

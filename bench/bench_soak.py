@@ -3,7 +3,7 @@ round and round and a planner asks a query every few seconds. Resident memory of
 the verdict is whether it stays flat within 5 % over the last 20 minutes (printed as a table; a PNG plot as well
 when matplotlib is installed).
 
-    python bench/bench_soak.py --minutes 32 [--cap 100] [--plot soak.png]
+    python bench/bench_soak.py --minutes 32 [--cap 24] [--plot soak.png]
 
 The node runs as its own process (``python -m ros2_opennerf.node``), as on a robot; so does the player. ROS_DOMAIN_ID
 71, localhost only.
@@ -149,8 +149,8 @@ def main() -> int:
         texts = ["mug", "bowl", "book", "traffic cone", "soccer ball"]
         print(f"soak: {args.minutes:g} minutes, keyframe cap {args.cap}; a sample every {args.sample_s:g} s",
               flush=True)
-        print(f"{'min':>6} {'RSS MiB':>8} {'keyframes':>9} {'dropped':>8} {'steps':>7} {'queries':>7} "
-              f"{'rejected':>8}", flush=True)
+        print(f"{'min':>6} {'RSS MiB':>8} {'map MiB':>8} {'reserved':>8} {'cloud':>7} {'keyframes':>9} "
+              f"{'dropped':>8} {'steps':>7} {'queries':>7} {'rejected':>8}", flush=True)
         while time.monotonic() - t0 < args.minutes * 60:
             rclpy.spin_once(harness, timeout_sec=0.2)
             now = time.monotonic()
@@ -167,12 +167,15 @@ def main() -> int:
                                                                                                    failed + 1)
             if now >= next_sample:
                 next_sample = now + args.sample_s
-                s = dict(t=now - t0, rss_mb=process_rss_mb(node.pid), keyframes=latest.get("keyframes", 0),
+                s = dict(t=now - t0, rss_mb=process_rss_mb(node.pid), map_mb=latest.get("map_memory_mb", 0.0),
+                         reserved_mb=latest.get("map_reserved_mb", 0.0), cloud=latest.get("map_points", 0),
+                         keyframes=latest.get("keyframes", 0),
                          dropped=latest.get("keyframes_dropped", 0), steps=latest.get("training_steps", 0),
                          queries=answered, rejected=sum(latest.get("rejected", {}).values()))
                 samples.append(s)
-                print(f"{s['t'] / 60:6.1f} {s['rss_mb']:8.0f} {s['keyframes']:9d} {s['dropped']:8d} {s['steps']:7d} "
-                      f"{s['queries']:7d} {s['rejected']:8d}", flush=True)
+                print(f"{s['t'] / 60:6.1f} {s['rss_mb']:8.0f} {s['map_mb']:8.0f} {s['reserved_mb']:8.0f} "
+                      f"{s['cloud']:7d} {s['keyframes']:9d} {s['dropped']:8d} {s['steps']:7d} {s['queries']:7d} "
+                      f"{s['rejected']:8d}", flush=True)
     finally:
         for proc in (player, node):
             if proc is not None and proc.poll() is None:

@@ -9,8 +9,8 @@
    different texts; split into the query and the drawing.
 3. In headless Chromium (when installed): load time, the time from the click on Ask to the answer in the panel, and
    the page's animation-frame intervals (its responsiveness) - idle, and again while a training run (``opennerf
-   replay`` on a generated bag, another process, as the node's training would be) competes for the CPU, together
-   with the answer times under that load.
+   replay`` on a generated bag, another process at the node's ``worker_nice``, as the node's training would be)
+   competes for the CPU, together with the answer times under that load.
 
 Prints one table; nothing is asserted (tests assert behaviour, benches measure).
 """
@@ -84,8 +84,9 @@ def browser_round_trips(browser, app, texts: list[str]) -> list[float]:
     return [ask_through_page(browser, text, lambda: app.query_text.value) * 1000 for text in texts]
 
 
-def start_training_load(workdir: Path, bag: str | None) -> subprocess.Popen:
-    """`opennerf replay` on a generated bag in another process: the 2D stage, then training, as the node runs."""
+def start_training_load(workdir: Path, bag: str | None, nice: int) -> subprocess.Popen:
+    """`opennerf replay` on a generated bag in another process: the 2D stage, then training, as the node runs them
+    (at ``nice``: the node's workers run at its ``worker_nice``, so that callbacks and queries get the CPU first)."""
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
     if bag is None:
         bag = str(workdir / "load.mcap")
@@ -93,7 +94,8 @@ def start_training_load(workdir: Path, bag: str | None) -> subprocess.Popen:
                         "160x120", "--quiet"], check=True, env=env, capture_output=True)
     return subprocess.Popen([sys.executable, "-m", "ros2_opennerf.cli", "replay", bag, "--iters", "100000",
                              "--time-budget", "600", "--query", "mug", "--out", str(workdir / "load_run"),
-                             "--quiet"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                             "--quiet"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            preexec_fn=(lambda: os.nice(nice)) if nice > 0 else None)
 
 
 class Rows(list):
@@ -133,9 +135,15 @@ def main() -> int:
     p.add_argument("--no-browser", action="store_true", help="skip the Chromium measurements")
     p.add_argument("--no-load", action="store_true", help="skip the measurements under a training load")
     p.add_argument("--bag", default=None, help="bag for the training load (default: a generated 24-frame scene)")
+    p.add_argument("--load-nice", type=int, default=None,
+                   help="niceness of the training load (default: the node's worker_nice default; 0: none)")
     p.add_argument("--load-warmup", type=float, default=60.0,
                    help="seconds to let the training process get past its 2D stage before measuring")
     args = p.parse_args()
+    if args.load_nice is None:
+        from ros2_opennerf.node.parameters import parameter_defaults
+
+        args.load_nice = int(parameter_defaults()["worker_nice"])
 
     import torch
 
@@ -179,14 +187,15 @@ def main() -> int:
                                                                                                   texts[:8])))
         if not args.no_load:
             with tempfile.TemporaryDirectory(prefix="bench_viewer_") as tmp:
-                load = start_training_load(Path(tmp), args.bag)
+                load = start_training_load(Path(tmp), args.bag, args.load_nice)
                 try:
                     time.sleep(args.load_warmup)
                     if load.poll() is not None:
                         rows.append(("training load", f"exited early with {load.returncode}"))
                     else:
                         rows.append(("training load", "opennerf replay (2D stage, then training) in another "
-                                                      f"process, measured from {args.load_warmup:.0f} s on"))
+                                                      f"process at nice {args.load_nice}, measured from "
+                                                      f"{args.load_warmup:.0f} s on"))
                     rows.append(("viewer answer while training (ms)",
                                  fmt(time_answers(app, [f"{t}?" for t in texts]))))
                     if browser is not None:

@@ -79,6 +79,19 @@ class Snapshot:
     cloud_version: int = -1  # SurfaceCloud.version the points were copied at (-1: unknown, nothing is cached)
     objects: np.ndarray | None = None
     """[K, D] the fused table's object embeddings (zero rows: unused), to tell instances of different objects apart"""
+    _negatives: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
+    """(level, negative phrases) -> [P, M] their relevancies: the same for every query of this snapshot"""
+
+    def negative_relevancies(self, negatives: tuple[str, ...], level: str,
+                             embed: Callable[[str], np.ndarray]) -> np.ndarray:
+        """[P, M] relevancy of each point with each negative phrase at ``level``, computed once per snapshot (a
+        race between two queries computes it twice, with the same result)."""
+        key = (level, negatives)
+        rel = self._negatives.get(key)
+        if rel is None:
+            rel = np.stack([self.point_relevancy(embed(n), level) for n in negatives], axis=-1)
+            self._negatives[key] = rel
+        return rel
 
     def point_relevancy(self, text: np.ndarray, level: str) -> np.ndarray:
         """Relevancy of each surface point's embedding e(x) = A f(x) + b with the text embedding [D]."""
@@ -164,8 +177,7 @@ def answer_query(
         rel = rel_part if level == "part" else rel_obj
     else:
         rel = snap.point_relevancy(t, level)
-    negs = list(negatives or DEFAULT_NEGATIVES)
-    neg = np.stack([snap.point_relevancy(embed(n), level) for n in negs], axis=-1)
+    neg = snap.negative_relevancies(tuple(negatives or DEFAULT_NEGATIVES), level, embed)
     # LERF pairwise relevancy against the canonical negatives: < 0.5 where a negative describes a point better
     calibrated = pairwise_relevancy(rel, neg, qc.pairwise_temperature)
     if qc.mode == "pairwise" or negatives:

@@ -28,6 +28,9 @@ class BlockMap:
     ``voxel`` is the finest voxel edge (metres) and ``block_voxels`` the number of finest voxels along a block's edge.
     """
 
+    GROWTH = 0.125
+    """Fraction of the capacity added when the slots run out (each growth copies every grid once)."""
+
     def __init__(self, voxel: float, block_voxels: int = 8, device: torch.device | str = "cpu") -> None:
         if not voxel > 0:
             raise ValueError(f"BlockMap: voxel size must be positive, got {voxel}")
@@ -42,6 +45,8 @@ class BlockMap:
         self.clock = 0
         """Observation counter: ``touch`` stamps blocks with it (the engine advances it once per keyframe)."""
         self._free: list[int] = []
+        self.limit = 0
+        """Most slots that growth reserves (0: no limit); the map sets it from its memory cap."""
         self._grow_hooks: list = []  # callables(capacity)
         self._free_hooks: list = []  # callables(slots Tensor)
         self.version = 0
@@ -181,9 +186,16 @@ class BlockMap:
         self.index, self.lo = index, lo
 
     def _grow_capacity(self, needed: int, exact: bool = False) -> None:
-        """Room for ``needed`` blocks: at least twice the old capacity (and 64), or ``exact``ly ``needed``."""
+        """Room for ``needed`` blocks, or ``exact``ly ``needed``: otherwise the capacity grows by ``GROWTH`` (at
+        least 64 blocks), so that a map which gains a few blocks late in a long run takes a small step in memory
+        rather than doubling it; never past ``limit`` unless ``needed`` itself is (the map evicts back under it)."""
         old = self.capacity
-        capacity = max(needed, old) if exact else max(needed, 2 * old, 64)
+        if exact:
+            capacity = max(needed, old)
+        else:
+            capacity = max(needed, old + max(64, int(np.ceil(self.GROWTH * old))))
+            if self.limit > 0:
+                capacity = max(needed, min(capacity, self.limit))
         self.coords = torch.cat([self.coords, torch.zeros((capacity - old, 3), dtype=torch.int64)])
         self.used = torch.cat([self.used, torch.zeros(capacity - old, dtype=torch.bool)])
         self.last_seen = torch.cat([self.last_seen, torch.zeros(capacity - old, dtype=torch.int64)])

@@ -154,7 +154,12 @@ class EmbeddingField(nn.Module):
         return 3 * sum(g.bytes_per_block() for g in self.grids())
 
     def map_bytes(self) -> int:
+        """Bytes of the allocated blocks (what the memory cap bounds)."""
         return self.blocks.num_blocks * self.block_bytes()
+
+    def reserved_bytes(self) -> int:
+        """Bytes the grids hold: every slot of the capacity, allocated or free (at most about the cap)."""
+        return self.blocks.capacity * self.block_bytes()
 
     def allocate_points(self, points: np.ndarray, margin: float = 0.0) -> int:
         """Allocate the blocks that hold ``points`` [N, 3] (and those within ``margin`` metres); mark them observed.

@@ -210,28 +210,18 @@ def merge_touching(points: np.ndarray, instances: list[Instance], relevancy: np.
     relevancy."""
     if len(instances) < 2:
         return list(instances)
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
     member = np.concatenate([np.full(len(inst.indices), k) for k, inst in enumerate(instances)])
     region = group_instances(points[np.concatenate([inst.indices for inst in instances])], cell)
-    # Union-find over instances that share a connected region.
-    parent = list(range(len(instances)))
-
-    def root(k: int) -> int:
-        while parent[k] != k:
-            parent[k] = parent[parent[k]]
-            k = parent[k]
-        return k
-
-    first_member: dict[int, int] = {}
-    for r, k in zip(region.tolist(), member.tolist(), strict=True):
-        if r in first_member:
-            a, b = root(first_member[r]), root(k)
-            if a != b:
-                parent[max(a, b)] = min(a, b)
-        else:
-            first_member[r] = k
+    # Instances that share a connected region are one: components of the instance-region graph.
+    k = len(instances)
+    graph = coo_matrix((np.ones(len(member), np.int8), (member, k + region)), shape=(k + region.max() + 1,) * 2)
+    root = connected_components(graph, directed=False)[1][:k]
     joined: dict[int, list[Instance]] = {}
-    for k, inst in enumerate(instances):
-        joined.setdefault(root(k), []).append(inst)
+    for r, inst in zip(root.tolist(), instances, strict=True):
+        joined.setdefault(r, []).append(inst)
     out = []
     for parts in joined.values():
         if len(parts) == 1:

@@ -74,6 +74,7 @@ class SceneMap:
         """Use ``field`` for this map: allocate the first keyframes' ``bound`` [2, 3] whole and fix the depth and
         frustum ranges from their cameras and ``depths``."""
         self.field = field
+        self.evict_to_cap()  # sets the growth limit before the first allocation
         field.allocate_box(bound)
         if self.max_depth <= 0:
             valid = [d[np.isfinite(d) & (d > 0)] for d in depths or []]
@@ -159,9 +160,16 @@ class SceneMap:
     def memory_bytes(self) -> int:
         return 0 if self.field is None else self.field.map_bytes()
 
+    def reserved_bytes(self) -> int:
+        """What the field's grids hold in memory, free slots included."""
+        return 0 if self.field is None else self.field.reserved_bytes()
+
     def evict_to_cap(self) -> int:
-        """Drop the least recently observed blocks while the map is over ``max_map_memory_mb``; returns how many."""
+        """Drop the least recently observed blocks while the map is over ``max_map_memory_mb``; returns how many.
+        Also keeps the grids' growth within the cap (the slots they reserve)."""
         field, cap = self.field, self.config.max_map_memory_mb * 2**20
+        if field is not None and cap > 0:
+            field.blocks.limit = max(1, int(cap // field.block_bytes()))
         if field is None or cap <= 0 or field.map_bytes() <= cap:
             return 0
         before = field.map_bytes()

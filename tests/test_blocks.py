@@ -114,6 +114,24 @@ def shifted(frame, dx: float, index: int):
     return dataclasses.replace(frame, pose_c2w=pose, index=index)
 
 
+def test_capacity_grows_in_small_steps_up_to_the_limit():
+    """A map that gains a few blocks late in a long run takes a small step in memory (not a doubling), and growth
+    never reserves past the limit the map sets from its memory cap unless one allocation needs more."""
+    blocks = BlockMap(0.05, block_voxels=8)
+    grid = SparseBlockGrid(blocks, 1, 1)
+    blocks.allocate(torch.tensor([[x, 0, 0] for x in range(1000)]))
+    cap = blocks.capacity
+    blocks.allocate(torch.tensor([[x, 1, 0] for x in range(cap - 1000 + 1)]))  # one block past the capacity
+    assert cap < blocks.capacity <= cap + max(64, int(np.ceil(BlockMap.GROWTH * cap)))
+    assert grid.weight.shape[0] == blocks.capacity * grid.n**3 + 1
+    blocks.limit = blocks.capacity + 10
+    blocks.allocate(torch.tensor([[x, 2, 0] for x in range(blocks.capacity - blocks.num_blocks + 1)]))
+    assert blocks.capacity == blocks.limit  # the growth step, cut at the limit
+    more = blocks.capacity - blocks.num_blocks + 20  # past the limit: exactly what is needed
+    blocks.allocate(torch.tensor([[x, 3, 0] for x in range(more)]))
+    assert blocks.capacity == blocks.num_blocks == blocks.limit + 20
+
+
 def test_the_map_grows_past_the_first_keyframes_bound(small_scene):
     frames, _ = small_scene
     engine = small_engine(small_scene)
@@ -143,6 +161,9 @@ def test_eviction_at_the_cap_drops_the_least_recently_observed_and_keeps_the_fus
     for k in range(1, 5):
         engine.add_keyframe(shifted(frames[5 + k], 4.0 * k, 100 + k))
     assert engine.model.map_bytes() <= cap_mb * 2**20
+    # What the grids hold in memory stays near the cap too: growth does not reserve past it (one keyframe's new
+    # blocks at most, which eviction then frees for reuse).
+    assert engine.model.reserved_bytes() <= cap_mb * 2**20 + 0.5 * engine.model.map_bytes()
     assert engine.map.evictions and engine.map.evicted_blocks > 0
     # The oldest region (the first bound) went first; the newest keyframe's surroundings are kept.
     pts, _ = engine.cloud.arrays()

@@ -255,3 +255,57 @@ def test_a_waiting_keyframe_gets_the_lock_before_the_next_training_step(small_sc
     a.join(10)
     b.join(10)
     assert seen == [("waiter", 1), ("trainer", 2)]
+
+
+def test_text_embeddings_are_a_bounded_lru_encoded_once_per_text(engine, monkeypatch):
+    """Parallel queries share one cache: a text is encoded once however many threads ask for it at once, the cache
+    keeps the most recently asked texts up to its bound, and an evicted text is encoded again."""
+    encoder = engine.backend.text_encoder
+    calls = []
+    real = encoder.encode_text
+
+    def counting(texts):
+        calls.extend(texts)
+        time.sleep(0.01)  # wide enough for the other threads to arrive while it encodes
+        return real(texts)
+
+    monkeypatch.setattr(encoder, "encode_text", counting)
+    monkeypatch.setattr(engine, "_text_cache_size", 4)
+    engine._text_cache.clear()
+    out = [None] * 8
+    threads = [threading.Thread(target=lambda i=i: out.__setitem__(i, engine.text_embedding("lru mug")))
+               for i in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(10)
+    assert calls == ["lru mug"] and all(np.array_equal(o, out[0]) for o in out)
+    for text in ("a", "b", "c", "lru mug", "d"):  # "lru mug" asked again: most recent, kept
+        engine.text_embedding(text)
+    assert list(engine._text_cache) == ["b", "c", "lru mug", "d"]
+    engine.text_embedding("a")  # evicted: encoded again
+    assert calls == ["lru mug", "a", "b", "c", "d", "a"] and len(engine._text_cache) == 4
+
+
+def test_parallel_queries_on_one_snapshot_answer_as_one_at_a_time(engine, small_scene):
+    """The node answers queries in parallel on the snapshot; answers from threads equal the serial ones, and the
+    canonical negatives' relevancies are computed once per snapshot."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from opennerf_core.query import DEFAULT_NEGATIVES
+
+    frames, _ = small_scene
+    f = frames[0]
+    view = (f.K, f.pose_c2w, f.width, f.height)
+    snap = engine.snapshot()
+    texts = ["mug", "bowl", "toy car", "book", "mug", "a red thing"]
+    serial = [engine.query(t, view=view, snapshot=snap) for t in texts]
+    # the default negatives, once per level that auto chose
+    assert set(snap._negatives) == {(r.level_used, DEFAULT_NEGATIVES) for r in serial}
+    with ThreadPoolExecutor(4) as pool:
+        parallel = list(pool.map(lambda t: engine.query(t, view=view, snapshot=snap), texts))
+    for a, b in zip(serial, parallel, strict=True):
+        assert (a.text, a.level_used, a.found) == (b.text, b.level_used, b.found)
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.image, b.image)
+        assert a.score == b.score

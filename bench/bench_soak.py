@@ -104,6 +104,10 @@ def main() -> int:
     ap.add_argument("--train-max-width", type=int, default=160, help="the node's train_max_width (default 160)")
     ap.add_argument("--worker-nice", type=int, default=0,
                     help="the node's worker_nice (default 0: on a CPU shared with other work, niced workers starve)")
+    ap.add_argument("--map-cap-mb", type=float, default=1024.0,
+                    help="the node's max_map_memory_mb (default 1024: each lap of the bag is 1 cm higher, so its depth "
+                         "adds surface the whole run, as a drifting pose would; the map reaches its cap within minutes "
+                         "and evicts from then on)")
     ap.add_argument("--frames", type=int, default=300, help="frames per pass of the bag (default 300, 10 s)")
     ap.add_argument("--sample-s", type=float, default=10.0, help="seconds between samples (default 10)")
     ap.add_argument("--query-s", type=float, default=5.0, help="seconds between the planner's queries (default 5)")
@@ -123,7 +127,7 @@ def main() -> int:
     params = dict(min_keyframes=8, max_keyframes=args.cap, keyframe_queue_size=16, max_pending_images=64,
                   sensor_queue_depth=60, ready_steps=20, torch_threads=1, worker_nice=args.worker_nice,
                   field_resolution=args.field_resolution, embed_resolution=args.field_resolution,
-                  train_max_width=args.train_max_width)
+                  train_max_width=args.train_max_width, max_map_memory_mb=args.map_cap_mb)
     cmd = [sys.executable, "-m", "ros2_opennerf.node", "--ros-args"]
     for k, v in params.items():
         cmd += ["-p", f"{k}:={v}"]
@@ -194,8 +198,11 @@ def main() -> int:
     lo, hi, spread, n = flatness(samples, window)
     at_cap = [s for s in samples if s["t"] >= samples[-1]["t"] - window]
     rows = [
-        ("run", f"{samples[-1]['t'] / 60:.1f} min, keyframe cap {args.cap}, 640x480 at 30 Hz looped, field "
-                f"{args.field_resolution}, keyframes at {args.train_max_width} px wide"),
+        ("run", f"{samples[-1]['t'] / 60:.1f} min, keyframe cap {args.cap}, map cap {args.map_cap_mb:g} MB, 640x480 "
+                f"at 30 Hz looped, field {args.field_resolution}, keyframes at {args.train_max_width} px wide"),
+        ("map / reserved MiB over the window (min - max)",
+         f"{min(s['map_mb'] for s in at_cap):.0f} - {max(s['map_mb'] for s in at_cap):.0f} / "
+         f"{min(s['reserved_mb'] for s in at_cap):.0f} - {max(s['reserved_mb'] for s in at_cap):.0f}"),
         ("keyframes over the window (min / max)", f"{min(s['keyframes'] for s in at_cap)} / "
                                                   f"{max(s['keyframes'] for s in at_cap)}"),
         ("training steps over the window", f"{at_cap[0]['steps']} -> {at_cap[-1]['steps']}"),

@@ -47,6 +47,9 @@ class BlockMap:
         self._free: list[int] = []
         self.limit = 0
         """Most slots that growth reserves (0: no limit); the map sets it from its memory cap."""
+        self.make_room = None
+        """callable(new, keep [M, 3]): frees used slots, never those of the blocks ``keep``, so that ``new`` more
+        blocks fit within ``limit`` (the map's eviction); called before growth would pass ``limit``."""
         self._grow_hooks: list = []  # callables(capacity)
         self._free_hooks: list = []  # callables(slots Tensor)
         self.version = 0
@@ -126,6 +129,9 @@ class BlockMap:
         new = blocks[slots < 0]
         if len(new):
             need = len(new) - len(self._free)
+            if need > 0 and self.limit > 0 and self.make_room is not None and self.capacity + need > self.limit:
+                self.make_room(len(new), blocks)  # evict first, then grow no further
+                need = len(new) - len(self._free)
             if need > 0:
                 self._grow_capacity(self.capacity + need)
             taken = torch.tensor([self._free.pop() for _ in range(len(new))], dtype=torch.int64)
@@ -159,9 +165,13 @@ class BlockMap:
             hook(slots)
         self.version += 1
 
-    def least_recently_observed(self, count: int) -> Tensor:
-        """The ``count`` used slots observed longest ago."""
-        used = torch.nonzero(self.used, as_tuple=True)[0]
+    def least_recently_observed(self, count: int, keep: Tensor | None = None) -> Tensor:
+        """The ``count`` used slots observed longest ago (never those of the blocks ``keep`` [M, 3])."""
+        used = self.used.clone()
+        if keep is not None and len(keep):
+            kept = self.lookup(torch.as_tensor(keep, dtype=torch.int64).cpu().reshape(-1, 3))
+            used[kept[kept >= 0]] = False
+        used = torch.nonzero(used, as_tuple=True)[0]
         order = torch.argsort(self.last_seen[used], stable=True)
         return used[order[:count]]
 

@@ -74,7 +74,7 @@ class SceneMap:
         """Use ``field`` for this map: allocate the first keyframes' ``bound`` [2, 3] whole and fix the depth and
         frustum ranges from their cameras and ``depths``."""
         self.field = field
-        self.evict_to_cap()  # sets the growth limit before the first allocation
+        self._apply_cap()
         field.allocate_box(bound)
         if self.max_depth <= 0:
             valid = [d[np.isfinite(d) & (d > 0)] for d in depths or []]
@@ -98,6 +98,7 @@ class SceneMap:
         (triangulated), else its view frustum; stamp what it saw, add its depth to the surface cloud, and evict at
         the cap. Returns how many blocks were new."""
         field = self.field
+        self._apply_cap()
         pts = cols = None
         if depth is not None:
             limit = self.max_depth if self.max_depth > 0 else self.config.max_depth_limit
@@ -125,6 +126,7 @@ class SceneMap:
         if len(points) == 0:
             return
         if self.field is not None:
+            self._apply_cap()
             if sparse:
                 self._allocate_sparse(points)
             else:
@@ -167,16 +169,38 @@ class SceneMap:
     def evict_to_cap(self) -> int:
         """Drop the least recently observed blocks while the map is over ``max_map_memory_mb``; returns how many.
         Also keeps the grids' growth within the cap (the slots they reserve)."""
-        field, cap = self.field, self.config.max_map_memory_mb * 2**20
-        if field is not None and cap > 0:
-            field.blocks.limit = max(1, int(cap // field.block_bytes()))
+        field, cap = self.field, self._apply_cap()
         if field is None or cap <= 0 or field.map_bytes() <= cap:
             return 0
-        before = field.map_bytes()
         target = int(self.config.evict_to * cap)
-        count = int(np.ceil((before - target) / field.block_bytes()))
+        return self._evict(int(np.ceil((field.map_bytes() - target) / field.block_bytes())))
+
+    def _apply_cap(self) -> float:
+        """Give the grids' growth the cap's slots (before every allocation: the cap may have changed); the cap in
+        bytes (0: none)."""
+        cap = self.config.max_map_memory_mb * 2**20
+        if self.field is not None:
+            blocks = self.field.blocks
+            blocks.limit = max(1, int(cap // self.field.block_bytes())) if cap > 0 else 0
+            blocks.make_room = self._make_room
+        return cap
+
+    def _make_room(self, new: int, keep: torch.Tensor) -> None:
+        """Before the grids would grow past the cap's slots: free the least recently observed blocks other than
+        ``keep`` (those the keyframe being observed allocates or sees), so that with the ``new`` blocks the map uses
+        ``evict_to`` of the cap."""
+        blocks = self.field.blocks
+        self._evict(blocks.num_blocks + new - int(self.config.evict_to * blocks.limit), keep)
+
+    def _evict(self, count: int, keep: torch.Tensor | None = None) -> int:
+        field = self.field
         count = min(count, field.blocks.num_blocks - 1)
-        slots = field.blocks.least_recently_observed(count)
+        if count <= 0:
+            return 0
+        before = field.map_bytes()
+        slots = field.blocks.least_recently_observed(count, keep)
+        if len(slots) == 0:
+            return 0
         coords = field.blocks.coords[slots].numpy()
         field.blocks.free(slots)
         dropped = self.cloud.drop_blocks(coords, field.blocks.block_size)

@@ -157,13 +157,14 @@ def test_eviction_at_the_cap_drops_the_least_recently_observed_and_keeps_the_fus
     ids_before = {lv: set(engine.kb.table.table(lv)[0].tolist()) for lv in engine.kb.table.levels}
     cap_mb = 1.2 * engine.model.map_bytes() / 2**20
     engine.map.config.max_map_memory_mb = cap_mb
+    reserved = engine.model.reserved_bytes()
     first = engine.model.aabb.numpy().copy()
     for k in range(1, 5):
         engine.add_keyframe(shifted(frames[5 + k], 4.0 * k, 100 + k))
     assert engine.model.map_bytes() <= cap_mb * 2**20
-    # What the grids hold in memory stays near the cap too: growth does not reserve past it (one keyframe's new
-    # blocks at most, which eviction then frees for reuse).
-    assert engine.model.reserved_bytes() <= cap_mb * 2**20 + 0.5 * engine.model.map_bytes()
+    # What the grids hold in memory does not grow past the cap either: at the cap's slots, a keyframe's new blocks
+    # take the slots of evicted ones (the capacity reserved before the cap was set stays).
+    assert engine.model.reserved_bytes() <= max(reserved, cap_mb * 2**20 + engine.model.block_bytes())
     assert engine.map.evictions and engine.map.evicted_blocks > 0
     # The oldest region (the first bound) went first; the newest keyframe's surroundings are kept.
     pts, _ = engine.cloud.arrays()

@@ -19,6 +19,7 @@ from opennerf_core.fusion import FusedTable
 from opennerf_core.imaging import resize_frame, resize_image
 from opennerf_core.tracking import majority_vote_ids
 from opennerf_core.types import LEVELS, Frame
+from opennerf_core.visibility import fusion_weights, mask_visibility
 
 UNTRACKED_KEY_BASE = 1 << 40
 """Table keys for masks that do not join a track (no integration, or no tracked id): never a tracker id."""
@@ -37,6 +38,14 @@ class KnowledgeConfig:
     """Masks smaller than this are ignored."""
     background_dtype: str = "float16"
     """Storage of the per-pixel background features."""
+    visibility_weighting: bool = True
+    """Weight each mask's crop embedding in the fusion by how much of the object it shows (:mod:`opennerf_core.
+    visibility`: the share of its outline neither occluded, by depth, nor cut by the image border); False: the
+    paper's plain ``sum / |sum|``."""
+    visibility_power: float = 2.0
+    """The weight is ``max(visibility_floor, visibility) ** visibility_power``."""
+    visibility_floor: float = 0.05
+    """See ``visibility_power``: a fully occluded view still counts a little (an object seen only so is kept)."""
 
 
 @dataclass
@@ -145,7 +154,11 @@ def extract_knowledge(frame: Frame, backend: Backend2D, kb: KnowledgeBase,
         for k, tid in enumerate(track_ids):
             keys[k] = int(tid) if (cfg.integration and tid > 0) else kb.fresh_key()
         if len(masks):
-            kb.table.add(level, keys, embeddings)
+            weights = None
+            if cfg.visibility_weighting:
+                weights = fusion_weights(mask_visibility(masks, frame.depth), cfg.visibility_power,
+                                         cfg.visibility_floor)
+            kb.table.add(level, keys, embeddings, weights)
         level_rows = np.zeros((h, w), dtype=np.int32)
         # Large masks first so that smaller ones (nearer, or finer) stay visible on top.
         for k in np.argsort(-areas, kind="stable"):

@@ -36,12 +36,16 @@ TOLERANCE = 0.05
 """Flat: (max - min) / min of the resident set size over the window at most this."""
 
 
-def process_rss_mb(pid: int) -> float:
+def process_memory_mb(pid: int) -> dict[str, float]:
+    """VmRSS and its parts (RssAnon: the process's own heap; RssFile: mapped files; RssShmem: shared memory, such
+    as the middleware's shared-memory transport segments), MiB."""
+    out = dict.fromkeys(("VmRSS", "RssAnon", "RssFile", "RssShmem"), float("nan"))
     with open(f"/proc/{pid}/status") as f:
         for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
+            key = line.split(":")[0]
+            if key in out:
+                out[key] = int(line.split()[1]) / 1024
+    return out
 
 
 def write_bag(path: Path, frames_in_bag: int, rendered: int = 60) -> None:
@@ -153,8 +157,8 @@ def main() -> int:
         texts = ["mug", "bowl", "book", "traffic cone", "soccer ball"]
         print(f"soak: {args.minutes:g} minutes, keyframe cap {args.cap}; a sample every {args.sample_s:g} s",
               flush=True)
-        print(f"{'min':>6} {'RSS MiB':>8} {'map MiB':>8} {'reserved':>8} {'cloud':>7} {'keyframes':>9} "
-              f"{'dropped':>8} {'steps':>7} {'queries':>7} {'rejected':>8}", flush=True)
+        print(f"{'min':>6} {'RSS MiB':>8} {'anon':>6} {'shmem':>6} {'map MiB':>8} {'reserved':>8} {'cloud':>7} "
+              f"{'keyframes':>9} {'dropped':>8} {'steps':>7} {'queries':>7} {'rejected':>8}", flush=True)
         while time.monotonic() - t0 < args.minutes * 60:
             rclpy.spin_once(harness, timeout_sec=0.2)
             now = time.monotonic()
@@ -162,8 +166,9 @@ def main() -> int:
                 raise SystemExit(f"the node exited with {node.returncode}:\n{log_path.read_text()[-3000:]}")
             if player.poll() is not None:
                 raise SystemExit(f"opennerf play exited with {player.returncode}:\n{player.stderr.read()[-3000:]}")
+            asked = False  # whether this iteration's sample follows a query's answer at once
             if now >= next_query and latest.get("ready"):
-                next_query = now + args.query_s
+                next_query, asked = now + args.query_s, True
                 future = client.call_async(Query.Request(text=texts[answered % len(texts)], render_image=True))
                 rclpy.spin_until_future_complete(harness, future, timeout_sec=60.0)
                 res = future.result()
@@ -171,15 +176,18 @@ def main() -> int:
                                                                                                    failed + 1)
             if now >= next_sample:
                 next_sample = now + args.sample_s
-                s = dict(t=now - t0, rss_mb=process_rss_mb(node.pid), map_mb=latest.get("map_memory_mb", 0.0),
+                mem = process_memory_mb(node.pid)
+                s = dict(t=now - t0, rss_mb=mem["VmRSS"], anon_mb=mem["RssAnon"], shmem_mb=mem["RssShmem"],
+                         after_query=asked, map_mb=latest.get("map_memory_mb", 0.0),
                          reserved_mb=latest.get("map_reserved_mb", 0.0), cloud=latest.get("map_points", 0),
                          keyframes=latest.get("keyframes", 0),
                          dropped=latest.get("keyframes_dropped", 0), steps=latest.get("training_steps", 0),
                          queries=answered, rejected=sum(latest.get("rejected", {}).values()))
                 samples.append(s)
-                print(f"{s['t'] / 60:6.1f} {s['rss_mb']:8.0f} {s['map_mb']:8.0f} {s['reserved_mb']:8.0f} "
-                      f"{s['cloud']:7d} {s['keyframes']:9d} {s['dropped']:8d} {s['steps']:7d} {s['queries']:7d} "
-                      f"{s['rejected']:8d}", flush=True)
+                print(f"{s['t'] / 60:6.1f} {s['rss_mb']:8.0f} {s['anon_mb']:6.0f} {s['shmem_mb']:6.0f} "
+                      f"{s['map_mb']:8.0f} {s['reserved_mb']:8.0f} {s['cloud']:7d} {s['keyframes']:9d} "
+                      f"{s['dropped']:8d} {s['steps']:7d} {s['queries']:7d} {s['rejected']:8d}"
+                      + (" q" if asked else ""), flush=True)
     finally:
         for proc in (player, node):
             if proc is not None and proc.poll() is None:

@@ -294,10 +294,21 @@ class SparseBlockGrid(nn.Module):
         per = self.n**3
         return (slots[:, None] * per + torch.arange(per)[None, :]).reshape(-1).to(self.weight.device)
 
+    RESET_ROWS = 1 << 16
+    """Rows re-initialised at a time when blocks are freed: an eviction of a third of a 1 GB map would otherwise
+    build the fresh values of all its rows at once, a transient of a few hundred MB on top of the map."""
+
+    def slot_chunks(self, slots: Tensor):  # noqa: ANN201 - a generator of [S'] slot tensors
+        """``slots`` in pieces of at most ``RESET_ROWS`` rows."""
+        step = max(1, self.RESET_ROWS // self.n**3)
+        for s in range(0, len(slots), step):
+            yield slots[s : s + step]
+
     @torch.no_grad()
     def _reset(self, slots: Tensor) -> None:
-        rows = self.slot_rows(slots)
-        self.weight.data[rows] = self._fresh(len(rows), self.channels, device=self.weight.device)
+        for part in self.slot_chunks(slots):
+            rows = self.slot_rows(part)
+            self.weight.data[rows] = self._fresh(len(rows), self.channels, device=self.weight.device)
 
     def corner_rows(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """[N, 3] world points -> (rows [N, 8], trilinear weights [N, 8] (zero at unallocated corners),

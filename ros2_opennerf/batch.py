@@ -28,8 +28,10 @@ import logging
 import math
 import os
 import shutil
+import signal
 import socket
 import sys
+import threading
 import time
 import traceback
 import uuid
@@ -447,8 +449,11 @@ def _drive(todo: list[Job], jobs: list[Job], records: dict[str, dict], out: Path
             shown[0] = counts
             bar.set_postfix_str(counts, refresh=True)
 
+    interrupted = _latch_sigint()
     try:
         while queue or in_flight:
+            if interrupted.is_set():  # a Ctrl-C whose KeyboardInterrupt was lost on the way
+                raise KeyboardInterrupt
             try:
                 slots = job_slots(config.cpus_per_job, config.gpus_per_job)  # again each time: a cluster may change
             except BatchError:
@@ -490,7 +495,35 @@ def _drive(todo: list[Job], jobs: list[Job], records: dict[str, dict], out: Path
         raise
     finally:
         bar.close()
+        interrupted.restore()
     return write_summary(out, jobs, records, config)
+
+
+class _SigintLatch(threading.Event):
+    """Set by Ctrl-C; ``restore`` puts the previous handler back."""
+
+    previous = None
+
+    def restore(self) -> None:
+        if self.previous is not None:
+            signal.signal(signal.SIGINT, self.previous)
+            self.previous = None
+
+
+def _latch_sigint() -> _SigintLatch:
+    """A SIGINT handler for the driver loop that remembers the signal as well as raising KeyboardInterrupt: the
+    loop checks the latch each turn, so a Ctrl-C ends the run even if its KeyboardInterrupt is lost inside a library
+    call (the test suite twice saw a run go on to finish its second bag after Ctrl-C; the cause is not found)."""
+    latch = _SigintLatch()
+    if threading.current_thread() is not threading.main_thread():
+        return latch  # handlers can only be set from the main thread; KeyboardInterrupt alone there
+
+    def on_sigint(signum, frame) -> None:  # noqa: ANN001 - signal handler signature
+        latch.set()
+        raise KeyboardInterrupt
+
+    latch.previous = signal.signal(signal.SIGINT, on_sigint)
+    return latch
 
 
 def _remove_partials(out: Path) -> None:

@@ -171,3 +171,25 @@ def test_ask_prints_json_and_writes_outputs(ros, tmp_path):
 def test_ask_without_a_service_fails_clearly():
     proc = opennerf("ask", "mug", "--service", "/nobody/query", "--timeout", "1")
     assert proc.returncode == 2 and "/nobody/query not available" in proc.stderr
+
+
+def test_play_skips_a_message_the_middleware_refuses(capsys):
+    """A reliable writer whose history stays full on an overloaded machine raises "cannot publish data": playback
+    counts it, warns once per topic and goes on (the soak's player died of it at minute 19)."""
+    from rclpy._rclpy_pybind11 import RCLError
+
+    from ros2_opennerf.commands.play import publish
+
+    class Refusing:
+        def __init__(self):
+            self.calls = 0
+
+        def publish(self, msg):
+            self.calls += 1
+            if self.calls % 2:
+                raise RCLError("Failed to publish: cannot publish data")
+
+    pub, failed = Refusing(), {}
+    sent = [publish(pub, object(), "/camera/image_raw", failed, quiet=False) for _ in range(4)]
+    assert sent == [False, True, False, True] and failed == {"/camera/image_raw": 2}
+    assert capsys.readouterr().err.count("cannot publish data") == 1

@@ -17,11 +17,16 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import sys
 import time
 
 from ros2_opennerf.cli import CliError
 
 LATCHED_TOPICS = ("/tf_static", "/opennerf/gt/labels")
+# Samples a reliable writer keeps for a reader that lags (a loaded machine, a fast --rate): past it the oldest unacked
+# one is dropped for that reader.
+PLAY_DEPTH = 50
+ACK_WAIT_S = 5.0  # longest wait, per publisher, for reliable readers to acknowledge the last messages
 
 
 def add_parser(p: argparse.ArgumentParser) -> None:
@@ -54,7 +59,7 @@ def qos_for(topic: str):
     if topic in LATCHED_TOPICS:
         return QoSProfile(depth=1 if topic != "/tf_static" else 100, reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    return QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    return QoSProfile(depth=PLAY_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
 
 
 def shift_stamps(msg, offset_ns: int) -> None:
@@ -125,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     import rclpy
     from geometry_msgs.msg import PoseStamped
+    from rclpy.duration import Duration
 
     import msg_adapters
     from ros2_opennerf.bags import BagError, open_bag
@@ -139,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
     rclpy.init()
     node = rclpy.create_node("opennerf_play")
     published: dict[str, int] = {}
+    failed: dict[str, int] = {}
     try:
         publishers, skipped = {}, []
         for t in topics:
@@ -149,13 +156,15 @@ def run(args: argparse.Namespace) -> int:
                 publishers[t.name] = node.create_publisher(message_class(t.type), t.name, qos_for(t.name))
             except (ImportError, AttributeError):
                 skipped.append(f"{t.name} ({t.type} is not installed here)")
-        pose_pub = node.create_publisher(PoseStamped, args.pose_topic, 10) if args.pose_from_tf else None
+        pose_pub = (node.create_publisher(PoseStamped, args.pose_topic, qos_for(args.pose_topic))
+                    if args.pose_from_tf else None)
         if skipped and not args.quiet:
             print("not published: " + ", ".join(skipped))
         deadline = time.monotonic() + args.wait
         # Until every topic has a subscriber (a node that discovers its image topic subscribes to it late), or
         # --wait has passed (topics that nobody reads do not hold playback up longer than that).
-        while time.monotonic() < deadline and not all(p.get_subscription_count() for p in publishers.values()):
+        waited = [*publishers.values(), *([pose_pub] if pose_pub is not None else [])]
+        while time.monotonic() < deadline and not all(p.get_subscription_count() for p in waited):
             time.sleep(0.05)
 
         start_wall, start_log = time.monotonic(), None
@@ -178,12 +187,12 @@ def run(args: argparse.Namespace) -> int:
                         pose = PoseStamped()
                         msg_adapters.poses.fill_header(pose.header, stamp + offset, args.pose_from_tf)
                         pose.pose = msg_adapters.matrix_to_pose(T)
-                        pose_pub.publish(pose)
-                        published[args.pose_topic] = published.get(args.pose_topic, 0) + 1
+                        if publish(pose_pub, pose, args.pose_topic, failed, args.quiet):
+                            published[args.pose_topic] = published.get(args.pose_topic, 0) + 1
                     pub = publishers.get(m.topic)
                     if pub is not None:
-                        pub.publish(restamped(m.data, classes[m.topic], offset))
-                        published[m.topic] = published.get(m.topic, 0) + 1
+                        if publish(pub, restamped(m.data, classes[m.topic], offset), m.topic, failed, args.quiet):
+                            published[m.topic] = published.get(m.topic, 0) + 1
             if first is None:
                 break  # nothing to play (again)
             passes += 1
@@ -191,7 +200,11 @@ def run(args: argparse.Namespace) -> int:
                 # The next pass starts one mean message interval (at least 1 ms) after this one's last message.
                 n = sum(published.values())
                 period_ns = (last - first) + max(1_000_000, (last - first) // max(1, n - 1))
-        time.sleep(0.2)  # let the last messages leave before the publishers go
+        # Let the last messages reach every reliable reader before the publishers go (a short fixed sleep lost the
+        # tail of a fast playback on a loaded machine).
+        acked = Duration(seconds=ACK_WAIT_S)
+        for p in waited:
+            p.wait_for_all_acked(acked)
     except KeyboardInterrupt:
         pass
     finally:
@@ -199,4 +212,24 @@ def run(args: argparse.Namespace) -> int:
         rclpy.try_shutdown()
     if not args.quiet:
         print("published " + ", ".join(f"{n} {t}" for t, n in sorted(published.items())))
+    if failed:
+        print("opennerf play: warning: the middleware refused " + ", ".join(
+            f"{n} {t}" for t, n in sorted(failed.items())) + " messages (skipped)", file=sys.stderr)
     return 0
+
+
+def publish(pub, msg, topic: str, failed: dict[str, int], quiet: bool) -> bool:  # noqa: ANN001 - rclpy types
+    """Publish one message; when the middleware refuses it (a reliable writer whose history stays full past its
+    blocking time on an overloaded machine: "cannot publish data"), count it, warn on the first of each topic, and go
+    on: one lost frame must not end a long playback."""
+    from rclpy._rclpy_pybind11 import RCLError
+
+    try:
+        pub.publish(msg)
+        return True
+    except RCLError as exc:
+        failed[topic] = failed.get(topic, 0) + 1
+        if failed[topic] == 1 and not quiet:
+            print(f"opennerf play: warning: {topic}: {exc}; skipping such messages (counted at the end)",
+                  file=sys.stderr, flush=True)
+        return False

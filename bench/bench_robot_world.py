@@ -46,7 +46,8 @@ SECOND_TABLE = set(DESK_OBJECTS) | {"desk"}
 HOLDOUT_EVERY = 8
 
 
-def train_engine(layout: str, depth: bool, steps: int, frames: int, seed: int) -> tuple[Engine, list, object, dict]:
+def train_engine(layout: str, depth: bool, steps: int, frames: int, seed: int,
+                 centering: bool = True) -> tuple[Engine, list, object, dict]:
     if frames <= 0:  # what `opennerf make-scene --layout LAYOUT` writes: 120 frames for explore, 72 for the table
         frames = 120 if layout == "explore" else 72
     config = SceneConfig(layout=layout, seed=0, num_frames=frames)
@@ -56,7 +57,9 @@ def train_engine(layout: str, depth: bool, steps: int, frames: int, seed: int) -
         rendered = [dataclasses.replace(f, depth=None) for f in rendered]
     train = [f for i, f in enumerate(rendered) if i % HOLDOUT_EVERY]
     held = [f for i, f in enumerate(rendered) if i % HOLDOUT_EVERY == 0]
-    engine = Engine(EngineConfig(seed=seed))
+    config = EngineConfig(seed=seed)
+    config.knowledge = dataclasses.replace(config.knowledge, center_embeddings=centering)
+    engine = Engine(config)
     engine.set_labels(labels)
     t0 = time.monotonic()
     for f in train:
@@ -75,25 +78,36 @@ def train_engine(layout: str, depth: bool, steps: int, frames: int, seed: int) -
 
 def run_explore(args) -> dict:
     results = {}
-    for depth in (True, False):
-        engine, held, labels, timings = train_engine("explore", depth, args.steps, args.frames, args.seed)
-        queries = [q for q in default_queries(labels) if q.text not in ("floor", "wall", "ceiling")]
+    for depth in {"both": (True, False), "with": (True,), "without": (False,)}[args.depth]:
+        engine, held, labels, timings = train_engine("explore", depth, args.steps, args.frames, args.seed,
+                                                     not args.no_centering)
+        rooms = {gid for gid, name in labels.objects.items() if name in ("floor", "wall", "ceiling")}
+        queries = [q for q in default_queries(labels, parts=False) if not set(q.gt_ids) & rooms]
         ev = evaluate(engine, held, queries, labels)
+        desk = {q.text: labels.objects[q.gt_ids[0]] in SECOND_TABLE for q in queries}
+        kind = {q.text: q.kind for q in queries}
         per = {q: float(v["auprc"]) for q, v in ev.per_query.items() if np.isfinite(v.get("auprc", np.nan))}
-        first = [v for q, v in per.items() if q not in SECOND_TABLE]
-        second = [v for q, v in per.items() if q in SECOND_TABLE]
+
+        means = {}
+        for on_desk, of in ((False, "paraphrase"), (True, "paraphrase"), (False, "label"), (True, "label")):
+            vals = [v for q, v in per.items() if desk[q] == on_desk and kind[q] == of]
+            means[on_desk, of] = float(np.mean(vals)) if vals else float("nan")
         results["with depth" if depth else "without depth"] = {
-            "per_query_auprc": per, "first_table_mean": float(np.mean(first)) if first else float("nan"),
-            "second_table_mean": float(np.mean(second)) if second else float("nan"),
+            "per_query_auprc": per,
+            # The headline: the objects' paraphrases (the scene's aliases); the labels' means apart.
+            "first_table_mean": means[False, "paraphrase"], "second_table_mean": means[True, "paraphrase"],
+            "first_table_labels_mean": means[False, "label"], "second_table_labels_mean": means[True, "label"],
             "blocks": engine.model.blocks.num_blocks, "map_mb": engine.model.map_bytes() / 2**20,
             "map_bound": engine.model.aabb.tolist(), "views": getattr(ev, "views", None), **timings,
         }
         print(f"\n== explore, {'with' if depth else 'without'} depth: {args.steps} steps ==")
-        for q, v in sorted(per.items(), key=lambda kv: (kv[0] in SECOND_TABLE, kv[0])):
-            print(f"  {'desk ' if q in SECOND_TABLE else 'table'}  {q:16s} AUPRC {100 * v:5.1f}")
+        for q, v in sorted(per.items(), key=lambda kv: (desk[kv[0]], kind[kv[0]], kv[0])):
+            print(f"  {'desk ' if desk[q] else 'table'}  {kind[q]:10s} {q:42s} AUPRC {100 * v:5.1f}")
         r = results["with depth" if depth else "without depth"]
         r["found"] = print_found("explore", engine, labels, args.steps)
-        print(f"  first table mean {100 * r['first_table_mean']:.1f}, desk mean {100 * r['second_table_mean']:.1f}; "
+        print(f"  paraphrases: first table mean {100 * r['first_table_mean']:.1f}, desk mean "
+              f"{100 * r['second_table_mean']:.1f}; labels: {100 * r['first_table_labels_mean']:.1f} / "
+              f"{100 * r['second_table_labels_mean']:.1f}; "
               f"map {r['blocks']} blocks, {r['map_mb']:.0f} MB; 2D {timings['2d_s']:.0f} s, "
               f"triangulation {timings['triangulate_s']:.0f} s, training {timings['train_s']:.0f} s")
     return results
@@ -138,7 +152,7 @@ def print_found(name: str, engine: Engine, labels, steps: int) -> dict:
 
 
 def run_found(args) -> dict:
-    engine, _, labels, _ = train_engine("table", True, args.steps, args.frames, args.seed)
+    engine, _, labels, _ = train_engine("table", True, args.steps, args.frames, args.seed, not args.no_centering)
     return {"table": print_found("demo (table)", engine, labels, args.steps)}
 
 
@@ -150,6 +164,10 @@ def main() -> int:
                    help="frames of each scene (0: make-scene's default, 120 for explore and 72 for the table)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--depth", choices=("both", "with", "without"), default="both",
+                   help="explore: the runs with and/or without the scene's depth")
+    p.add_argument("--no-centering", action="store_true",
+                   help="fuse and distil the raw embeddings (KnowledgeConfig.center_embeddings off)")
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args()
     torch.set_num_threads(args.threads)

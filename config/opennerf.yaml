@@ -106,8 +106,8 @@ opennerf:
     query_relative_threshold: 0.5
     # Relevancy: dot (the paper's) or pairwise (LERF-style against negatives). (dynamic)
     query_mode: "dot"
-    # The part-level rule's N: points of the part level above the object level's maximum that select the part level.
-    # (dynamic)
+    # The part-level rule's N: pixels of the part level above the object level's maximum that select the part level
+    # (a map point counts the pixels it covers in the latest keyframe). (dynamic)
     part_min_pixels: 100
     # A query reuses the last snapshot while training advanced fewer steps. (dynamic)
     snapshot_max_age_steps: 25

@@ -1,7 +1,8 @@
 """Answering a query on a snapshot of the map: relevancy at the surface points (the paper's dot product, read from
-the field's features through the linear heads), the part-level rule, the decomposition threshold, instances and the
-found decision (docs/ARCHITECTURE.md, "Not found"), and the relevancy image splatted into a view. Never volume
-renders: a query costs matrix-vector products over the surface points and one z-buffer per view (cached)."""
+the field's features through the linear heads), the automatic level choice (object, part, background), the
+decomposition threshold, instances and the found decision (docs/ARCHITECTURE.md, "Not found"), and the relevancy
+image splatted into a view. Never volume renders: a query costs matrix-vector products over the surface points and
+one z-buffer per view (cached)."""
 
 from __future__ import annotations
 
@@ -22,11 +23,14 @@ from opennerf_core.query import (
     merge_touching,
     oriented_box,
     pairwise_relevancy,
+    point_pixels,
     rank_instances,
     vocabulary_rank_score,
 )
 from opennerf_core.surface import fill_splat, splat_index
 
+AUTO_LEVELS = ("object", "part", "background")
+"""The levels a query with level "auto" chooses among (those the field has)."""
 SPLAT_CACHE_VIEWS = 8
 """Views whose splat z-buffer is kept (per cloud version)."""
 SEE_THROUGH_RADIUS = 3
@@ -80,7 +84,8 @@ class Snapshot:
     objects: np.ndarray | None = None
     """[K, D] the fused table's object embeddings (zero rows: unused), to tell instances of different objects apart"""
     _negatives: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
-    """(level, negative phrases) -> [P, M] their relevancies: the same for every query of this snapshot"""
+    """(level, negative phrases) -> [P, M] their relevancies, ("pixels", voxel) -> [P] the points' pixels: the same
+    for every query of this snapshot"""
 
     def negative_relevancies(self, negatives: tuple[str, ...], level: str,
                              embed: Callable[[str], np.ndarray]) -> np.ndarray:
@@ -92,6 +97,19 @@ class Snapshot:
             rel = np.stack([self.point_relevancy(embed(n), level) for n in negatives], axis=-1)
             self._negatives[key] = rel
         return rel
+
+    def point_pixels(self, voxel: float) -> np.ndarray | None:
+        """[P] pixels each point covers in the latest keyframe (:func:`~opennerf_core.query.point_pixels`), computed
+        once per snapshot; None without a keyframe view (then a point counts as one pixel)."""
+        if self.latest_view is None:
+            return None
+        key = ("pixels", float(voxel))
+        pixels = self._negatives.get(key)
+        if pixels is None:
+            K, c2w = self.latest_view[:2]
+            pixels = point_pixels(self.points, K, c2w, voxel)
+            self._negatives[key] = pixels
+        return pixels
 
     def point_relevancy(self, text: np.ndarray, level: str) -> np.ndarray:
         """Relevancy of each surface point's embedding e(x) = A f(x) + b with the text embedding [D]."""
@@ -171,10 +189,10 @@ def answer_query(
     t = embed(text)
     qc = config
     if level == "auto":
-        rels = snap.point_relevancies(t, ("object", "part") if "part" in levels else ("object",))
-        rel_obj, rel_part = rels["object"], rels.get("part")
-        level = choose_level(rel_obj, rel_part, qc.part_min_pixels)
-        rel = rel_part if level == "part" else rel_obj
+        # choose_level's rule over the field's levels; a point counts the pixels it covers in the latest keyframe
+        rels = snap.point_relevancies(t, tuple(lv for lv in AUTO_LEVELS if lv in levels))
+        level = choose_level(rels, qc.part_min_pixels, snap.point_pixels(cloud_voxel))
+        rel = rels[level]
     else:
         rel = snap.point_relevancy(t, level)
     neg = snap.negative_relevancies(tuple(negatives or DEFAULT_NEGATIVES), level, embed)

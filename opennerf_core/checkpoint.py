@@ -461,6 +461,13 @@ def _validate_knowledge(s: _Schema, knowledge: Any, config: dict, embedding_dim:
         if not isinstance(row_keys, list) or not row_keys or not all(_is_int(k) for k in row_keys):
             raise s.fail(f"knowledge/keys/{level}", "expected a non-empty list of integer keys (row 0 first)")
     s.integer(s.get(knowledge, "next_untracked", "knowledge"), "knowledge/next_untracked", minimum=0)
+    if "background" in knowledge:  # the per-pixel features' running mean (absent before centring: no centre yet)
+        background = s.get(knowledge, "background", "knowledge")
+        count = s.integer(s.get(background, "count", "knowledge/background"), "knowledge/background/count",
+                          minimum=0)
+        if count:
+            s.array(s.get(background, "sum", "knowledge/background"), "knowledge/background/sum", "float64",
+                    (embedding_dim,), finite=True)
 
 
 def read_engine_checkpoint(path: str | os.PathLike, version: int) -> dict[str, Any]:

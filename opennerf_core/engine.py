@@ -23,7 +23,7 @@ from contextlib import contextmanager
 import numpy as np
 import torch
 
-from opennerf_core.answering import QueryResult, Snapshot, SplatCache, answer_query
+from opennerf_core.answering import AUTO_LEVELS, QueryResult, Snapshot, SplatCache, answer_query
 from opennerf_core.backends.base import Backend2D, make_backend
 from opennerf_core.engine_checkpoint import CHECKPOINT_VERSION as CHECKPOINT_VERSION  # imported from here too
 from opennerf_core.engine_checkpoint import engine_state, load_engine, save_engine
@@ -431,13 +431,12 @@ class Engine:
         return rendered["features"] @ (A.T @ t) + rendered["opacity"] * float(b @ t)
 
     def view_relevancy_auto(self, rendered: dict[str, np.ndarray], text: str) -> tuple[np.ndarray, str]:
-        """Object or part level by the paper's rule (N = part_min_pixels)."""
-        rel_obj = self.view_relevancy(rendered, text, "object")
-        if "part" not in self.config.field.levels:
-            return rel_obj, "object"
-        rel_part = self.view_relevancy(rendered, text, "part")
-        level = choose_level(rel_obj, rel_part, self.config.query.part_min_pixels)
-        return (rel_part if level == "part" else rel_obj), level
+        """The relevancy image at the level :func:`~opennerf_core.query.choose_level` picks among the field's object,
+        part and background levels (N = ``part_min_pixels`` pixels of this view), and that level."""
+        levels = [lv for lv in AUTO_LEVELS if lv in self.config.field.levels]
+        rels = {lv: self.view_relevancy(rendered, text, lv) for lv in levels}
+        level = choose_level(rels, self.config.query.part_min_pixels)
+        return rels[level], level
 
     # --- queries on a snapshot (fast: no volume rendering) ---
     def snapshot(self, max_age_steps: int = 0) -> Snapshot:
@@ -488,7 +487,9 @@ class Engine:
     ) -> QueryResult:
         """Segment the surface points relevant to ``text`` into one answer (found or not, with candidates); with
         ``render_image`` also a relevancy image of ``view`` (K, c2w, width, height; default: the latest keyframe's)
-        made by splatting the points (no volume rendering). See :func:`opennerf_core.answering.answer_query`."""
+        made by splatting the points (no volume rendering). ``level``: "auto" (the paper's choice among the field's
+        object, part and background levels, :func:`~opennerf_core.query.choose_level`) or one of the field's levels.
+        See :func:`opennerf_core.answering.answer_query`."""
         text = (text or "").strip()
         if not text:
             raise ValueError("query text is empty: expected a phrase such as 'mug'")

@@ -25,7 +25,10 @@ class QuerySpec:
     text: str
     gt_ids: list[int] = field(default_factory=list)
     kind: str = "custom"
-    """"label": an object label against its own mask (these make the reported mean); "custom": any other query."""
+    """"paraphrase": another phrasing of an object (a second name or a short description from the scene's
+    ``aliases``, never seen by the simulated backend) against the object's mask: these make the reported mean when
+    the scene has them; "label": an object's own label (reported apart; the mean when the scene has no aliases);
+    "part": a part's label or paraphrase against the masks of every part of that name; "custom": any other."""
 
 
 def parse_query_gt(spec: str, labels: SceneLabels) -> QuerySpec:
@@ -63,9 +66,27 @@ def parse_query_gt(spec: str, labels: SceneLabels) -> QuerySpec:
     return QuerySpec(text, ids)
 
 
-def default_queries(labels: SceneLabels) -> list[QuerySpec]:
-    """Every object label, against its own mask."""
-    return [QuerySpec(name, [gid], kind="label") for gid, name in sorted(labels.objects.items())]
+def default_queries(labels: SceneLabels, parts: bool = True) -> list[QuerySpec]:
+    """Every object's paraphrases (``labels.aliases``) and its label, against the object's mask; with ``parts``,
+    every part name and its paraphrases against the masks of all parts of that name. A text that two objects
+    share (or that is another object's label) is left out: it has no single answer."""
+    objects = sorted(labels.objects.items())
+    owners: dict[str, set[int]] = {}
+    for gid, name in objects:
+        for text in (name, *labels.aliases.get(gid, ())):
+            owners.setdefault(text.strip().lower(), set()).add(gid)
+    queries = [QuerySpec(text, [gid], kind="paraphrase") for gid, _name in objects
+               for text in labels.aliases.get(gid, ()) if len(owners[text.strip().lower()]) == 1]
+    queries += [QuerySpec(name, [gid], kind="label") for gid, name in objects if len(owners[name.lower()]) == 1]
+    if parts:
+        by_name: dict[str, list[int]] = {}
+        for pid, (name, _obj) in sorted(labels.parts.items()):
+            by_name.setdefault(name, []).append(pid)
+        taken = {q.text.lower() for q in queries} | set(owners)
+        for name, pids in by_name.items():
+            texts = [name, *dict.fromkeys(a for pid in pids for a in labels.aliases.get(pid, ()))]
+            queries += [QuerySpec(t, pids, kind="part") for t in dict.fromkeys(texts) if t.lower() not in taken]
+    return queries
 
 
 def gt_mask(frame: Frame, ids: list[int]) -> np.ndarray | None:
@@ -152,15 +173,22 @@ def relevancy_on_rendered(
 class Evaluation:
     per_query: dict[str, dict] = field(default_factory=dict)
     mean: dict[str, float] = field(default_factory=dict)
+    """the headline: over the object paraphrase queries, or over the object labels when there are none
+    (``mean_of`` says which)"""
+    mean_of: str = "paraphrase"
+    mean_labels: dict[str, float] = field(default_factory=dict)
     """over the object-label queries"""
+    mean_parts: dict[str, float] = field(default_factory=dict)
+    """over the part queries"""
     mean_custom: dict[str, float] = field(default_factory=dict)
-    """over the other queries that have ground truth (paraphrases, parts)"""
+    """over the other queries that have ground truth (given with ``--query-gt``)"""
     views: dict = field(default_factory=dict)
     """held-out image quality: ``{"psnr", "ssim", "depth_abs_rel", "per_view": [...]}`` (means over the views;
     depth only where the views have it), see :func:`opennerf_core.image_quality.mean_view_quality`"""
 
     def to_json(self) -> dict:
-        return {"queries": self.per_query, "mean": self.mean, "mean_custom": self.mean_custom, "views": self.views}
+        return {"queries": self.per_query, "mean": self.mean, "mean_of": self.mean_of, "mean_labels": self.mean_labels,
+                "mean_parts": self.mean_parts, "mean_custom": self.mean_custom, "views": self.views}
 
 
 def evaluate(
@@ -223,8 +251,13 @@ def evaluate(
                 entry["ranked_first"] = bool(top in q.gt_ids or labels.parts.get(q.gt_ids[0], ("", -1))[1] == top)
         result.per_query[q.text] = entry
     scored = {k: v for k, v in result.per_query.items() if "auprc" in v}
-    result.mean = mean_metrics({k: v for k, v in scored.items() if v["kind"] == "label"})
-    result.mean_custom = mean_metrics({k: v for k, v in scored.items() if v["kind"] != "label"})
+    def of(kind: str) -> dict[str, float]:
+        return mean_metrics({k: v for k, v in scored.items() if v["kind"] == kind})
+
+    result.mean_labels, result.mean_parts, result.mean_custom = of("label"), of("part"), of("custom")
+    paraphrases = of("paraphrase")
+    result.mean_of = "paraphrase" if any(v["kind"] == "paraphrase" for v in scored.values()) else "label"
+    result.mean = paraphrases if result.mean_of == "paraphrase" else result.mean_labels
     return result
 
 

@@ -25,7 +25,9 @@ from torch import Tensor, nn
 from opennerf_core.blocks import BlockMap, SparseBlockGrid
 
 EMBED_LEVELS = ("object", "part", "background")
-"""Embedding heads of the field: the paper's hierarchical levels."""
+"""Embedding heads of the field: the paper's hierarchical levels (object and part distil the fused mask embeddings,
+background the per-pixel features of every pixel; a query's "auto" level chooses among them,
+:func:`opennerf_core.query.choose_level`)."""
 
 
 @dataclass

@@ -3,6 +3,10 @@
 The fused embedding of object ``j`` seen in ``L`` sub-images is ``E_j = sum_l e_jl / |sum_l e_jl|``: a plain mean is
 not unit length and would bias the dot products with (unit) text embeddings. :class:`FusedTable` keeps the sums
 incrementally per (level, track id), so frames can be added as they arrive and the field trains on the current table.
+
+:meth:`FusedTable.table` can also fuse *centred* embeddings, ``sum_l w_l (e_jl - m) / |...|`` with ``m`` the mean of
+every embedding added (:meth:`FusedTable.mean`; see ``KnowledgeConfig.center_embeddings`` for why): the sums are kept
+raw, so the centre can change as views arrive and every row is recomputed exactly from them.
 """
 
 from __future__ import annotations
@@ -191,14 +195,26 @@ class FusedTable:
             row = sums.sums[sums.index[int(track_id)]]
             return normalize_rows(row)[0].astype(np.float32)
 
-    def table(self, level: str) -> tuple[np.ndarray, np.ndarray]:
-        """(ids ``[M] int64`` sorted, fused ``[M, D] float32`` unit rows; zero rows where a sum cancelled out)."""
+    def mean(self) -> np.ndarray | None:
+        """``[D] float64`` weighted mean of every embedding added, over all levels (None while empty)."""
+        with self._lock:
+            total = sum(float(s.weights.sum()) for s in self._levels.values())
+            if not total > 0:
+                return None
+            return sum(s.sums.sum(axis=0) for s in self._levels.values()) / total
+
+    def table(self, level: str, center: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(ids ``[M] int64`` sorted, fused ``[M, D] float32`` unit rows; zero rows where a sum cancelled out).
+        With ``center`` ``[D]``, each row fuses the embeddings minus it: ``(sum - weight * center) / |...|``."""
         with self._lock:
             sums = self._levels.get(level)
             if sums is None:
                 return np.zeros(0, np.int64), np.zeros((0, self._dim or 0), np.float32)
             order = np.argsort(sums.ids, kind="stable")
-            return sums.ids[order].copy(), normalize_rows(sums.sums[order])[0].astype(np.float32)
+            rows = sums.sums[order]
+            if center is not None:
+                rows = rows - sums.weights[order, None] * np.asarray(center, np.float64)[None]
+            return sums.ids[order].copy(), normalize_rows(rows)[0].astype(np.float32)
 
     def counts(self, level: str) -> np.ndarray:
         """``[M] int64`` number of embeddings fused per track, aligned with :meth:`table`'s ids."""

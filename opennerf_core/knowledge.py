@@ -46,6 +46,15 @@ class KnowledgeConfig:
     """The weight is ``max(visibility_floor, visibility) ** visibility_power``."""
     visibility_floor: float = 0.05
     """See ``visibility_power``: a fully occluded view still counts a little (an object seen only so is kept)."""
+    center_embeddings: bool = True
+    """Distil embeddings minus their model's mean: the fused table fuses crop embeddings minus the mean of every
+    crop embedding seen (``sum_l w_l (e_l - m) / |...|``), and the per-pixel features are taken minus the mean of
+    the keyframes' per-pixel features and renormalised. CLIP's image embeddings share a large offset, the modality
+    gap (a clean crop's cosine to its own name is ~0.3); with it, ``sum / |sum|`` makes an object's relevancy
+    proportional to how consistently its views agree (the shared offset adds up coherently, the semantic parts
+    only as far as they agree), so an object seen with varying distractors ranks below a single noisy per-pixel
+    feature. Centring removes the offset (and the mean semantic content) before fusion. False: the paper's plain
+    fusion of raw embeddings. Measured on the demo: README.md, "What the demo shows"."""
 
 
 @dataclass
@@ -72,6 +81,36 @@ class KnowledgeBase:
         self._keys: dict[str, list[int]] = {lv: [0] for lv in config.levels}  # row -> key; row 0 unused
         self._next_untracked = UNTRACKED_KEY_BASE
         self._lock = threading.Lock()
+        self._background_sum: np.ndarray | None = None  # [D] float64 sum of the per-pixel features seen
+        self._background_count = 0
+        self.background_version = 0
+        """Incremented when the per-pixel features' mean changes (the trainer re-reads it)."""
+
+    def observe_background(self, features: np.ndarray) -> None:
+        """Count a keyframe's per-pixel features ``[h, w, D]`` into their running mean."""
+        flat = np.asarray(features, np.float64).reshape(-1, features.shape[-1])
+        if not len(flat):
+            return
+        with self._lock:
+            if self._background_sum is None or self._background_sum.shape != flat.shape[1:]:
+                self._background_sum, self._background_count = np.zeros(flat.shape[1]), 0
+            self._background_sum += flat.sum(axis=0)
+            self._background_count += len(flat)
+            self.background_version += 1
+
+    def background_center(self) -> np.ndarray | None:
+        """``[D]`` what the per-pixel features are centred on (their running mean), or None: no centring (off, or
+        nothing seen yet)."""
+        if not self.config.center_embeddings:
+            return None
+        with self._lock:
+            if self._background_sum is None or not self._background_count:
+                return None
+            return self._background_sum / self._background_count
+
+    def table_center(self) -> np.ndarray | None:
+        """``[D]`` what the fused table's crop embeddings are centred on (their weighted mean), or None."""
+        return self.table.mean() if self.config.center_embeddings else None
 
     def row_for(self, level: str, key: int) -> int:
         with self._lock:
@@ -94,7 +133,7 @@ class KnowledgeBase:
         with self._lock:
             keys = list(self._keys[level])
         out = np.zeros((len(keys), dim), dtype=np.float32)
-        ids, emb = self.table.table(level)
+        ids, emb = self.table.table(level, self.table_center())
         if len(ids):
             lookup = {int(k): i for i, k in enumerate(ids)}
             for row, key in enumerate(keys):
@@ -117,13 +156,20 @@ class KnowledgeBase:
         with self._lock:
             keys = {lv: list(map(int, ks)) for lv, ks in self._keys.items()}
             next_untracked = int(self._next_untracked)
-        return {"table": table, "keys": keys, "next_untracked": next_untracked}
+            background = {"count": int(self._background_count)}
+            if self._background_sum is not None:
+                background["sum"] = self._background_sum.copy()
+        return {"table": table, "keys": keys, "next_untracked": next_untracked, "background": background}
 
     def load_state_dict(self, state: dict) -> None:
         self.table = FusedTable.from_state_dict(state["table"])
         self._keys = {lv: [int(k) for k in ks] for lv, ks in state["keys"].items()}
         self._rows = {lv: {k: i for i, k in enumerate(ks) if i > 0} for lv, ks in self._keys.items()}
         self._next_untracked = int(state["next_untracked"])
+        background = state.get("background") or {}  # absent in checkpoints written before centring
+        self._background_sum = (np.asarray(background["sum"], np.float64).copy() if "sum" in background else None)
+        self._background_count = int(background.get("count", 0)) if self._background_sum is not None else 0
+        self.background_version += 1
 
 
 def extract_knowledge(frame: Frame, backend: Backend2D, kb: KnowledgeBase,
@@ -167,6 +213,7 @@ def extract_knowledge(frame: Frame, backend: Backend2D, kb: KnowledgeBase,
         num_masks[level] = int(len(masks))
         votes[level] = track_ids
     background = np.asarray(backend.pixel_features.extract(pixel_frame or frame), dtype=cfg.background_dtype)
+    kb.observe_background(background)
     return KeyframeKnowledge(frame.index, rows, background, num_masks, votes)
 
 

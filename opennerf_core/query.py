@@ -1,8 +1,9 @@
-"""Open-vocabulary querying: relevancy from embeddings, the part-level rule, 3D decomposition by threshold and the
-box a planner grasps."""
+"""Open-vocabulary querying: relevancy from embeddings, the automatic level choice (object, part, background),
+3D decomposition by threshold and the box a planner grasps."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -11,6 +12,7 @@ DEFAULT_NEGATIVES = ("object", "things", "stuff", "texture")
 """LERF's canonical phrases for the pairwise relevancy option."""
 
 QUERY_LEVELS = ("auto", "object", "part", "background")
+"""What a query's level may be: "auto" (:func:`choose_level`) or one of the field's embedding levels."""
 
 
 @dataclass
@@ -18,8 +20,12 @@ class QueryConfig:
     """How a query becomes relevancy and a segmentation."""
 
     part_min_pixels: int = 100
-    """The paper's N: use the part level only where at least this many pixels (points) beat the object level's
-    maximum relevancy."""
+    """The paper's N of the part rule (:func:`choose_level`): the part level is chosen only when at least this many
+    pixels of it beat the object level's maximum relevancy. In rendered views a pixel is a pixel of the evaluated
+    view (at training resolution). On the surface cloud a point counts the pixels it would cover in the latest
+    keyframe, (f * voxel / d)^2: the cloud voxel's face (edge ``voxel``) at the point's distance d from that
+    keyframe's camera centre (at least 5 cm, the renderer's near plane), through its focal length f in pixels; the
+    points' pixels are summed. Without a keyframe view a point counts as one pixel."""
     relative_threshold: float = 0.5
     """Default decomposition threshold, relative: keep what lies above median + this * (max - median) of the
     relevancy over the scene's surface points (an absolute threshold > 0 in a request overrides it)."""
@@ -61,12 +67,47 @@ def pairwise_relevancy(
     return np.min(1.0 / (1.0 + np.exp(diff)), axis=-1)
 
 
-def choose_level(rel_object: np.ndarray, rel_part: np.ndarray | None, min_count: int = 100) -> str:
-    """The paper's rule: "part" when at least ``min_count`` values of the part level exceed the object level's
-    maximum, else "object"."""
-    if rel_part is None or rel_object.size == 0:
+def choose_level(relevancies: Mapping[str, np.ndarray], min_pixels: float = 100,
+                 pixels: np.ndarray | None = None) -> str:
+    """The paper's automatic level choice over the levels given (level -> relevancy of every pixel or point, all
+    of one shape; "object" required, "part" and "background" optional), with ``pixels`` [...] the pixels each value
+    stands for (None: one each, a rendered view).
+
+    The paper: "select the part level predictions only when there are at least N pixels with a higher relevancy
+    score than the max relevancy score of object level" and "during querying, the model can select the optimal level
+    by comparing the maximum relevancy scores computed using the embeddings from these three levels". So:
+
+    1. "part" when the pixels of part values strictly above max(object) add up to at least ``min_pixels``, else
+       "object";
+    2. then "background" when max(background) is strictly above the maximum of the level chosen in 1.
+    """
+    if "object" not in relevancies:
+        raise ValueError(f"choose_level: the levels {sorted(relevancies)} lack 'object', which the rule starts from")
+    rel_object = relevancies["object"]
+    if rel_object.size == 0:
         return "object"
-    return "part" if int(np.count_nonzero(rel_part > rel_object.max())) >= min_count else "object"
+    level, top = "object", float(rel_object.max())
+    rel_part = relevancies.get("part")
+    if rel_part is not None:
+        above = rel_part > top
+        count = int(np.count_nonzero(above)) if pixels is None else float(np.asarray(pixels)[above].sum())
+        if count >= min_pixels:
+            level, top = "part", float(rel_part.max())
+    rel_background = relevancies.get("background")
+    if rel_background is not None and rel_background.size and float(rel_background.max()) > top:
+        level = "background"
+    return level
+
+
+def point_pixels(points: np.ndarray, K: np.ndarray, c2w: np.ndarray, voxel: float,
+                 near: float = 0.05) -> np.ndarray:
+    """[P, 3] surface-cloud points -> [P] pixels each would cover in the camera (K [3, 3], c2w [4, 4]):
+    (f * voxel / d)^2 with f the mean focal length in pixels and d the point's distance from the camera centre,
+    at least ``near`` (the renderer's near plane; the meaning of the part rule's N on a cloud,
+    :class:`QueryConfig`)."""
+    f = 0.5 * (float(K[0, 0]) + float(K[1, 1]))
+    d = np.linalg.norm(np.asarray(points, np.float64) - np.asarray(c2w, np.float64)[:3, 3], axis=1)
+    return (f * float(voxel) / np.maximum(d, near)) ** 2
 
 
 def decomposition_threshold(values: np.ndarray, relative: float, absolute: float = 0.0) -> float:

@@ -1,5 +1,7 @@
 """Distilling keyframes into the embedding field: total loss = RGB MSE + 0.1 * Huber(embeddings) (+ an optional
-depth term when the source has depth). The embedding loss only optimises the embedding branch."""
+depth term when the source has depth). The embedding loss only optimises the embedding branch: one head per level
+(object, part, background), the background head trained on the per-pixel features everywhere, and its weight acts
+through the embedding branch's learning rates (``TrainerConfig.embed_loss_weight``)."""
 
 from __future__ import annotations
 
@@ -25,9 +27,18 @@ class TrainerConfig:
     rays_per_step: int = 4096
     """Rays (pixels) per optimisation step, drawn uniformly from all keyframes."""
     embed_loss_weight: float = 0.1
-    """lambda of L = L_p + lambda L_e (the paper's 0.1)."""
+    """lambda of L = L_p + lambda L_e (the paper's 0.1). L_e is the only loss that reaches the embedding branch, and
+    its optimisers (LazyGridAdam for the grids, Adam for the heads and environment) divide each gradient by its own
+    running RMS, so a constant factor on it alone would cancel (only Adam's eps would see it). The weight therefore
+    acts as it would on a plain gradient step, where it scales the embedding branch's steps relative to the NeRF's:
+    it multiplies the embedding groups' learning rates by lambda / 0.1 (``lr_embed`` is tuned at the paper's 0.1;
+    0 freezes the embedding branch). Density and colour never see it."""
     huber_delta: float = 1.25
-    """Huber loss threshold of the embedding loss."""
+    """Threshold of the Huber loss of L_e, applied per element of (rendered embedding - target) over the D
+    embedding values and averaged. The targets are unit vectors (fused sum/|sum| rows, unit pixel features), whose
+    elements differ from a converging prediction's by at most 2 and typically by ~1/sqrt(D) (0.05 at D = 384), so
+    at 1.25 the loss is quadratic (0.5 MSE) almost everywhere and linear only for outlying elements of an
+    untrained, unnormalised prediction."""
     depth_loss_weight: float = 0.05
     """Weight of the L1 depth loss on rays with sensor depth (0 disables); triangulated depth is weighted per pixel
     by its reprojection error (DS-NeRF)."""
@@ -39,7 +50,8 @@ class TrainerConfig:
     lr_color: float = 0.05
     """Adam learning rate of the appearance grid (the colour MLP uses a tenth of it)."""
     lr_embed: float = 0.05
-    """Adam learning rate of the embedding grid (heads use a tenth of it)."""
+    """Adam learning rate of the embedding grid at ``embed_loss_weight`` 0.1 (heads use a tenth of it; both are
+    scaled by embed_loss_weight / 0.1)."""
     init_density_from_depth: bool = True
     """Seed the density grid from back-projected depth before the first step (fast convergence on a CPU)."""
     init_density_value: float = 60.0
@@ -49,6 +61,22 @@ class TrainerConfig:
     same share: regions seen early are not forgotten while new ones train (0: uniform over keyframes)."""
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     """Where samples go along each ray."""
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.embed_loss_weight) and self.embed_loss_weight >= 0):
+            raise ValueError(f"embed_loss_weight {self.embed_loss_weight!r}: expected a finite value >= 0")
+        if not (np.isfinite(self.huber_delta) and self.huber_delta > 0):
+            raise ValueError(f"huber_delta {self.huber_delta!r}: expected a finite value > 0")
+
+    @property
+    def embed_lr_scale(self) -> float:
+        """Factor on the embedding groups' learning rates that makes ``embed_loss_weight`` act as on a plain
+        gradient step (see there): embed_loss_weight / EMBED_LOSS_WEIGHT_TUNED."""
+        return float(self.embed_loss_weight) / EMBED_LOSS_WEIGHT_TUNED
+
+
+EMBED_LOSS_WEIGHT_TUNED = 0.1
+"""The embedding loss weight at which ``TrainerConfig.lr_embed`` was tuned (the paper's lambda)."""
 
 
 @dataclass
@@ -209,7 +237,8 @@ class Trainer:
         self.last_losses: dict[str, float] = {}
         self._generator = torch.Generator(device="cpu").manual_seed(seed)
         self._tables: dict[str, Tensor] = {}
-        self._table_version = -1
+        self._table_version: tuple | int = -1
+        self._bg_center: Tensor | None = None
         self._table_rows: dict[str, int] = {}
         cfg = config
         # Grids: lazy Adam (only touched voxels); the small MLPs and heads: ordinary Adam.
@@ -217,13 +246,14 @@ class Trainer:
             [
                 {"params": model.geometry_parameters(), "lr": cfg.lr_density},
                 {"params": [g.weight for g in model.color_grids], "lr": cfg.lr_color},
-                {"params": [g.weight for g in model.embed_grids], "lr": cfg.lr_embed},
+                {"params": [g.weight for g in model.embed_grids], "lr": cfg.lr_embed * cfg.embed_lr_scale},
             ]
         )
         self.optimizer = torch.optim.Adam(
             [
                 {"params": [model.env_color, *model.color_mlp.parameters()], "lr": cfg.lr_color * 0.1},
-                {"params": [*model.env_embed.parameters(), *model.embed_heads.parameters()], "lr": cfg.lr_embed * 0.1},
+                {"params": [*model.env_embed.parameters(), *model.embed_heads.parameters()],
+                 "lr": cfg.lr_embed * 0.1 * cfg.embed_lr_scale},
             ],
             eps=1e-15,
         )
@@ -237,11 +267,12 @@ class Trainer:
 
     def _forget_blocks(self, slots: Tensor) -> None:
         for g in self.model.grids():
-            self.grid_optimizer.reset_rows(g.weight, g.slot_rows(slots))
+            for part in g.slot_chunks(slots):
+                self.grid_optimizer.reset_rows(g.weight, g.slot_rows(part))
 
     # --- targets ---
     def _refresh_tables(self) -> None:
-        version = self.kb.table.version
+        version = (self.kb.table.version, self.kb.background_version)
         rows = {lv: self.kb.num_rows(lv) for lv in self.levels if lv in self.kb.config.levels}
         if version == self._table_version and rows == self._table_rows:
             return
@@ -249,16 +280,23 @@ class Trainer:
         self._tables = {
             lv: torch.from_numpy(self.kb.dense_table(lv, dim)).to(self.store.device) for lv in rows
         }
+        center = self.kb.background_center()
+        self._bg_center = (torch.from_numpy(center.astype(np.float32)).to(self.store.device)
+                           if center is not None else None)
         self._table_version, self._table_rows = version, rows
 
     def targets(self, data: dict[str, Tensor], f: Tensor, v: Tensor, u: Tensor) -> dict[str, Tensor]:
-        """Per-pixel embedding targets of each level: the fused embedding of the object (or part) mask that covers the
-        pixel, and the per-pixel background features where no mask of that level does (the paper's rule)."""
+        """Per-pixel embedding targets of each level: for object and part, the fused embedding of the mask of that
+        level that covers the pixel, and the per-pixel background features where no mask of that level does (the
+        paper's "for pixels that remain unassigned"); for background, the per-pixel features at every pixel (the
+        paper's third level, a head of its own)."""
         self._refresh_tables()
         bg_grid = data["bg"]  # [F, h, w, D]
         H, W = data["rgb"].shape[1:3]
         bh, bw = bg_grid.shape[1:3]
         bg = bg_grid[f, (v * bh) // H, (u * bw) // W].float()
+        if self._bg_center is not None:  # KnowledgeConfig.center_embeddings
+            bg = F.normalize(bg - self._bg_center, dim=-1)
         out = {"background": bg}
         if "object" in self._tables:
             rows = data["rows_object"][f, v, u].long()

@@ -16,7 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 LEVELS = ("object", "part")
-"""Mask granularities produced by the region proposer, in the order the paper names them."""
+"""Mask granularities produced by the region proposer, in the order the paper names them. The field's embedding
+levels add the paper's third, "background" (per-pixel features, no masks): ``opennerf_core.field.EMBED_LEVELS``."""
 
 
 @dataclass

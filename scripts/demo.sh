@@ -18,14 +18,13 @@ bash scripts/setup_env.sh
 echo "== generating the demo scene =="
 opennerf make-scene "$OUT/scene.mcap" --seed 0 --frames 72 --size 200x150
 
-# Paraphrases that are not the labels: the right object must rank first.
-PARAPHRASES=(--query-gt "coffee cup=mug" --query-gt "doughnut=donut" --query-gt "road cone=traffic cone"
-             --query-gt "football=soccer ball" --query-gt "wheel=wheel" --query-gt "mug handle=handle")
+# The default queries: each object's paraphrases (the scene's aliases, never seen by the simulated backend; their
+# mean is the headline), its label (reported apart) and the parts' names and paraphrases.
 
 echo "== replay with integration (Open-NeRF) =="
-opennerf replay "$OUT/scene.mcap" --eval --iters "$ITERS" "${PARAPHRASES[@]}" --out "$OUT/with_integration"
+opennerf replay "$OUT/scene.mcap" --eval --iters "$ITERS" --out "$OUT/with_integration"
 echo "== replay without integration (each view's own embeddings) =="
-opennerf replay "$OUT/scene.mcap" --eval --iters "$ITERS" "${PARAPHRASES[@]}" --no-integration \
+opennerf replay "$OUT/scene.mcap" --eval --iters "$ITERS" --no-integration \
   --out "$OUT/without_integration"
 
 echo "== comparison =="

@@ -145,6 +145,31 @@ def test_round_trip_answers_identically_and_trains_on(engine, small_scene, tmp_p
     assert loaded.step_count == engine.step_count + 1
 
 
+def test_a_field_without_the_background_head_loads_and_chooses_among_its_own_levels(small_scene, tmp_path):
+    """A checkpoint whose field has only the object and part heads (its stored config says so) loads: "auto" chooses
+    between those two, and a request for the absent background level is refused naming the levels there are."""
+    frames, labels = small_scene
+    config = EngineConfig(field=tiny_field_config(levels=("object", "part")), trainer=TrainerConfig(rays_per_step=128),
+                          device="cpu")
+    eng = Engine(config, backend=make_fast_backend(labels))
+    eng.set_labels(labels)
+    for f in frames[1:3]:
+        eng.add_keyframe(f)
+    eng.train(2)
+    path = tmp_path / CHECKPOINT_FILENAME
+    eng.save_checkpoint(str(path))
+    assert not any("background" in key for key in read_checkpoint(path, 2)["field"]["state_dict"])
+    loaded = load(path, make_fast_backend(labels))
+    assert tuple(loaded.config.field.levels) == ("object", "part") and set(loaded.heads()) == {"object", "part"}
+    for text in ("mug", "wheel", "table"):
+        assert_same_result(eng.query(text), loaded.query(text))
+        assert loaded.query(text).level_used in ("object", "part")
+    rendered = loaded.render_view(frames[0].K, frames[0].pose_c2w, 40, 30)
+    assert loaded.view_relevancy_auto(rendered, "wheel")[1] in ("object", "part")
+    with pytest.raises(ValueError, match="expected one of auto, object, part$"):
+        loaded.query("table", level="background")
+
+
 def test_the_file_is_safetensors_with_a_json_header(engine, tmp_path):
     from safetensors import safe_open
 
@@ -309,7 +334,9 @@ def _expect_named_error(tmp_path, state, backend, fragment: str) -> str:
 
 
 def test_every_missing_key_is_a_named_error(tiny, tmp_path):
-    keys = [p for p, _ in _paths(tiny["state"]) if p and isinstance(p[-1], str) and not _is_config(p)]
+    # ("knowledge", "background") as a whole may be missing: checkpoints written before embedding centring lack it.
+    keys = [p for p, _ in _paths(tiny["state"]) if p and isinstance(p[-1], str) and not _is_config(p)
+            and p != ("knowledge", "background")]
     assert len(keys) > 50
     for p in keys:
         _expect_named_error(tmp_path, _replaced(tiny["state"], p, delete=True), tiny["backend"], str(p[-1]))

@@ -84,8 +84,8 @@ def test_query_answers_with_one_instance_of_the_points_above_the_threshold(engin
         assert np.all(res.candidate_scores >= qc.found_threshold)
         assert res.max_relevancy == pytest.approx(float(rel.max()))
     auto = engine.query("mug")
-    expected = choose_level(snap.point_relevancy(t, "object"), snap.point_relevancy(t, "part"),
-                            engine.config.query.part_min_pixels)
+    expected = choose_level(snap.point_relevancies(t, ("object", "part", "background")),
+                            engine.config.query.part_min_pixels, snap.point_pixels(engine.cloud_voxel()))
     assert auto.level_used == expected
     top = engine.query("mug", level="object", max_points=10)
     assert len(top.points) == (10 if top.found else 0)
@@ -132,7 +132,51 @@ def test_view_relevancy_matches_the_decoded_embedding(engine, small_scene):
     empty = {**rendered, "features": np.zeros_like(rendered["features"]), "opacity": np.zeros_like(rendered["opacity"])}
     assert np.all(engine.view_relevancy(empty, "bowl", "object") == 0.0)  # a ray that hits nothing: no evidence
     auto, level = engine.view_relevancy_auto(rendered, "bowl")
-    assert level in ("object", "part") and auto.shape == rel.shape
+    assert level in ("object", "part", "background") and auto.shape == rel.shape
+
+
+def test_auto_level_chooses_among_the_three_levels_in_views_and_clouds(engine, small_scene):
+    """Views: choose_level over the rendered object, part and background relevancy (each pixel one pixel); clouds:
+    over the points' relevancy, each point counting the pixels it covers in the latest keyframe. A background head
+    made to answer every query best is chosen in both."""
+    frames, _ = small_scene
+    f = resize_frame(frames[0], engine.config.train_max_width)
+    rendered = engine.render_view(f.K, f.pose_c2w, f.width, f.height)
+    n = engine.config.query.part_min_pixels
+    for text in ("bowl", "wheel", "table"):
+        rels = {lv: engine.view_relevancy(rendered, text, lv) for lv in ("object", "part", "background")}
+        auto, level = engine.view_relevancy_auto(rendered, text)
+        assert level == choose_level(rels, n)
+        np.testing.assert_array_equal(auto, rels[level])
+    snap = engine.snapshot()
+    pixels = snap.point_pixels(engine.cloud_voxel())
+    K, c2w = snap.latest_view[:2]
+    d = np.linalg.norm(snap.points - c2w[:3, 3], axis=1)
+    np.testing.assert_allclose(pixels, (K[0, 0] * engine.cloud_voxel() / np.maximum(d, 0.05)) ** 2, rtol=1e-4)
+    assert snap.point_pixels(engine.cloud_voxel()) is pixels  # once per snapshot
+    # The background head's embedding made the query text itself, scaled up: its maximum beats every other level's.
+    t = engine.text_embedding("wheel")
+    head = engine.model.embed_heads["background"]
+    saved = head.weight.detach().clone(), head.bias.detach().clone()
+    try:
+        with torch.no_grad():
+            head.weight.zero_()
+            head.bias.copy_(torch.from_numpy(10.0 * t))
+        engine._snapshot = None
+        assert engine.query("wheel", render_image=False).level_used == "background"
+        assert engine.view_relevancy_auto(rendered, "wheel")[1] == "background"
+    finally:
+        with torch.no_grad():
+            head.weight.copy_(saved[0])
+            head.bias.copy_(saved[1])
+        engine._snapshot = None
+
+
+def test_background_level_queries_answer(engine):
+    res = engine.query("table", level="background")
+    assert res.level_used == "background"
+    rel = engine.snapshot().point_relevancy(engine.text_embedding("table"), "background")
+    assert res.max_relevancy == pytest.approx(float(rel.max()))
 
 
 def test_snapshot_is_reused_until_training_moves_on(small_scene):

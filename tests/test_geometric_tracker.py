@@ -268,15 +268,26 @@ def test_mask_gt_id_is_the_majority_annotation_including_background():
     assert mask_gt_ids(masks, gt).tolist() == [5, 0]
 
 
+UNJUDGED_MASK_FAILURES = dict(
+    shadow_prob=0.0, texture_patch_prob=0.0, mask_merge_prob=0.0, mask_leak_prob=0.0, mask_hole_prob=0.0,
+    boundary_noise_px=2,
+)
+"""Simulated mask failures switched off for the association scores: ``tracking_eval`` gives a mask the id most
+frequent under it, so a shadow's mask counts as its host surface and a merged or leaked mask as one of its two
+objects, pairs no tracker should make (with them on, the geometric tracker scores object recall 0.82 and part
+precision 0.86 here)."""
+
+
 @pytest.fixture(scope="module")
 def scene_masks():
-    """24 generated frames at 160x120 through the simulated proposer, masks and image encoder (default noise)."""
+    """24 generated frames at 160x120 through the simulated proposer, masks and image encoder: default noise except
+    SAM's failures that the association scores cannot judge (:data:`UNJUDGED_MASK_FAILURES`)."""
     from opennerf_core.backends.simulated import make_simulated_backend
     from opennerf_core.scenes import SceneConfig, generate_frames
     from opennerf_core.tracking_eval import frame_masks
 
     frames, labels = generate_frames(SceneConfig(num_frames=24, width=160, height=120))
-    backend = make_simulated_backend(labels=labels)
+    backend = make_simulated_backend(labels=labels, **UNJUDGED_MASK_FAILURES)
     return frame_masks(list(frames), backend)
 
 

@@ -17,6 +17,7 @@ from opennerf_core.backends.base import (
 from opennerf_core.fusion import fuse_embeddings
 from opennerf_core.knowledge import UNTRACKED_KEY_BASE, KnowledgeBase, KnowledgeConfig, extract_knowledge
 from opennerf_core.types import Frame
+from opennerf_core.visibility import fusion_weights, mask_visibility
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
@@ -139,8 +140,10 @@ def two_views():
     return s
 
 
-def run(script, integration=True, min_mask_pixels=4):
-    kb = KnowledgeBase(KnowledgeConfig(integration=integration, min_mask_pixels=min_mask_pixels))
+def run(script, integration=True, min_mask_pixels=4, center=False):
+    # Centring off by default here: these tests check the paper's plain fusion of the raw embeddings.
+    kb = KnowledgeBase(KnowledgeConfig(integration=integration, min_mask_pixels=min_mask_pixels,
+                                       center_embeddings=center))
     backend = scripted_backend(script)
     kn = [extract_knowledge(frame(i), backend, kb) for i in (0, 1)]
     return kb, kn
@@ -170,6 +173,35 @@ def test_rows_point_at_the_fused_embeddings_with_integration(two_views):
     assert k0.track_ids["object"].tolist() == [5, 9, 0] and k0.num_masks["object"] == 3
     assert table[0].tolist() == [0.0] * D  # row 0 is "no mask"
     assert kb.tracked_objects() == 3
+
+
+def test_centred_rows_fuse_the_embeddings_minus_their_mean(two_views):
+    kb, (k0, k1) = run(two_views, center=True)
+    table = kb.dense_table("object", D)
+    e0, e1 = two_views.embeddings[(0, "object")], two_views.embeddings[(1, "object")]
+    cfg = kb.config
+    w0, w1 = (fusion_weights(mask_visibility(two_views.masks[(i, "object")], None), cfg.visibility_power,
+                             cfg.visibility_floor) for i in (0, 1))
+    mean = (w0 @ e0 + w1 @ e1) / (w0.sum() + w1.sum())  # the weighted mean of every crop embedding
+    np.testing.assert_allclose(kb.table_center(), mean, atol=1e-6)
+    row_small, row_untracked = k0.rows["object"][box_mask(2, 6, 2, 6)][0], k0.rows["object"][0, 12]
+    np.testing.assert_allclose(table[row_small], fuse_embeddings(np.stack([e0[1], e1[1]]) - mean,
+                                                                 np.array([w0[1], w1[1]])), atol=1e-6)
+    np.testing.assert_allclose(table[row_untracked], fuse_embeddings((e0[2] - mean)[None]), atol=1e-6)
+    # The per-pixel features' centre is the mean of every keyframe's cells.
+    cells = np.concatenate([k.background.reshape(-1, D).astype(np.float64) for k in (k0, k1)])
+    np.testing.assert_allclose(kb.background_center(), cells.mean(axis=0), atol=1e-6)
+    # The centre survives the knowledge's state dict; a state without it (older checkpoints) has none.
+    state = kb.state_dict()
+    again = KnowledgeBase(kb.config)
+    again.load_state_dict(state)
+    np.testing.assert_allclose(again.background_center(), kb.background_center())
+    np.testing.assert_allclose(again.dense_table("object", D), table)
+    again.load_state_dict({k: v for k, v in state.items() if k != "background"})
+    assert again.background_center() is None
+    # Off: neither centre is used.
+    plain, _ = run(two_views, center=False)
+    assert plain.table_center() is None and plain.background_center() is None
 
 
 def test_without_integration_every_mask_keeps_its_own_row(two_views):
@@ -224,6 +256,8 @@ def interior(mask):
 def test_scene_rows_map_objects_to_their_fused_embedding(small_scene):
     frames, kb, kn, labels = run_scene(small_scene, integration=True)
     table = kb.dense_table("object", HASH_DIM)
+    ids, fused = kb.table.table("object", kb.table_center())  # centred (the default) as the field distils them
+    fused_of = dict(zip(ids.tolist(), fused, strict=True))
     seen = 0
     for f, k in zip(frames, kn):
         for oid in np.unique(f.gt_objects):
@@ -235,7 +269,7 @@ def test_scene_rows_map_objects_to_their_fused_embedding(small_scene):
             rows, counts = np.unique(k.rows["object"][px], return_counts=True)
             row = rows[np.argmax(counts)]
             # Clean tracker: the track id is the object id, and the row holds that track's fused embedding.
-            np.testing.assert_allclose(table[row], kb.table.embedding("object", int(oid)), atol=1e-6)
+            np.testing.assert_allclose(table[row], fused_of[int(oid)], atol=1e-6)
             assert row == kb.row_for("object", int(oid))
             seen += 1
     assert seen >= 10

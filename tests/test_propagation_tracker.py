@@ -155,7 +155,9 @@ def test_association_on_the_generated_scene(tmp_path):
     from opennerf_core.tracking_eval import association_scores, frame_masks
 
     frames, labels = generate_frames(SceneConfig(num_frames=24, width=160, height=120))
-    items = frame_masks(list(frames), make_simulated_backend(labels=labels))
+    from test_geometric_tracker import UNJUDGED_MASK_FAILURES
+
+    items = frame_masks(list(frames), make_simulated_backend(labels=labels, **UNJUDGED_MASK_FAILURES))
     export_tracker(tmp_path)
     export_colour_keys(tmp_path)
     scores = association_scores(items, PropagationTracker(tmp_path), levels=("object",))

@@ -1,4 +1,4 @@
-"""Relevancy, the paper's part-level rule, decomposition thresholds and oriented boxes."""
+"""Relevancy, the paper's level choice (part rule, background level), decomposition thresholds and oriented boxes."""
 
 import numpy as np
 import pytest
@@ -11,6 +11,7 @@ from opennerf_core.query import (
     normalize,
     oriented_box,
     pairwise_relevancy,
+    point_pixels,
     relevancy,
 )
 
@@ -24,35 +25,87 @@ def part_scores(n_above: int, total: int = 1000, object_max: float = 0.5, seed: 
     return rng.permutation(np.concatenate([below, above]))
 
 
+def levels(rel_object, rel_part=None, rel_background=None):
+    out = {"object": rel_object}
+    if rel_part is not None:
+        out["part"] = rel_part
+    if rel_background is not None:
+        out["background"] = rel_background
+    return out
+
+
 @pytest.mark.parametrize("n", [1, 5, 100, 250])
 def test_part_level_rule_threshold_is_exactly_n(n):
     rng = np.random.default_rng(n)
     rel_object = rng.uniform(-1.0, 0.5, 2000)
     rel_object[7] = 0.5  # the object level's maximum
-    assert choose_level(rel_object, part_scores(n), min_count=n) == "part"
-    assert choose_level(rel_object, part_scores(n - 1), min_count=n) == "object"
-    assert choose_level(rel_object, part_scores(n + 3), min_count=n) == "part"
+    assert choose_level(levels(rel_object, part_scores(n)), min_pixels=n) == "part"
+    assert choose_level(levels(rel_object, part_scores(n - 1)), min_pixels=n) == "object"
+    assert choose_level(levels(rel_object, part_scores(n + 3)), min_pixels=n) == "part"
 
 
 def test_part_level_rule_default_is_the_papers_100():
     rel_object = np.full(500, 0.5)
-    assert choose_level(rel_object, part_scores(100)) == "part"
-    assert choose_level(rel_object, part_scores(99)) == "object"
+    assert choose_level(levels(rel_object, part_scores(100))) == "part"
+    assert choose_level(levels(rel_object, part_scores(99))) == "object"
 
 
 def test_part_level_rule_counts_strictly_greater_values_on_images():
     rel_object = np.zeros((10, 10))
     rel_object[3, 3] = 0.2
     rel_part = np.full((10, 10), 0.2)  # equal to the object maximum everywhere: not "above"
-    assert choose_level(rel_object, rel_part, min_count=1) == "object"
+    assert choose_level(levels(rel_object, rel_part), min_pixels=1) == "object"
     rel_part[:2] = 0.2000001  # 20 pixels above
-    assert choose_level(rel_object, rel_part, min_count=20) == "part"
-    assert choose_level(rel_object, rel_part, min_count=21) == "object"
+    assert choose_level(levels(rel_object, rel_part), min_pixels=20) == "part"
+    assert choose_level(levels(rel_object, rel_part), min_pixels=21) == "object"
 
 
 def test_part_level_rule_without_part_level_or_values():
-    assert choose_level(np.zeros(10), None) == "object"
-    assert choose_level(np.zeros(0), np.ones(1000)) == "object"
+    assert choose_level(levels(np.zeros(10))) == "object"
+    assert choose_level(levels(np.zeros(0), np.ones(1000))) == "object"
+    with pytest.raises(ValueError, match="lack 'object'"):
+        choose_level({"part": np.ones(3)})
+
+
+def test_background_level_wins_when_its_maximum_beats_the_chosen_levels():
+    rel_object = np.full(500, 0.5)
+    # Object chosen (no part pixel above 0.5): background needs a maximum above the object's 0.5.
+    assert choose_level(levels(rel_object, part_scores(0), np.full(500, 0.5))) == "object"  # equal: not above
+    assert choose_level(levels(rel_object, part_scores(0), np.full(500, 0.49))) == "object"
+    bg = np.full(500, 0.3)
+    bg[11] = 0.51
+    assert choose_level(levels(rel_object, part_scores(0), bg)) == "background"
+    # Part chosen: background is compared with the part level's maximum, not the object level's.
+    rel_part = part_scores(150)
+    assert choose_level(levels(rel_object, rel_part, bg)) == "part"
+    bg[12] = float(rel_part.max()) + 1e-6
+    assert choose_level(levels(rel_object, rel_part, bg)) == "background"
+    # A part level with too few pixels above the object does not raise the bar for background.
+    few, bg = part_scores(20), np.full(500, 0.3)
+    bg[0] = 0.55
+    assert few.max() > 0.55
+    assert choose_level(levels(rel_object, few, bg)) == "background"
+    assert choose_level(levels(rel_object, None, bg)) == "background"
+
+
+def test_part_rule_on_points_sums_each_points_pixels():
+    rel_object = np.full(6, 0.5)
+    rel_part = np.array([0.6, 0.7, 0.4, 0.8, 0.5, 0.1])  # points 0, 1 and 3 beat the object maximum
+    pixels = np.array([30.0, 40.0, 500.0, 29.0, 500.0, 500.0])
+    assert choose_level(levels(rel_object, rel_part), 99, pixels) == "part"  # 30 + 40 + 29 = 99 pixels
+    assert choose_level(levels(rel_object, rel_part), 100, pixels) == "object"
+    assert choose_level(levels(rel_object, rel_part), 3) == "part"  # without pixels a value counts as one
+
+
+def test_point_pixels_is_the_voxel_face_seen_from_the_camera():
+    K = np.array([[200.0, 0, 100], [0, 200.0, 75], [0, 0, 1]])
+    c2w = np.eye(4)
+    c2w[:3, 3] = [1.0, 2.0, 3.0]
+    pts = np.array([[1.0, 2.0, 4.0], [1.0, 2.0, 5.0], [1.0, 2.0, 3.01], [1.0, 0.0, 3.0]])
+    got = point_pixels(pts, K, c2w, voxel=0.01)
+    # 1 cm at 1 m through f = 200 px is 2 px across: 4 pixels; at 2 m 1; nearer than 5 cm counts as 5 cm; the
+    # distance, not the depth along the axis (a point beside the camera counts too).
+    np.testing.assert_allclose(got, [4.0, 1.0, (200 * 0.01 / 0.05) ** 2, 1.0])
 
 
 def test_relevancy_is_the_dot_product_with_the_normalised_text():

@@ -538,6 +538,6 @@ def test_large_regions_are_recognised_cleanly(frames):
             continue
         _, rep_on = on.image_encoder.encode_masks_with_reports(f, masks)
         _, rep_off = off.image_encoder.encode_masks_with_reports(f, masks)
-        assert all(r.quality == 1.0 for r in rep_on if r.object_id)
+        assert all(r.quality == 1.0 for r in rep_on if r.object_id and not r.mixed_share)  # a mixed crop is not clean
         worse += sum(r.quality < 1.0 for r in rep_off if r.object_id)
     assert worse > 0

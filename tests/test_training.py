@@ -217,7 +217,10 @@ def test_targets_are_fused_rows_where_masks_cover_and_background_elsewhere(keyfr
     torch.testing.assert_close(targets["object"][covered], table[rows[covered]])
     torch.testing.assert_close(targets["object"][~covered], targets["background"][~covered])
     bh, bw = data["bg"].shape[1:3]
-    torch.testing.assert_close(targets["background"], data["bg"][f, (v * bh) // 60, (u * bw) // 80].float())
+    # The per-pixel features minus their keyframes' mean, renormalised (KnowledgeConfig.center_embeddings).
+    center = torch.from_numpy(kb.background_center()).float()
+    raw = data["bg"][f, (v * bh) // 60, (u * bw) // 80].float()
+    torch.testing.assert_close(targets["background"], torch.nn.functional.normalize(raw - center, dim=-1))
 
 
 def test_init_density_from_depth_marks_surface_voxels(keyframes):
@@ -259,3 +262,58 @@ def test_step_without_keyframes_is_an_error(keyframes):
     trainer = Trainer(model, kb, RayStore(model.config.levels, torch.device("cpu")), TrainerConfig())
     with pytest.raises(RuntimeError, match="no keyframes"):
         trainer.step()
+
+
+def train_with_weight(keyframes, weight, steps):
+    torch.manual_seed(0)  # the same initial field (the heads and the colour MLP draw from torch's generator)
+    trainer, model, _, _ = make_trainer(keyframes, embed_loss_weight=weight)
+    losses = [trainer.step()["embed"] for _ in range(steps)]
+    return model, losses
+
+
+def test_embed_loss_weight_scales_the_embedding_steps_and_never_touches_density_or_colour(keyframes):
+    """Adam normalises the embedding loss's gradient, so the weight acts through the embedding groups' learning
+    rates (x weight / 0.1): from the same seed a larger weight learns the embeddings faster, 0 freezes them, and the
+    density and colour parameters end bit for bit the same whatever the weight."""
+    steps = 12
+    runs = {w: train_with_weight(keyframes, w, steps) for w in (0.0, 0.05, 0.1, 0.2)}
+    base_model = runs[0.1][0]
+    for w, (model, _) in runs.items():
+        for a, b in zip([*model.geometry_parameters(), *model.color_parameters()],
+                        [*base_model.geometry_parameters(), *base_model.color_parameters()]):
+            torch.testing.assert_close(a.detach(), b.detach(), rtol=0, atol=0)
+        if w != 0.1:
+            assert any(not torch.equal(a.detach(), b.detach())
+                       for a, b in zip(model.embedding_parameters(), base_model.embedding_parameters()))
+    # The same rays every step (same seed): the embedding loss of the last steps falls with the weight.
+    late = {w: float(np.mean(losses[-4:])) for w, (_, losses) in runs.items()}
+    assert late[0.2] < late[0.1] < late[0.05] < late[0.0], late
+    # Weight 0: the embedding branch keeps its initial values.
+    torch.manual_seed(0)
+    fresh = make_trainer(keyframes)[1]
+    for a, b in zip(runs[0.0][0].embedding_parameters(), fresh.embedding_parameters()):
+        torch.testing.assert_close(a.detach(), b.detach(), rtol=0, atol=0)
+
+
+def test_embedding_learning_rates_follow_the_weight(keyframes):
+    trainer = make_trainer(keyframes, embed_loss_weight=0.3)[0]
+    cfg = trainer.config
+    assert cfg.embed_lr_scale == pytest.approx(3.0)
+    assert trainer.grid_optimizer.param_groups[2]["lr"] == pytest.approx(3.0 * cfg.lr_embed)
+    assert trainer.optimizer.param_groups[1]["lr"] == pytest.approx(0.3 * cfg.lr_embed)
+    # density and colour keep theirs
+    assert trainer.grid_optimizer.param_groups[0]["lr"] == cfg.lr_density
+    assert trainer.grid_optimizer.param_groups[1]["lr"] == cfg.lr_color
+    assert trainer.optimizer.param_groups[0]["lr"] == pytest.approx(0.1 * cfg.lr_color)
+    for bad in ({"embed_loss_weight": -0.1}, {"embed_loss_weight": float("nan")}, {"huber_delta": 0.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            TrainerConfig(**bad)
+
+
+def test_huber_is_quadratic_on_differences_of_unit_embeddings():
+    """The paper's Huber loss on unit embeddings: per-element differences stay far below delta 1.25, where the loss
+    is half the mean squared error."""
+    pred = F.normalize(torch.randn(64, 384), dim=-1)
+    target = F.normalize(torch.randn(64, 384), dim=-1)
+    assert float((pred - target).abs().max()) < 1.25
+    torch.testing.assert_close(huber(pred, target, 1.25), 0.5 * F.mse_loss(pred, target))

@@ -31,6 +31,9 @@ def add_parser(p: argparse.ArgumentParser) -> None:
                    help="ground truth of a query: ids or label names (repeatable)")
     p.add_argument("--no-integration", action="store_true",
                    help="the paper's ablation: distil each view's own embeddings, no fusion")
+    p.add_argument("--no-centering", action="store_true",
+                   help="fuse and distil the raw embeddings, as the paper does, not the embeddings minus their "
+                   "model's mean (the default; see KnowledgeConfig.center_embeddings)")
     p.add_argument("--models", default=None, metavar="DIR",
                    help="real models directory (ONNX, see `opennerf models`); default: the simulated backend")
     p.add_argument("--backend-option", action="append", default=[], metavar="KEY=JSON",
@@ -91,7 +94,8 @@ def run(args: argparse.Namespace) -> int:
     if args.pose_topic is None and args.fixed_frame is None:
         topics.pose_topic = TopicConfig.pose_topic
     config = EngineConfig(
-        device=args.device, seed=args.seed, knowledge=KnowledgeConfig(integration=not args.no_integration)
+        device=args.device, seed=args.seed, knowledge=KnowledgeConfig(integration=not args.no_integration,
+                                                                center_embeddings=not args.no_centering)
     )
     if args.models:
         config.backend = "onnx"
@@ -110,6 +114,7 @@ def run(args: argparse.Namespace) -> int:
             raise CliError(f"--iters {args.iters}: expected at least 1")
     iters = args.iters or 600
     mode = "without integration" if args.no_integration else "with integration"
+    mode += ", raw embeddings" if args.no_centering else ", centred embeddings"
     backend_name = "onnx models" if args.models else "simulated"
     print(f"replay {args.bag}: {backend_name} 2D backend, {mode}, every {args.holdout_every}th frame held out")
 
@@ -188,13 +193,14 @@ def run(args: argparse.Namespace) -> int:
         write_query_result(result, clouds)
         answers[q.text] = answer_json(result)
     write_json(out / "answers.json", {"answers": answers})
-    summary = {"bag": str(args.bag), "integration": not args.no_integration, "steps": engine.step_count,
+    summary = {"bag": str(args.bag), "integration": not args.no_integration,
+               "centred_embeddings": not args.no_centering, "steps": engine.step_count,
                "train_seconds": round(t_train, 1), "train_frames": len(train_frames), "held_out": len(held_out)}
     if held_out:
         evaluation = evaluate(engine, held_out, queries, labels, out_dir=out, progress=not args.quiet)
         if args.eval:
             write_json(out / "metrics.json", {**evaluation.to_json(), "run": summary})
-        print_metrics_table(evaluation.per_query, evaluation.mean, title=f"held-out views, {mode}")
+        print_metrics_table(evaluation.per_query, evaluation.to_json(), title=f"held-out views, {mode}")
         print(format_view_quality(evaluation.views))
     else:
         print("no held-out frames: nothing to evaluate")

@@ -189,8 +189,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               check=lambda v: 0 <= v <= 1, expected="a value in [0, 1]"),
     ParamSpec("query_mode", "dot", "Relevancy: dot (the paper's) or pairwise (LERF-style against negatives).",
               dynamic=True, check=lambda v: v in ("dot", "pairwise"), expected="dot or pairwise"),
-    ParamSpec("part_min_pixels", 100, "The part-level rule's N: points of the part level above the object level's "
-              "maximum that select the part level.", dynamic=True, check=lambda v: v >= 1,
+    ParamSpec("part_min_pixels", 100, "The part-level rule's N: pixels of the part level above the object level's "
+              "maximum that select the part level (a map point counts the pixels it covers in the latest keyframe).",
+              dynamic=True, check=lambda v: v >= 1,
               expected="an integer >= 1"),
     ParamSpec("snapshot_max_age_steps", 25, "A query reuses the last snapshot while training advanced fewer steps.",
               dynamic=True, check=lambda v: v >= 0, expected="an integer >= 0"),

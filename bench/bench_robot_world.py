@@ -3,7 +3,7 @@ answers that can say "not here".
 
     python bench/bench_robot_world.py explore                 # explore scene, with and without depth, and found
     python bench/bench_robot_world.py found                   # the demo scene: present vs absent queries
-    python bench/bench_robot_world.py explore --steps 100 --frames 40 --quick-found   # smoke run
+    python bench/bench_robot_world.py explore --steps 100 --frames 40                 # smoke run
 
 ``explore`` trains on 7 of every 8 frames (as ``opennerf replay`` does) and prints held-out AUPRC per object, with the
 means of the first table's objects and of the desk's (which enter the view only in the second half of the path),
@@ -47,7 +47,10 @@ HOLDOUT_EVERY = 8
 
 
 def train_engine(layout: str, depth: bool, steps: int, frames: int, seed: int,
-                 centering: bool = True) -> tuple[Engine, list, object, dict]:
+                 centering: bool = True, checkpoint: Path | None = None) -> tuple[Engine, list, object, dict]:
+    """Render the scene, train an engine on 7 of every 8 frames (or load it from ``checkpoint`` when that file
+    exists; save it there after training otherwise); (engine, held-out frames, labels, timings). The engine's
+    ``bench_frames`` are all rendered frames (``object_hit`` reads their ground truth)."""
     if frames <= 0:  # what `opennerf make-scene --layout LAYOUT` writes: 120 frames for explore, 72 for the table
         frames = 120 if layout == "explore" else 72
     config = SceneConfig(layout=layout, seed=0, num_frames=frames)
@@ -57,6 +60,12 @@ def train_engine(layout: str, depth: bool, steps: int, frames: int, seed: int,
         rendered = [dataclasses.replace(f, depth=None) for f in rendered]
     train = [f for i, f in enumerate(rendered) if i % HOLDOUT_EVERY]
     held = [f for i, f in enumerate(rendered) if i % HOLDOUT_EVERY == 0]
+    if checkpoint is not None and checkpoint.exists():
+        engine = Engine.load_checkpoint(str(checkpoint))
+        engine.set_labels(labels)
+        engine.bench_frames = rendered
+        print(f"loaded {checkpoint} (step {engine.step_count}; --steps, --seed and --no-centering are the saved run's)")
+        return engine, held, labels, {"2d_s": 0.0, "triangulate_s": 0.0, "train_s": 0.0}
     config = EngineConfig(seed=seed)
     config.knowledge = dataclasses.replace(config.knowledge, center_embeddings=centering)
     engine = Engine(config)
@@ -73,14 +82,23 @@ def train_engine(layout: str, depth: bool, steps: int, frames: int, seed: int,
     engine.train(steps)
     engine.finish_cloud()
     timings = {"2d_s": t_2d, "triangulate_s": t_tri, "train_s": time.monotonic() - t0}
+    if checkpoint is not None:
+        checkpoint.parent.mkdir(parents=True, exist_ok=True)
+        engine.save_checkpoint(str(checkpoint))
+    engine.bench_frames = rendered
     return engine, held, labels, timings
+
+
+def checkpoint_path(args, name: str) -> Path | None:
+    return Path(args.checkpoints) / f"{name}.safetensors" if args.checkpoints else None
 
 
 def run_explore(args) -> dict:
     results = {}
     for depth in {"both": (True, False), "with": (True,), "without": (False,)}[args.depth]:
         engine, held, labels, timings = train_engine("explore", depth, args.steps, args.frames, args.seed,
-                                                     not args.no_centering)
+                                                     not args.no_centering,
+                                                     checkpoint_path(args, f"explore_{'with' if depth else 'without'}"))
         rooms = {gid for gid, name in labels.objects.items() if name in ("floor", "wall", "ceiling")}
         queries = [q for q in default_queries(labels, parts=False) if not set(q.gt_ids) & rooms]
         ev = evaluate(engine, held, queries, labels)
@@ -130,6 +148,34 @@ def found_table(engine: Engine, labels) -> dict:
     return rows
 
 
+def object_hit(engine: Engine, labels, points: np.ndarray, max_points: int = 2000) -> str:
+    """Which ground-truth object an answer's points lie on: each point is projected into every rendered frame
+    that sees it (in front, inside, and within 5 % of the keyframe's depth where it has depth) and takes the
+    ground-truth id there; the most frequent label over all points and views ("?" when no keyframe sees them)."""
+    from opennerf_core.geometry import project_points
+
+    if len(points) == 0:
+        return "-"
+    pts = points[:: max(1, len(points) // max_points)]
+    votes: dict[int, int] = {}
+    for f in getattr(engine, "bench_frames", None) or [kf.frame for kf in engine.store.keyframes]:
+        if f.gt_objects is None:
+            continue
+        h, w = f.gt_objects.shape
+        uv, z, front = project_points(pts, f.K, f.pose_c2w)
+        px = np.rint(uv).astype(int)
+        ok = front & (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
+        if f.depth is not None:
+            d = np.where(ok, f.depth[px[:, 1].clip(0, h - 1), px[:, 0].clip(0, w - 1)], 0.0)
+            ok &= np.abs(d - z) <= 0.05 * np.maximum(z, 1e-6)
+        for gid in f.gt_objects[px[ok, 1], px[ok, 0]].tolist():
+            votes[gid] = votes.get(gid, 0) + 1
+    if not votes:
+        return "?"
+    gid = max(votes, key=votes.get)
+    return labels.objects.get(gid, "background" if gid == 0 else f"id {gid}")
+
+
 def print_found(name: str, engine: Engine, labels, steps: int) -> dict:
     rows = found_table(engine, labels)
     print(f"\n== found decisions, {name} scene ({steps} steps) ==")
@@ -137,13 +183,15 @@ def print_found(name: str, engine: Engine, labels, steps: int) -> dict:
     for kind, answers in rows.items():
         hits = sum(r.found for _, r in answers) if kind != "absent" else sum(not r.found for _, r in answers)
         summary[kind] = {"right": hits, "of": len(answers),
-                         "answers": {t: {"found": bool(r.found), "score": round(float(r.score), 4)}
+                         "answers": {t: {"found": bool(r.found), "score": round(float(r.score), 4),
+                                         "on": object_hit(engine, labels, r.points)}
                                      for t, r in answers}}
         verb = "not found" if kind == "absent" else "found"
         print(f"  {kind:12s} {hits:2d} / {len(answers):2d} {verb}")
         for t, r in answers:
             if (kind == "absent") == bool(r.found):
-                print(f"      wrong: {t!r} found={r.found} score={r.score:.3f}")
+                on = summary[kind]["answers"][t]["on"]
+                print(f"      wrong: {t!r} found={r.found} score={r.score:.3f}" + (f" (on {on})" if r.found else ""))
     present = [summary[k] for k in ("label", "second name")]
     rate = sum(p["right"] for p in present) / max(1, sum(p["of"] for p in present))
     print(f"  labels and second names found: {100 * rate:.0f} %; absent answered not found: "
@@ -152,7 +200,8 @@ def print_found(name: str, engine: Engine, labels, steps: int) -> dict:
 
 
 def run_found(args) -> dict:
-    engine, _, labels, _ = train_engine("table", True, args.steps, args.frames, args.seed, not args.no_centering)
+    engine, _, labels, _ = train_engine("table", True, args.steps, args.frames, args.seed, not args.no_centering,
+                                        checkpoint_path(args, "table"))
     return {"table": print_found("demo (table)", engine, labels, args.steps)}
 
 
@@ -169,6 +218,9 @@ def main() -> int:
     p.add_argument("--no-centering", action="store_true",
                    help="fuse and distil the raw embeddings (KnowledgeConfig.center_embeddings off)")
     p.add_argument("--out", default=None, help="write the results as JSON here")
+    p.add_argument("--checkpoints", default="", metavar="DIR",
+                   help="save each trained engine here (explore_with.safetensors, explore_without..., table...); a "
+                   "later run with the same DIR loads them instead of training (to re-score the same fields)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     results = run_explore(args) if args.what == "explore" else run_found(args)

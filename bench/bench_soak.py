@@ -112,6 +112,10 @@ def main() -> int:
                     help="the node's max_map_memory_mb (default 1024: each lap of the bag is 1 cm higher, so its depth "
                          "adds surface the whole run, as a drifting pose would; the map reaches its cap within minutes "
                          "and evicts from then on)")
+    ap.add_argument("--arena-max", type=int, default=2,
+                    help="the node's malloc_arena_max (default 2, the node's default; 0: glibc's 8 per core)")
+    ap.add_argument("--heap-trim-s", type=float, default=30.0,
+                    help="the node's heap_trim_period_s (default 30, the node's default; 0: never trim)")
     ap.add_argument("--frames", type=int, default=300, help="frames per pass of the bag (default 300, 10 s)")
     ap.add_argument("--sample-s", type=float, default=10.0, help="seconds between samples (default 10)")
     ap.add_argument("--query-s", type=float, default=5.0, help="seconds between the planner's queries (default 5)")
@@ -131,7 +135,8 @@ def main() -> int:
     params = dict(min_keyframes=8, max_keyframes=args.cap, keyframe_queue_size=16, max_pending_images=64,
                   sensor_queue_depth=60, ready_steps=20, torch_threads=1, worker_nice=args.worker_nice,
                   field_resolution=args.field_resolution, embed_resolution=args.field_resolution,
-                  train_max_width=args.train_max_width, max_map_memory_mb=args.map_cap_mb)
+                  train_max_width=args.train_max_width, max_map_memory_mb=args.map_cap_mb,
+                  malloc_arena_max=args.arena_max, heap_trim_period_s=args.heap_trim_s)
     cmd = [sys.executable, "-m", "ros2_opennerf.node", "--ros-args"]
     for k, v in params.items():
         cmd += ["-p", f"{k}:={v}"]
@@ -207,7 +212,9 @@ def main() -> int:
     at_cap = [s for s in samples if s["t"] >= samples[-1]["t"] - window]
     rows = [
         ("run", f"{samples[-1]['t'] / 60:.1f} min, keyframe cap {args.cap}, map cap {args.map_cap_mb:g} MB, 640x480 "
-                f"at 30 Hz looped, field {args.field_resolution}, keyframes at {args.train_max_width} px wide"),
+                f"at 30 Hz looped, field {args.field_resolution}, keyframes at {args.train_max_width} px wide, "
+                f"malloc arenas {args.arena_max or 'glibc default'}, heap trim every "
+                f"{f'{args.heap_trim_s:g} s' if args.heap_trim_s > 0 else '(never)'}"),
         ("map / reserved MiB over the window (min - max)",
          f"{min(s['map_mb'] for s in at_cap):.0f} - {max(s['map_mb'] for s in at_cap):.0f} / "
          f"{min(s['reserved_mb'] for s in at_cap):.0f} - {max(s['reserved_mb'] for s in at_cap):.0f}"),
@@ -218,6 +225,8 @@ def main() -> int:
         ("inputs rejected (reason: count, last status)", json.dumps(latest.get("rejected", {}))),
         (f"RSS over the last {window / 60:.0f} min ({n} samples)", f"min {lo:.0f} MiB, max {hi:.0f} MiB, "
                                                                    f"spread {100 * spread:.1f} %"),
+        ("RSS 5th - 95th percentile over the window", "{:.0f} - {:.0f} MiB".format(
+            *np.percentile([s["rss_mb"] for s in at_cap], [5, 95]))),
         ("RSS first / last sample of the window", f"{at_cap[0]['rss_mb']:.0f} / {at_cap[-1]['rss_mb']:.0f} MiB"),
         ("verdict", f"{'flat' if spread <= TOLERANCE else 'NOT flat'} (tolerance {100 * TOLERANCE:.0f} %)"),
     ]

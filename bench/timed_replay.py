@@ -66,7 +66,8 @@ def train_and_score(
     Returns one dict per budget: ``train_s`` (the training clock), ``train_cpu_s`` and ``train_wall_s`` (both),
     ``steps``, ``wall_s`` (since the engine was made: the 2D stage and the evaluations before it included),
     ``views`` (evaluation's ``{"psnr", "ssim", ...}`` without ``per_view``), ``per_view`` and, with ``queries``,
-    ``mean`` (AUPRC / FPR95 / AUROC over the object labels)."""
+    ``mean`` (AUPRC / FPR95 / AUROC over the default queries: the objects' paraphrases). Frames without depth are
+    triangulated first, as replay does (``triangulate_s``, not counted in the training clock)."""
     if clock not in ("cpu", "wall"):
         raise ValueError(f"clock {clock!r}: expected 'cpu' or 'wall'")
     started = time.perf_counter()
@@ -76,6 +77,12 @@ def train_and_score(
         engine.add_keyframe(frame)
     stage2d_s = time.perf_counter() - started
     log(f"{tag}2D stage: {len(train)} keyframes in {stage2d_s:.1f} s")
+    triangulate_s = 0.0
+    if any(f.depth is None for f in train):  # as replay does: sparse geometry from the images themselves
+        t = time.perf_counter()
+        got = engine.triangulate_keyframes(progress=False, window=0)
+        triangulate_s = time.perf_counter() - t
+        log(f"{tag}triangulated {engine.triangulated_points} points for {got} keyframes in {triangulate_s:.1f} s")
     specs = default_queries(labels) if queries else []
     cpu_s = wall_s = 0.0
     points = []
@@ -92,6 +99,7 @@ def train_and_score(
         point = {"budget_s": budget, "clock": clock, "train_s": round(cpu_s if clock == "cpu" else wall_s, 2),
                  "train_cpu_s": round(cpu_s, 2), "train_wall_s": round(wall_s, 2), "steps": engine.step_count,
                  "wall_s": round(time.perf_counter() - started, 1), "stage2d_s": round(stage2d_s, 1),
+                 "triangulate_s": round(triangulate_s, 1),
                  "eval_s": round(eval_s, 1), "views": views, "per_view": ev.views.get("per_view", [])}
         if queries:
             point["mean"] = ev.mean

@@ -99,6 +99,12 @@ opennerf:
     # Niceness added to the 2D-stage and training threads (Linux; 0: none): callbacks and queries get the CPU first
     # while those work.
     worker_nice: 10
+    # glibc malloc arenas at most (0 keeps glibc's 8 per core): threads that free what others allocated leave less
+    # memory stranded in arenas of their own (see heap.py).
+    malloc_arena_max: 2
+    # Every this many seconds the training worker hands the heap's free pages back to the system (glibc
+    # malloc_trim; 0: never), so resident memory follows what the node holds.
+    heap_trim_period_s: 30.0
     # Torch intra-op threads (0 = torch's default).
     torch_threads: 0
     # Default segmentation threshold: median + r * (max - median) of the relevancy (used when a request's threshold

@@ -455,3 +455,97 @@ def test_checkpoint_restart_answers_the_same_at_once(world):
     res = call(client, request("mug"))
     assert res.success and res.num_points > 0
     restored.shutdown()
+
+
+def test_malformed_compressed_images_tf_and_odometry_are_counted_and_the_node_answers(world):
+    """The streams the world node does not subscribe: CompressedImage, Odometry and (where tf2_msgs is installed;
+    not in this project's venv, where the node says so and takes poses from a topic) /tf and /tf_static. Each on a
+    node restarted from the world's checkpoint, sent malformed messages of each kind: each counts them in ~/status
+    by reason, logs no internal error, stays up and answers a query."""
+    import importlib.util
+
+    from geometry_msgs.msg import TransformStamped
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import CompressedImage
+    from std_srvs.srv import Trigger
+
+    import msg_adapters
+    from opennerf_interfaces.srv import Query
+
+    harness, spinner = world["harness"], world["spinner"]
+    res = call(harness.create_client(Trigger, "/opennerf/save_checkpoint"), Trigger.Request())
+    assert res.success, res.message
+    reliable = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+    stamp = world["frames"][-1].stamp_ns + 300_000_000_000
+    with_tf = importlib.util.find_spec("tf2_msgs") is not None
+
+    def restored(name: str, **topics):
+        return spinner.add(OpenNerfNode(name, parameter_overrides=node_parameters(
+            load_checkpoint=res.message, camera_info_topic=f"/{name}/camera_info", depth_topic="",
+            gt_objects_topic="", gt_parts_topic="", labels_topic="", max_train_steps=0, max_image_pixels=200 * 200,
+            **topics)))
+
+    def answers_and_counts(node, expected: dict) -> None:
+        def counted():
+            rejected = node.status()["rejected"]
+            return all(rejected.get(k, 0) >= n for k, n in expected.items()) or None
+
+        try:
+            wait_for(counted, 30.0, what=f"{node.get_name()}'s rejections")
+        except AssertionError:
+            raise AssertionError(f"{node.get_name()} rejected {node.status()['rejected']}, "
+                                 f"expected {expected}") from None
+        assert "internal error" not in node.status()["rejected"]
+        answer = call(harness.create_client(Query, f"/{node.get_name()}/query"), request("mug"))
+        assert answer.success and answer.num_points > 0, answer.message
+        assert node.context.ok()
+
+    # Compressed images; poses from TF where it can be subscribed.
+    node = restored("opennerf_cmp", image_topic="/opennerf_cmp/image_raw",
+                    pose_topic="" if with_tf else "/opennerf_cmp/pose")
+    image = harness.create_publisher(CompressedImage, "/opennerf_cmp/image_raw/compressed", reliable)
+    wait_for(lambda: node._image_sub is not None, 20.0, what="compressed image discovery")
+    garbage = CompressedImage(format="jpeg", data=b"\xff\xd8 not a jpeg")
+    msg_adapters.poses.fill_header(garbage.header, stamp, "camera_optical_frame")
+    image.publish(garbage)
+    bomb = msg_adapters.numpy_to_compressed(np.zeros((240, 240, 3), np.uint8), "png", stamp_ns=stamp,
+                                            frame_id="camera_optical_frame")  # 57,600 pixels > max 40,000
+    image.publish(bomb)
+    expected = {"image encoding": 1, "image too large": 1}
+    if with_tf:
+        from tf2_msgs.msg import TFMessage
+
+        def transform(x: float, qw: float) -> TransformStamped:
+            t = TransformStamped()
+            msg_adapters.poses.fill_header(t.header, stamp, "world")
+            t.child_frame_id = "camera_optical_frame"
+            t.transform.translation.x, t.transform.rotation.w = x, qw
+            return t
+
+        static = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        harness.create_publisher(TFMessage, "/tf", reliable).publish(
+            TFMessage(transforms=[transform(float("nan"), 1.0)]))
+        harness.create_publisher(TFMessage, "/tf_static", static).publish(
+            TFMessage(transforms=[transform(0.0, 0.0)]))  # a zero quaternion
+        expected["invalid transform"] = 2
+    answers_and_counts(node, expected)
+
+    # Poses from Odometry.
+    odo_node = restored("opennerf_odom", image_topic="/opennerf_odom/image_raw", pose_topic="/opennerf_odom/odom")
+    odom = harness.create_publisher(Odometry, "/opennerf_odom/odom", reliable)
+    wait_for(lambda: odo_node._pose_sub is not None, 20.0, what="odometry discovery")
+
+    def odometry(frame: str, child: str, x: float = 0.0) -> Odometry:
+        msg = Odometry()
+        msg_adapters.poses.fill_header(msg.header, stamp, frame)
+        msg.child_frame_id, msg.pose.pose.position.x, msg.pose.pose.orientation.w = child, x, 1.0
+        return msg
+
+    odom.publish(odometry("world", "camera_optical_frame", float("inf")))
+    odom.publish(odometry("map", "camera_optical_frame"))  # not the fixed frame
+    odom.publish(odometry("world", "base_link"))  # a child frame nothing maps to the camera
+    answers_and_counts(odo_node, {"invalid pose": 1, "pose frame": 1, "odometry frame": 1})
+    node.shutdown()
+    odo_node.shutdown()

@@ -68,10 +68,17 @@ def test_play_publishes_stamped_messages_and_pose_from_tf(ros, scene_bag):
         ros.create_subscription(PoseStamped, "/camera/pose_tf", got["tf_pose"].append, reliable),
         ros.create_subscription(String, "/opennerf/gt/labels", got["labels"].append, latched),
     ]
-    proc = opennerf("play", str(path), "--rate", "4", "--pose-from-tf", "world", "--pose-topic", "/camera/pose_tf")
+    # --wait 10: discovery between two fresh processes took over play's default 2 s here once in a few runs (Fast
+    # DDS announces again only seconds later when its first announcements are missed); nothing arrived at all.
+    proc = opennerf("play", str(path), "--rate", "4", "--pose-from-tf", "world", "--pose-topic", "/camera/pose_tf",
+                    "--wait", "10")
     assert proc.returncode == 0, proc.stderr
     assert "/tf (tf2_msgs/msg/TFMessage is not installed here)" in proc.stdout  # said, not silently dropped
-    wait_for(lambda: len(got["image"]) == 5 and len(got["tf_pose"]) == 5, 10.0, what="all images and poses")
+    try:
+        wait_for(lambda: len(got["image"]) == 5 and len(got["tf_pose"]) == 5, 10.0, what="all images and poses")
+    except AssertionError as exc:
+        counts = {k: len(v) for k, v in got.items()}
+        raise AssertionError(f"{exc}: received {counts}; play printed {proc.stdout!r}") from None
     stamps = [msg_adapters.stamp_to_ns(m.header.stamp) for m in got["image"]]
     assert stamps == [f.stamp_ns for f in frames]
     np.testing.assert_array_equal(msg_adapters.image_to_rgb(got["image"][2]), frames[2].rgb)
@@ -94,9 +101,13 @@ def test_play_loop_shifts_the_stamps_of_each_pass(ros, scene_bag):
     got = []
     sub = ros.create_subscription(Image, "/camera/image_raw", got.append,
                                   QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
-    proc = opennerf("play", str(path), "--rate", "4", "--loop", "3", "--topics", "/camera/image_raw")
+    proc = opennerf("play", str(path), "--rate", "4", "--loop", "3", "--topics", "/camera/image_raw", "--wait", "10")
     assert proc.returncode == 0, proc.stderr
-    wait_for(lambda: len(got) == 15, 10.0, what="three passes of images")
+    try:
+        wait_for(lambda: len(got) == 15, 10.0, what="three passes of images")
+    except AssertionError as exc:
+        stamps = [msg_adapters.stamp_to_ns(m.header.stamp) for m in got]
+        raise AssertionError(f"{exc}: received {len(got)}, stamps {stamps}; play printed {proc.stdout!r}") from None
     stamps = [msg_adapters.stamp_to_ns(m.header.stamp) for m in got]
     first = [f.stamp_ns for f in frames]
     period = stamps[5] - stamps[0]

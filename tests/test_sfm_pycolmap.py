@@ -136,7 +136,8 @@ def test_bag_without_poses_or_camera_info_gets_poses_from_images(frames, tmp_pat
         for i, f in enumerate(frames):
             b.image("/camera/image_raw", 1_000_000_000 + i * 100_000_000, f.rgb)
     out = tmp_path / "out"
-    assert main(["poses", str(bag), "--out", str(out), "--quiet"]) == 0
+    # One thread: multi-threaded COLMAP sometimes leaves a frame of these 12 small images unregistered.
+    assert main(["poses", str(bag), "--out", str(out), "--quiet", "--sfm-threads", "1"]) == 0
     printed = capsys.readouterr().out
     assert "registered 12 of 12 frames" in printed and "scale is arbitrary" in printed
     stamps, poses = read_tum(out / "trajectory.tum")

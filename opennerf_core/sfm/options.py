@@ -46,7 +46,8 @@ class SfmOptions:
     min_registered: int = 3
     """Fewer registered frames than this is an error (:class:`TooFewRegisteredError`)."""
     num_threads: int = -1
-    """Threads of extraction, matching and mapping (-1 = all cores)."""
+    """Threads of extraction, matching and mapping (-1 = all cores). With several threads COLMAP's runs differ
+    (the mapper's order of registration, so sometimes which frames register); 1 repeats a run exactly with ``seed``."""
     seed: int = 0
     """Random seed of COLMAP's RANSAC and mapper (repeatable runs)."""
     extraction_chunk: int = 8
@@ -66,6 +67,8 @@ class SfmOptions:
             raise ValueError(f"max_num_features must be at least 64, got {self.max_num_features}")
         if self.camera_model not in ("SIMPLE_PINHOLE", "PINHOLE"):
             raise ValueError(f"camera_model {self.camera_model!r}: expected SIMPLE_PINHOLE or PINHOLE")
+        if self.num_threads == 0 or self.num_threads < -1:
+            raise ValueError(f"num_threads must be -1 (all cores) or at least 1, got {self.num_threads}")
         if self.min_registered < 2:
             raise ValueError(f"min_registered must be at least 2, got {self.min_registered}")
         if self.matching not in ("auto", "sequential", "exhaustive"):

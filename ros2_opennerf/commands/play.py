@@ -27,6 +27,10 @@ LATCHED_TOPICS = ("/tf_static", "/opennerf/gt/labels")
 # one is dropped for that reader.
 PLAY_DEPTH = 50
 ACK_WAIT_S = 5.0  # longest wait, per publisher, for reliable readers to acknowledge the last messages
+MATCH_SETTLE_S = 0.5
+"""After every publisher sees a subscriber, playback waits this long: discovery is two-sided, and a reader that has
+not yet matched the publisher drops what it sends (a volatile reader does not ask for it again), which lost the
+first messages of a short bag on a loaded machine."""
 
 
 def add_parser(p: argparse.ArgumentParser) -> None:
@@ -166,6 +170,8 @@ def run(args: argparse.Namespace) -> int:
         waited = [*publishers.values(), *([pose_pub] if pose_pub is not None else [])]
         while time.monotonic() < deadline and not all(p.get_subscription_count() for p in waited):
             time.sleep(0.05)
+        if any(p.get_subscription_count() for p in waited):
+            time.sleep(MATCH_SETTLE_S)
 
         start_wall, start_log = time.monotonic(), None
         classes = {t.name: message_class(t.type) for t in topics if t.name in publishers}

@@ -17,16 +17,19 @@ def add_sfm_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sfm-matching", choices=("auto", "sequential", "exhaustive"), default="auto",
                    help="auto (default): a bag sequentially with loop detection (video), a folder every pair up to "
                    "100 images, else sequentially")
+    p.add_argument("--sfm-threads", type=int, default=-1, metavar="N",
+                   help="threads of feature extraction, matching and mapping (default -1: all cores; 1 gives the "
+                   "same model on every run, several threads may register a different set of frames)")
 
 
 def sfm_options(args: argparse.Namespace):
     from opennerf_core.sfm import SfmOptions
 
-    options = SfmOptions(sfm_max_size=args.sfm_max_size, matching=args.sfm_matching)
+    options = SfmOptions(sfm_max_size=args.sfm_max_size, matching=args.sfm_matching, num_threads=args.sfm_threads)
     try:
         options.validate()
     except ValueError as exc:
-        raise CliError(f"--sfm-max-size / --sfm-matching: {exc}") from None
+        raise CliError(f"--sfm-max-size / --sfm-matching / --sfm-threads: {exc}") from None
     return options
 
 

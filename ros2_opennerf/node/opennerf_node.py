@@ -24,6 +24,7 @@ from ros2_opennerf.frames import FrameAssembler
 from ros2_opennerf.keyframes import BufferConfig, KeyframeBuffer, KeyframeSelector
 from ros2_opennerf.node.edge import OdometryCamera
 from ros2_opennerf.node.guard import GuardMixin
+from ros2_opennerf.node.heap import Heap
 from ros2_opennerf.node.ingest import IngestMixin, _latched
 from ros2_opennerf.node.parameters import SPECS, NodeConfigError, ParametersMixin, parse_extrinsic, pyramid
 from ros2_opennerf.node.services import ServicesMixin
@@ -49,6 +50,8 @@ class OpenNerfNode(GuardMixin, ParametersMixin, IngestMixin, WorkersMixin, Servi
             # Measured with bench/bench_node.py on 2 cores while training: image callback p99 108-222 ms -> 10 ms,
             # query p99 (one view) 125-185 ms -> 52 ms.
             sys.setswitchinterval(p["python_switch_interval_ms"] / 1000.0)
+        self.heap = Heap()
+        self.heap.limit_arenas(p["malloc_arena_max"])
         if p["torch_threads"]:
             import torch
 

@@ -181,6 +181,12 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("worker_nice", 10, "Niceness added to the 2D-stage and training threads (Linux; 0: none): callbacks "
               "and queries get the CPU first while those work.",
               check=lambda v: 0 <= v <= 19, expected="an integer in [0, 19]"),
+    ParamSpec("malloc_arena_max", 2, "glibc malloc arenas at most (0 keeps glibc's 8 per core): threads that "
+              "free what others allocated leave less memory stranded in arenas of their own (see heap.py).",
+              check=lambda v: 0 <= v <= 1024, expected="an integer in [0, 1024]"),
+    ParamSpec("heap_trim_period_s", 30.0, "Every this many seconds the training worker hands the heap's free pages "
+              "back to the system (glibc malloc_trim; 0: never), so resident memory follows what the node holds.",
+              check=lambda v: 0 <= v <= 86400, expected="seconds in [0, 86400]"),
     ParamSpec("torch_threads", 0, "Torch intra-op threads (0 = torch's default).", check=lambda v: 0 <= v <= 256,
               expected="an integer in [0, 256]"),
     # queries

@@ -105,6 +105,7 @@ class WorkersMixin:
                 continue
             try:
                 self.engine.train_step()
+                self.heap.trim_every(self._params["heap_trim_period_s"])
             except (ValueError, RuntimeError) as exc:
                 self.reject("training", f"training step {self.engine.step_count}: {exc}")
                 self._stop.wait(ERROR_PAUSE_S)

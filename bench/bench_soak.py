@@ -114,8 +114,8 @@ def main() -> int:
                          "and evicts from then on)")
     ap.add_argument("--arena-max", type=int, default=2,
                     help="the node's malloc_arena_max (default 2, the node's default; 0: glibc's 8 per core)")
-    ap.add_argument("--heap-trim-s", type=float, default=30.0,
-                    help="the node's heap_trim_period_s (default 30, the node's default; 0: never trim)")
+    ap.add_argument("--heap-trim-s", type=float, default=0.0,
+                    help="the node's heap_trim_period_s (default 0, the node's default: never trim)")
     ap.add_argument("--frames", type=int, default=300, help="frames per pass of the bag (default 300, 10 s)")
     ap.add_argument("--sample-s", type=float, default=10.0, help="seconds between samples (default 10)")
     ap.add_argument("--query-s", type=float, default=5.0, help="seconds between the planner's queries (default 5)")

@@ -103,8 +103,9 @@ opennerf:
     # memory stranded in arenas of their own (see heap.py).
     malloc_arena_max: 2
     # Every this many seconds the training worker hands the heap's free pages back to the system (glibc
-    # malloc_trim; 0: never), so resident memory follows what the node holds.
-    heap_trim_period_s: 30.0
+    # malloc_trim; 0: never, the default): resident memory then follows what the node holds, but swings (the soak
+    # bench saw dips of 650 MB, grown back within 10 s).
+    heap_trim_period_s: 0.0
     # Torch intra-op threads (0 = torch's default).
     torch_threads: 0
     # Default segmentation threshold: median + r * (max - median) of the relevancy (used when a request's threshold

@@ -184,8 +184,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("malloc_arena_max", 2, "glibc malloc arenas at most (0 keeps glibc's 8 per core): threads that "
               "free what others allocated leave less memory stranded in arenas of their own (see heap.py).",
               check=lambda v: 0 <= v <= 1024, expected="an integer in [0, 1024]"),
-    ParamSpec("heap_trim_period_s", 30.0, "Every this many seconds the training worker hands the heap's free pages "
-              "back to the system (glibc malloc_trim; 0: never), so resident memory follows what the node holds.",
+    ParamSpec("heap_trim_period_s", 0.0, "Every this many seconds the training worker hands the heap's free pages "
+              "back to the system (glibc malloc_trim; 0: never, the default): resident memory then follows what the "
+              "node holds, but swings (the soak bench saw dips of 650 MB, grown back within 10 s).",
               check=lambda v: 0 <= v <= 86400, expected="seconds in [0, 86400]"),
     ParamSpec("torch_threads", 0, "Torch intra-op threads (0 = torch's default).", check=lambda v: 0 <= v <= 256,
               expected="an integer in [0, 256]"),

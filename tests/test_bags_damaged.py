@@ -90,7 +90,7 @@ def test_the_fixture_has_many_chunks(small_bag):
     assert len(spans) >= 5 and sum(n for *_, n in spans) == len(messages) == 40
 
 
-@settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(cut=st.floats(0.0, 1.0))
 def test_a_file_cut_anywhere_keeps_every_message_before_the_cut(small_bag, cut):
     data, messages = small_bag
@@ -113,7 +113,7 @@ def test_a_file_cut_anywhere_keeps_every_message_before_the_cut(small_bag, cut):
         assert damage[0].read_before == len(got)
 
 
-@settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(where=st.floats(0.0, 1.0), flip=st.integers(1, 255), second=st.one_of(st.none(), st.floats(0.0, 1.0)))
 def test_flipped_bytes_lose_at_most_what_they_hit(small_bag, where, flip, second):
     data, messages = small_bag

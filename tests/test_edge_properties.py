@@ -22,8 +22,8 @@ from opennerf_core.types import LabelsError, SceneLabels
 from ros2_opennerf.node import edge
 from ros2_opennerf.node.services import QueryRejected, parse_request
 
-MANY = settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-SOME = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+MANY = settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+"""Generated inputs per property: the issue asks for thousands each (about 2 minutes for the module on 2 cores)."""
 LEVELS = ("object", "part", "background")
 
 u32 = st.integers(0, 2**32 - 1)
@@ -272,7 +272,7 @@ def test_labels_parser_accepts_the_contract_and_names_everything_else(doc):
     assert SceneLabels.from_json(labels.to_json()) == labels  # what it accepts, it writes back the same
 
 
-@SOME
+@MANY
 @given(raw=st.one_of(text, st.binary(max_size=80).map(lambda b: b.decode("latin-1")),
                      st.integers(1, 3000).map(lambda n: "[" * n), st.integers(1, 3000).map(lambda n: '{"a":' * n)))
 def test_labels_edge_on_arbitrary_text(raw):

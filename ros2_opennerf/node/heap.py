@@ -5,7 +5,9 @@ training worker's and torch's intra-op pool. glibc gives each thread that conten
 core), and memory freed in one arena is not reused by another or handed back to the system unless it lies at the top
 of its heap. The resident set then follows the history of allocations rather than what the node holds. Two levers,
 both node parameters: fewer arenas (``mallopt(M_ARENA_MAX)``, for arenas created after the node starts) and a
-periodic ``malloc_trim(0)``, which returns the free pages of every arena to the system.
+periodic ``malloc_trim(0)``, which returns the free pages of every arena to the system. The trim is off by default:
+in the soak bench the pages it returned were faulted back in within seconds, so the resident set swung by hundreds
+of MB instead of holding its level.
 
 Elsewhere (musl, macOS) there is nothing to tune: :class:`Heap` reports itself unavailable and does nothing.
 """

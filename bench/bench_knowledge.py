@@ -57,8 +57,9 @@ def knowledge_relevancy(knowledge: KeyframeKnowledge, tables: dict[str, np.ndarr
     return out
 
 
-def run(seed: int, integration: bool, centering: bool, options: dict, part_level: str = "auto") -> dict:
-    frames, labels = generate_frames(SceneConfig(seed=0, num_frames=72))
+def run(seed: int, integration: bool, centering: bool, options: dict, part_level: str = "auto",
+        size: tuple[int, int] = (200, 150)) -> dict:
+    frames, labels = generate_frames(SceneConfig(seed=0, num_frames=72, width=size[0], height=size[1]))
     frames = list(frames)
     config = EngineConfig(seed=seed, backend_options=dict(options))
     config.knowledge = dataclasses.replace(config.knowledge, integration=integration, center_embeddings=centering)
@@ -100,6 +101,8 @@ def main() -> None:
     ap.add_argument("--backend-option", action="append", default=[], metavar="KEY=JSON")
     ap.add_argument("--part-level", choices=("auto", "part"), default="auto",
                     help="part queries at the paper's automatic level (default) or always at the part level")
+    ap.add_argument("--size", default="200x150", help="the demo scene rendered at WIDTHxHEIGHT (default 200x150, "
+                    "the demo's; the 2D stage runs at up to knowledge_max_width 640)")
     ap.add_argument("--per-query", action="store_true", help="print every query's AUPRC")
     ap.add_argument("--out", default=None, help="also write the results as JSON here")
     args = ap.parse_args()
@@ -107,10 +110,17 @@ def main() -> None:
         options = _backend_options(args.backend_option)  # replay's KEY=JSON parser
     except CliError as exc:
         raise SystemExit(str(exc)) from None
-    results = [run(int(s), not args.no_integration, not args.no_centering, options, args.part_level)
+    try:
+        size = tuple(int(v) for v in args.size.lower().split("x"))
+        if len(size) != 2 or min(size) < 16:
+            raise ValueError
+    except ValueError:
+        raise SystemExit(f"--size {args.size}: expected WIDTHxHEIGHT, each at least 16") from None
+    results = [run(int(s), not args.no_integration, not args.no_centering, options, args.part_level, size)
                for s in args.seeds.split(",")]
     mode = (f"{'without' if args.no_integration else 'with'} integration, "
-            f"{'raw' if args.no_centering else 'centred'} embeddings, part queries at the {args.part_level} level"
+            f"{'raw' if args.no_centering else 'centred'} embeddings, part queries at the {args.part_level} level, "
+            f"views {size[0]}x{size[1]}"
             + (f", {options}" if options else ""))
     print(f"\n2D knowledge on held-out views (no field), {mode}: AUPRC %, mean +- std over seeds {args.seeds}")
     print("| kind | AUPRC |\n|---|---|")

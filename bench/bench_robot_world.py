@@ -47,10 +47,10 @@ HOLDOUT_EVERY = 8
 
 
 def train_engine(layout: str, depth: bool, steps: int, frames: int, seed: int,
-                 centering: bool = True, checkpoint: Path | None = None) -> tuple[Engine, list, object, dict]:
+                 centering: bool = True, checkpoint: Path | None = None) -> tuple[Engine, list, list, object, dict]:
     """Render the scene, train an engine on 7 of every 8 frames (or load it from ``checkpoint`` when that file
-    exists; save it there after training otherwise); (engine, held-out frames, labels, timings). The engine's
-    ``bench_frames`` are all rendered frames (``object_hit`` reads their ground truth)."""
+    exists; save it there after training otherwise); (engine, held-out frames, all rendered frames (whose ground
+    truth ``object_hit`` reads), labels, timings)."""
     if frames <= 0:  # what `opennerf make-scene --layout LAYOUT` writes: 120 frames for explore, 72 for the table
         frames = 120 if layout == "explore" else 72
     config = SceneConfig(layout=layout, seed=0, num_frames=frames)
@@ -63,9 +63,8 @@ def train_engine(layout: str, depth: bool, steps: int, frames: int, seed: int,
     if checkpoint is not None and checkpoint.exists():
         engine = Engine.load_checkpoint(str(checkpoint))
         engine.set_labels(labels)
-        engine.bench_frames = rendered
         print(f"loaded {checkpoint} (step {engine.step_count}; --steps, --seed and --no-centering are the saved run's)")
-        return engine, held, labels, {"2d_s": 0.0, "triangulate_s": 0.0, "train_s": 0.0}
+        return engine, held, rendered, labels, {"2d_s": 0.0, "triangulate_s": 0.0, "train_s": 0.0}
     config = EngineConfig(seed=seed)
     config.knowledge = dataclasses.replace(config.knowledge, center_embeddings=centering)
     engine = Engine(config)
@@ -85,8 +84,7 @@ def train_engine(layout: str, depth: bool, steps: int, frames: int, seed: int,
     if checkpoint is not None:
         checkpoint.parent.mkdir(parents=True, exist_ok=True)
         engine.save_checkpoint(str(checkpoint))
-    engine.bench_frames = rendered
-    return engine, held, labels, timings
+    return engine, held, rendered, labels, timings
 
 
 def checkpoint_path(args, name: str) -> Path | None:
@@ -96,7 +94,7 @@ def checkpoint_path(args, name: str) -> Path | None:
 def run_explore(args) -> dict:
     results = {}
     for depth in {"both": (True, False), "with": (True,), "without": (False,)}[args.depth]:
-        engine, held, labels, timings = train_engine("explore", depth, args.steps, args.frames, args.seed,
+        engine, held, rendered, labels, timings = train_engine("explore", depth, args.steps, args.frames, args.seed,
                                                      not args.no_centering,
                                                      checkpoint_path(args, f"explore_{'with' if depth else 'without'}"))
         rooms = {gid for gid, name in labels.objects.items() if name in ("floor", "wall", "ceiling")}
@@ -122,7 +120,7 @@ def run_explore(args) -> dict:
         for q, v in sorted(per.items(), key=lambda kv: (desk[kv[0]], kind[kv[0]], kv[0])):
             print(f"  {'desk ' if desk[q] else 'table'}  {kind[q]:10s} {q:42s} AUPRC {100 * v:5.1f}")
         r = results["with depth" if depth else "without depth"]
-        r["found"] = print_found("explore", engine, labels, args.steps)
+        r["found"] = print_found("explore", engine, labels, args.steps, rendered)
         print(f"  paraphrases: first table mean {100 * r['first_table_mean']:.1f}, desk mean "
               f"{100 * r['second_table_mean']:.1f}; labels: {100 * r['first_table_labels_mean']:.1f} / "
               f"{100 * r['second_table_labels_mean']:.1f}; "
@@ -148,35 +146,35 @@ def found_table(engine: Engine, labels) -> dict:
     return rows
 
 
-def object_hit(engine: Engine, labels, points: np.ndarray, max_points: int = 2000) -> str:
+def object_hit(frames: list, labels, points: np.ndarray, max_points: int = 2000) -> str:
     """Which ground-truth object an answer's points lie on: each point is projected into every rendered frame
     that sees it (in front, inside, and within 5 % of the keyframe's depth where it has depth) and takes the
     ground-truth id there; the most frequent label over all points and views ("?" when no keyframe sees them)."""
-    from opennerf_core.geometry import project_points
+    from opennerf_core.surface import project_to_pixels
 
     if len(points) == 0:
         return "-"
     pts = points[:: max(1, len(points) // max_points)]
-    votes: dict[int, int] = {}
-    for f in getattr(engine, "bench_frames", None) or [kf.frame for kf in engine.store.keyframes]:
+    hits = []
+    for f in frames:
         if f.gt_objects is None:
             continue
         h, w = f.gt_objects.shape
-        uv, z, front = project_points(pts, f.K, f.pose_c2w)
-        px = np.rint(uv).astype(int)
-        ok = front & (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
+        u, v, z, front = project_to_pixels(pts, f.K, f.pose_c2w)
+        ok = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        u, v, z = u[ok], v[ok], z[ok]
         if f.depth is not None:
-            d = np.where(ok, f.depth[px[:, 1].clip(0, h - 1), px[:, 0].clip(0, w - 1)], 0.0)
-            ok &= np.abs(d - z) <= 0.05 * np.maximum(z, 1e-6)
-        for gid in f.gt_objects[px[ok, 1], px[ok, 0]].tolist():
-            votes[gid] = votes.get(gid, 0) + 1
-    if not votes:
+            seen = np.abs(f.depth[v, u] - z) <= 0.05 * z
+            u, v = u[seen], v[seen]
+        hits.append(f.gt_objects[v, u])
+    ids, counts = np.unique(np.concatenate(hits) if hits else np.zeros(0, int), return_counts=True)
+    if ids.size == 0:
         return "?"
-    gid = max(votes, key=votes.get)
+    gid = int(ids[np.argmax(counts)])
     return labels.objects.get(gid, "background" if gid == 0 else f"id {gid}")
 
 
-def print_found(name: str, engine: Engine, labels, steps: int) -> dict:
+def print_found(name: str, engine: Engine, labels, steps: int, frames: list) -> dict:
     rows = found_table(engine, labels)
     print(f"\n== found decisions, {name} scene ({steps} steps) ==")
     summary = {}
@@ -184,7 +182,7 @@ def print_found(name: str, engine: Engine, labels, steps: int) -> dict:
         hits = sum(r.found for _, r in answers) if kind != "absent" else sum(not r.found for _, r in answers)
         summary[kind] = {"right": hits, "of": len(answers),
                          "answers": {t: {"found": bool(r.found), "score": round(float(r.score), 4),
-                                         "on": object_hit(engine, labels, r.points)}
+                                         "on": object_hit(frames, labels, r.points)}
                                      for t, r in answers}}
         verb = "not found" if kind == "absent" else "found"
         print(f"  {kind:12s} {hits:2d} / {len(answers):2d} {verb}")
@@ -200,9 +198,9 @@ def print_found(name: str, engine: Engine, labels, steps: int) -> dict:
 
 
 def run_found(args) -> dict:
-    engine, _, labels, _ = train_engine("table", True, args.steps, args.frames, args.seed, not args.no_centering,
-                                        checkpoint_path(args, "table"))
-    return {"table": print_found("demo (table)", engine, labels, args.steps)}
+    engine, _, rendered, labels, _ = train_engine("table", True, args.steps, args.frames, args.seed,
+                                                  not args.no_centering, checkpoint_path(args, "table"))
+    return {"table": print_found("demo (table)", engine, labels, args.steps, rendered)}
 
 
 def main() -> int:

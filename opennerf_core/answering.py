@@ -83,7 +83,7 @@ class Snapshot:
     cloud_version: int = -1  # SurfaceCloud.version the points were copied at (-1: unknown, nothing is cached)
     objects: np.ndarray | None = None
     """[K, D] the fused table's object embeddings (zero rows: unused), to tell instances of different objects apart"""
-    _negatives: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
+    _memo: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
     """(level, negative phrases) -> [P, M] their relevancies, ("pixels", voxel) -> [P] the points' pixels: the same
     for every query of this snapshot"""
 
@@ -92,10 +92,10 @@ class Snapshot:
         """[P, M] relevancy of each point with each negative phrase at ``level``, computed once per snapshot (a
         race between two queries computes it twice, with the same result)."""
         key = (level, negatives)
-        rel = self._negatives.get(key)
+        rel = self._memo.get(key)
         if rel is None:
             rel = np.stack([self.point_relevancy(embed(n), level) for n in negatives], axis=-1)
-            self._negatives[key] = rel
+            self._memo[key] = rel
         return rel
 
     def point_pixels(self, voxel: float) -> np.ndarray | None:
@@ -104,11 +104,11 @@ class Snapshot:
         if self.latest_view is None:
             return None
         key = ("pixels", float(voxel))
-        pixels = self._negatives.get(key)
+        pixels = self._memo.get(key)
         if pixels is None:
             K, c2w = self.latest_view[:2]
             pixels = point_pixels(self.points, K, c2w, voxel)
-            self._negatives[key] = pixels
+            self._memo[key] = pixels
         return pixels
 
     def point_relevancy(self, text: np.ndarray, level: str) -> np.ndarray:

@@ -346,10 +346,10 @@ def test_parallel_queries_on_one_snapshot_answer_as_one_at_a_time(engine, small_
     serial = [engine.query(t, view=view, snapshot=snap) for t in texts]
     # the default negatives, once per level that auto chose, and reused by every later query of the snapshot
     keys = {(r.level_used, DEFAULT_NEGATIVES) for r in serial}
-    computed = {k: snap._negatives[k] for k in keys}
+    computed = {k: snap._memo[k] for k in keys}
     with ThreadPoolExecutor(4) as pool:
         parallel = list(pool.map(lambda t: engine.query(t, view=view, snapshot=snap), texts))
-    assert all(snap._negatives[k] is v for k, v in computed.items())
+    assert all(snap._memo[k] is v for k, v in computed.items())
     for a, b in zip(serial, parallel, strict=True):
         assert (a.text, a.level_used, a.found) == (b.text, b.level_used, b.found)
         np.testing.assert_array_equal(a.points, b.points)

@@ -13,6 +13,8 @@ training for longer than its copy.
 
 from __future__ import annotations
 
+import dataclasses
+
 import logging
 import threading
 import time
@@ -43,10 +45,10 @@ from opennerf_core.knowledge import KeyframeKnowledge, KnowledgeBase, prepare_ke
 from opennerf_core.query import (
     choose_level,
 )
-from opennerf_core.rendering import estimate_surface, render_rays
+from opennerf_core.rendering import SamplingConfig, estimate_surface, render_rays
 from opennerf_core.scene_map import SceneMap
 from opennerf_core.surface import SurfaceCloud
-from opennerf_core.training import Keyframe, RayStore, Trainer
+from opennerf_core.training import Keyframe, RayStore, Trainer, sampling_for
 from opennerf_core.types import Frame, SceneLabels
 from opennerf_core.vocabulary import FOUND_VOCABULARY
 
@@ -178,9 +180,15 @@ class Engine:
                 if len(self.store) == 0:
                     raise RuntimeError("the field is built from keyframes: add at least one first")
                 box = self.scene_box()
+                field_config = self.config.field
+                if not any(kf.frame.depth is not None for kf in self.store.keyframes):
+                    # No depth camera: nothing seeds the fine density, coarse levels let surfaces form.
+                    field_config = dataclasses.replace(
+                        field_config, density_coarse_factors=field_config.density_coarse_factors_without_depth,
+                        without_depth=True)
                 with torch.random.fork_rng(devices=[]):  # the same seed gives the same field
                     torch.manual_seed(self.config.seed)
-                    model = self.config.field.setup(box, self.backend.embedding_dim)
+                    model = field_config.setup(box, self.backend.embedding_dim)
                     self.model = model
                     self.map.attach(model, box, np.stack([kf.frame.pose_c2w for kf in self.store.keyframes]),
                                     [kf.frame.depth for kf in self.store.keyframes if kf.frame.depth is not None])
@@ -191,6 +199,10 @@ class Engine:
                     self.model = model.to(self.device)
                 self.trainer = Trainer(self.model, self.kb, self.store, self.config.trainer, seed=self.config.seed)
             return self.model
+
+    def sampling(self) -> SamplingConfig:
+        """Where the field's samples go (:func:`~opennerf_core.training.sampling_for`)."""
+        return sampling_for(self.ensure_field(), self.config.trainer)
 
     def _sparse_points(self, position: int) -> np.ndarray | None:
         """World points of a keyframe's sparse (triangulated) depth targets, None when it has none."""
@@ -248,7 +260,8 @@ class Engine:
         v, u = v.reshape(-1), u.reshape(-1)
         o, d, _ = pixel_rays(torch.as_tensor(frame.K, dtype=torch.float32),
                              torch.as_tensor(frame.pose_c2w, dtype=torch.float32), u, v)
-        t = estimate_surface(model, o.to(self.device), d.to(self.device), self.config.eval_coarse_samples).cpu()
+        t = estimate_surface(model, o.to(self.device), d.to(self.device), self.config.eval_coarse_samples,
+                             occupancy_bins=self.sampling().occupancy_bins).cpu()
         ok = torch.isfinite(t)
         pts = (o[ok] + d[ok] * t[ok, None]).numpy()
         self.map.add_surface(pts, frame.rgb[v[ok].numpy(), u[ok].numpy()])
@@ -385,6 +398,7 @@ class Engine:
         """Volume-render a view: rgb [H,W,3] uint8, depth [H,W] (z), opacity [H,W], features [H,W,C] and the
         rays' directions [H*W, 3]."""
         model = self.ensure_field()
+        sampling = self.sampling()
         o, d, cos = image_rays(K, c2w, width, height)
         outs = {"rgb": [], "depth": [], "opacity": [], "features": []}
         with self.locked():
@@ -392,8 +406,9 @@ class Engine:
                 sl = slice(s, s + self.config.eval_chunk)
                 oc, dc = o[sl].to(self.device), d[sl].to(self.device)
                 # Two passes, as without sensor depth: find the surface from density, then sample around it.
-                surface = estimate_surface(model, oc, dc, self.config.eval_coarse_samples)
-                r = render_rays(model, oc, dc, surface, self.config.trainer.sampling, jitter=False)
+                surface = estimate_surface(model, oc, dc, self.config.eval_coarse_samples,
+                                           occupancy_bins=sampling.occupancy_bins)
+                r = render_rays(model, oc, dc, surface, sampling, jitter=False)
                 outs["rgb"].append(r.rgb.cpu())
                 outs["depth"].append((r.depth * cos[sl].to(self.device)).cpu())
                 outs["opacity"].append(r.opacity.cpu())

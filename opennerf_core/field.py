@@ -41,6 +41,17 @@ class FieldConfig:
     """Finest voxel edge in metres (density, and the finest appearance/embedding level); 0: from ``resolution``."""
     block_voxels: int = 8
     """Finest voxels along a block's edge (blocks are allocated, observed and evicted as units)."""
+    density_coarse_factors: tuple[int, ...] = ()
+    """Coarser density grids, each this many finest voxels per voxel (a divisor of ``block_voxels``), whose raw
+    values are added to the finest grid's before the softplus. A coarse level sees the rays of many fine voxels and
+    forms surfaces in few steps where no depth seeds them; the finest grid (the one depth seeds) adds detail."""
+    density_coarse_factors_without_depth: tuple[int, ...] = (8, 4, 2)
+    """``density_coarse_factors`` of a field whose first keyframes have no sensor depth (the engine picks it when
+    it builds the field): measured on the demo without depth, 150 steps, they took the objects' AUPRC from 60 to
+    81; with depth they cost time and raised FPR95, so a field with sensor depth keeps the finest grid alone."""
+    without_depth: bool = False
+    """Set by the engine on a field whose first keyframes have no sensor depth: it then has the coarse density
+    levels above and trains and renders with ``TrainerConfig.sampling_without_depth`` (kept in checkpoints)."""
     color_levels: tuple[int, ...] = (32, 64, 128)
     """Resolutions of the appearance grids relative to ``resolution`` (128/32: a voxel 4x the finest); their
     features are concatenated. Coarse levels see many rays per voxel and converge in few steps; fine levels add
@@ -85,6 +96,14 @@ class FieldConfig:
                              f"whose factor divides block_voxels {self.block_voxels}")
         return f
 
+    def coarse_factor(self, factor: int) -> int:
+        """A coarse density level's factor, checked: an integer > 1 that divides ``block_voxels``."""
+        f = int(factor)
+        if f != factor or f < 2 or self.block_voxels % f:
+            raise ValueError(f"density coarse factor {factor!r}: expected an integer > 1 that divides block_voxels "
+                             f"{self.block_voxels}")
+        return f
+
     def setup(self, bound: np.ndarray, embedding_dim: int) -> EmbeddingField:
         """A field whose voxel size comes from ``bound`` [2, 3] (see ``voxel_for``), with that bound allocated."""
         field = EmbeddingField(self, voxel=self.voxel_for(bound), embedding_dim=embedding_dim)
@@ -103,6 +122,9 @@ class EmbeddingField(nn.Module):
         if capacity:
             self.blocks._grow_capacity(int(capacity), exact=True)
         self.density_grid = SparseBlockGrid(self.blocks, 1, 1, init=config.density_init)
+        self.density_coarse = nn.ModuleList(
+            [SparseBlockGrid(self.blocks, config.coarse_factor(f), 1) for f in config.density_coarse_factors]
+        )
 
         def grids(levels: tuple[int, ...], channels: int, noise: float) -> nn.ModuleList:
             return nn.ModuleList(
@@ -129,7 +151,7 @@ class EmbeddingField(nn.Module):
 
     # --- the map ---
     def grids(self) -> list[SparseBlockGrid]:
-        return [self.density_grid, *self.color_grids, *self.embed_grids]
+        return [self.density_grid, *self.density_coarse, *self.color_grids, *self.embed_grids]
 
     def _apply(self, fn, recurse=True):  # noqa: ANN001 - nn.Module's signature: .to(device) moves the index too
         out = super()._apply(fn, recurse)
@@ -199,7 +221,7 @@ class EmbeddingField(nn.Module):
 
     # --- parameter groups: the embedding branch is kept apart from density and colour ---
     def geometry_parameters(self) -> list[nn.Parameter]:
-        return [self.density_grid.weight]
+        return [self.density_grid.weight, *(g.weight for g in self.density_coarse)]
 
     def color_parameters(self) -> list[nn.Parameter]:
         return [*(g.weight for g in self.color_grids), self.env_color, *self.color_mlp.parameters()]
@@ -214,6 +236,8 @@ class EmbeddingField(nn.Module):
     def density(self, points: Tensor) -> Tensor:
         """[N, 3] -> [N] density per metre (zero where no block is allocated)."""
         raw, covered = self.density_grid(points)
+        for grid in self.density_coarse:
+            raw = raw + grid(points)[0]
         return F.softplus(raw[:, 0]) * (covered > 0).to(raw.dtype)
 
     def color(self, points: Tensor, directions: Tensor) -> Tensor:
@@ -296,9 +320,11 @@ def field_state(field: EmbeddingField) -> dict:
 
 def field_config_from_dict(cfg: dict) -> FieldConfig:
     cfg = dict(cfg)
-    for key in ("levels", "color_levels", "embed_levels", "env_resolution"):
+    for key in ("levels", "color_levels", "embed_levels", "env_resolution", "density_coarse_factors",
+                "density_coarse_factors_without_depth"):
         if key in cfg:
             cfg[key] = tuple(cfg[key])
+    cfg.setdefault("density_coarse_factors", ())  # files written before coarse density levels hold the finest only
     return FieldConfig(**{k: v for k, v in cfg.items() if k in FieldConfig.__dataclass_fields__})
 
 

@@ -59,8 +59,13 @@ class TrainerConfig:
     region_size: float = 2.0
     """Rays are drawn so that every region (a cell of this many metres around what a keyframe looks at) gets the
     same share: regions seen early are not forgotten while new ones train (0: uniform over keyframes)."""
-    sampling: SamplingConfig = field(default_factory=SamplingConfig)
-    """Where samples go along each ray."""
+    sampling: SamplingConfig = field(default_factory=lambda: SamplingConfig(occupancy_bins=0, num_proposal=0))
+    """Where samples go along each ray of a field trained with sensor depth: stratified over the whole ray plus the
+    band around the depth (the occupancy test and the proposals cost the demo with depth 2.5 to 4.5 points of
+    AUPRC and doubled FPR95 in single-seed runs, so they are off there)."""
+    sampling_without_depth: SamplingConfig = field(default_factory=SamplingConfig)
+    """Where samples go on a field built without sensor depth (``FieldConfig.without_depth``): stratified over the
+    occupied blocks only, and proposals from the field's own density on rays without a triangulated target."""
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.embed_loss_weight) and self.embed_loss_weight >= 0):
@@ -216,6 +221,12 @@ class RayStore:
         return {key: t[:n] for key, t in self._slots.items()}
 
 
+def sampling_for(model: EmbeddingField, config: TrainerConfig) -> SamplingConfig:
+    """The sampling that ``model`` trains and renders with: ``config.sampling_without_depth`` for a field built
+    without sensor depth, else ``config.sampling``."""
+    return config.sampling_without_depth if model.config.without_depth else config.sampling
+
+
 def surface_distance(depth: Tensor, cos: Tensor) -> Tensor:
     """z-depth [N] (NaN/0 invalid) -> distance along the unit ray [N] (NaN where unknown)."""
     valid = torch.isfinite(depth) & (depth > 0)
@@ -257,6 +268,7 @@ class Trainer:
             ],
             eps=1e-15,
         )
+        self.sampling = sampling_for(model, config)
         self._initialised = False
         self._weights_key: tuple | None = None
         self._sparse_key: tuple | None = None
@@ -406,7 +418,7 @@ class Trainer:
         surface_t = surface_distance(data["depth"][f, v, u], cos)
         has_depth = torch.isfinite(surface_t)
         out = render_rays(
-            self.model, origins, dirs, surface_t if has_depth.any() else None, cfg.sampling,
+            self.model, origins, dirs, surface_t if has_depth.any() else None, self.sampling,
             levels=self.levels, jitter=g,
         )
         rgb_gt = data["rgb"][f, v, u].float() / 255.0

@@ -2,6 +2,7 @@
 reused, and the relevancy of views and points agrees with the field's decoded embeddings."""
 
 import dataclasses
+import tempfile
 import threading
 import time
 
@@ -355,3 +356,22 @@ def test_parallel_queries_on_one_snapshot_answer_as_one_at_a_time(engine, small_
         np.testing.assert_array_equal(a.points, b.points)
         np.testing.assert_array_equal(a.image, b.image)
         assert a.score == b.score
+
+
+def test_a_field_without_depth_gets_coarse_density_levels_and_one_with_depth_does_not(small_scene):
+    frames, labels = small_scene
+    with_depth = build_engine(small_scene, n_frames=3, steps=1)
+    assert len(with_depth.model.density_coarse) == 0
+    engine = Engine(engine_config(triangulate=False), backend=make_fast_backend(labels))
+    engine.set_labels(labels)
+    for f in frames[1:4]:
+        engine.add_keyframe(dataclasses.replace(f, depth=None))
+    engine.train(2)
+    factors = engine.config.field.density_coarse_factors_without_depth
+    assert [g.factor for g in engine.model.density_coarse] == list(factors)
+    assert engine.config.field.density_coarse_factors == ()  # the engine's config itself is unchanged
+    with tempfile.TemporaryDirectory() as tmp:
+        engine.save_checkpoint(f"{tmp}/c.safetensors")
+        loaded = Engine.load_checkpoint(f"{tmp}/c.safetensors", backend=make_fast_backend(labels))
+    pts = torch.rand(50, 3) * 0.3
+    torch.testing.assert_close(loaded.model.density(pts), engine.model.density(pts), rtol=0, atol=0)

@@ -129,6 +129,44 @@ def test_environment_relevancy_equals_the_dot_product_of_its_embedding():
     assert model.env_color_at(dirs).shape == (40, 3)
 
 
+def test_coarse_density_levels_add_to_the_finest_before_the_softplus():
+    model = make_field(density_coarse_factors=(4, 2))
+    fine, *coarse = model.geometry_parameters()
+    assert [g.factor for g in model.density_coarse] == [4, 2]
+    with torch.no_grad():
+        fine.fill_(-1.0)
+        coarse[0].fill_(0.5)
+        coarse[1].fill_(2.0)
+    # Inside, away from the bound's upper faces (where a coarse voxel's upper corners lie in unallocated blocks).
+    pts = torch.rand(20, 3) * 0.5 * torch.tensor(AABB[1] - AABB[0]) + torch.tensor(AABB[0])
+    torch.testing.assert_close(model.density(pts), torch.nn.functional.softplus(torch.full((20,), 1.5)))
+    # One coarse voxel is shared by the fine voxels it spans: a gradient at one point moves its neighbours too.
+    model.zero_grad()
+    model.density(torch.tensor([[0.0, 0.0, 0.25]])).sum().backward()
+    touched = [int((p.grad.to_dense() if p.grad.is_sparse else p.grad).ne(0).any(dim=1).sum()) for p in (fine, *coarse)]
+    assert all(t > 0 for t in touched)
+    near = torch.tensor([[0.0, 0.0, 0.25], [0.06, 0.0, 0.25]])  # 2 fine voxels (1/32 m) apart, one coarse voxel
+    with torch.no_grad():
+        before = model.density(near)
+        coarse[0].data[:-1] += 1.0
+    assert torch.all(model.density(near) > before)
+    rebuilt = field_from_state(field_state(model))
+    torch.testing.assert_close(rebuilt.density(pts), model.density(pts), rtol=0, atol=0)
+    for bad in (3, 1, 2.5):
+        with pytest.raises(ValueError, match="density coarse factor"):
+            make_field(density_coarse_factors=(bad,))
+
+
+def test_a_state_without_coarse_density_levels_loads_as_the_finest_grid_alone():
+    model = make_field(seed=2)
+    state = field_state(model)
+    del state["config"]["density_coarse_factors"]  # written before the option existed
+    rebuilt = field_from_state(state)
+    assert len(rebuilt.density_coarse) == 0
+    pts = torch.rand(30, 3) * 0.4
+    torch.testing.assert_close(rebuilt.density(pts), model.density(pts), rtol=0, atol=0)
+
+
 def test_state_round_trip_answers_identically():
     model = make_field(seed=3, levels=("object", "part"))
     state = field_state(model)

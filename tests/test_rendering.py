@@ -9,9 +9,11 @@ from conftest import tiny_field_config
 from opennerf_core.rendering import (
     SamplingConfig,
     estimate_surface,
+    occupied_distance,
     ray_box_intersection,
     render_rays,
     render_weights,
+    sample_pdf,
     sample_ts,
 )
 
@@ -103,8 +105,7 @@ def test_render_rays_composites_colour_and_depth_with_its_weights():
     # Depth lands on the slab (x ~ -0.1 from x = -1.5 means t ~ 1.4 / cos).
     assert torch.all((out.depth > 1.3) & (out.depth < 1.55))
     # Reference composite from the same samples.
-    t_near, t_far = ray_box_intersection(o, d, model.aabb, cfg.near)
-    ts = sample_ts(t_near, t_far, None, cfg, model.voxel_size, jitter=False)
+    ts = out.ts  # the field's box is allocated whole: occupancy leaves the intervals as they are
     pts = o[:, None] + d[:, None] * ts[..., None]
     sigma = model.density(pts.reshape(-1, 3)).view(ts.shape)
     w = render_weights(sigma, ts)
@@ -134,7 +135,7 @@ def test_rendering_commutes_with_the_linear_head(level, with_surface):
     surface = torch.full((48,), 1.45) if with_surface else None
     out = render_rays(model, o, d, surface, cfg, levels=(level,), jitter=False)
     t_near, t_far = ray_box_intersection(o, d, model.aabb, cfg.near)
-    ts = sample_ts(t_near, t_far, surface, cfg, model.voxel_size, jitter=False)
+    ts = out.ts
     pts = (o[:, None] + d[:, None] * ts[..., None]).reshape(-1, 3)
     hit = (t_far > t_near).to(ts.dtype)
     w = render_weights(model.density(pts).view(ts.shape) * hit[:, None], ts)
@@ -175,3 +176,73 @@ def test_estimate_surface_finds_the_slab_and_nan_where_transparent():
     assert torch.all((x_hit > -0.16) & (x_hit < 0.0)), x_hit
     empty = tiny_field_config().setup(AABB, DIM)
     assert torch.all(torch.isnan(estimate_surface(empty, o, d)))
+
+
+# --- where samples go: occupancy of the block map, proposals ---
+def test_sample_pdf_inverts_a_piecewise_constant_density():
+    edges = torch.tensor([[0.0, 1.0, 2.0, 4.0]] * 3)
+    frac = torch.tensor([[0.1, 0.5, 0.9]] * 3)
+    uniform = sample_pdf(edges, torch.tensor([[1.0, 1.0, 2.0]] * 3), frac)  # weights proportional to width
+    torch.testing.assert_close(uniform[0], frac[0] * 4.0)
+    second = sample_pdf(edges, torch.tensor([[0.0, 1.0, 0.0]] * 3), frac)
+    torch.testing.assert_close(second[0], 1.0 + frac[0])
+    none = sample_pdf(edges, torch.zeros(3, 3), frac)  # no weight: uniform over the span
+    torch.testing.assert_close(none[0], frac[0] * 4.0)
+
+
+def gapped_field():
+    """A field whose map has two allocated boxes along x (x in [-1, -0.6] and [0.6, 1]) and nothing between."""
+    model = tiny_field_config().setup(np.array([[-1.0, -0.2, -0.2], [-0.6, 0.2, 0.2]], np.float32), DIM)
+    model.allocate_box(np.array([[0.6, -0.2, -0.2], [1.0, 0.2, 0.2]]))
+    return model
+
+
+def test_samples_go_only_where_the_map_has_blocks():
+    model = gapped_field()
+    o, d = torch.tensor([[-1.5, 0.0, 0.0]] * 4), torch.tensor([[1.0, 0.0, 0.0]] * 4)
+    bs = model.blocks.block_size
+    out = render_rays(model, o, d, None, SamplingConfig(), with_color=False, with_features=False, jitter=True)
+    x = (o[:, None, 0] + d[:, None, 0] * out.ts)
+    # Every sample lies in an allocated block or within two bins of one (a bin next to an occupied one counts).
+    bins = (out.t_far[0] - 0.05) / SamplingConfig.occupancy_bins
+    xs = model.blocks.coords[model.blocks.used][:, 0].unique().double() * bs  # lower x of the allocated blocks
+    gap = torch.clamp(torch.maximum(xs[None, None] - x[..., None], x[..., None] - xs[None, None] - bs), min=0)
+    assert float(gap.min(dim=-1).values.max()) <= 2 * float(bins) + 1e-6, x
+    in_blocks = (model.blocks.lookup(model.blocks.block_coords_of(o[:, None] + d[:, None] * out.ts[..., None]))
+                 >= 0)
+    assert float(in_blocks.float().mean()) > 0.9
+    whole = render_rays(model, o, d, None, SamplingConfig(occupancy_bins=0, num_proposal=0), with_color=False,
+                        with_features=False, jitter=True)
+    x_whole = o[:, None, 0] + d[:, None, 0] * whole.ts
+    assert float((x_whole.abs() < 0.5).float().mean()) > 0.4  # without the test, the gap takes its share
+
+
+def test_a_gap_carries_no_density():
+    """Haze in both boxes: the transmittance across the gap is that of the boxes' own lengths (0.8 m), not of the
+    whole 2 m the samples span."""
+    model = gapped_field()
+    model.density = lambda p: torch.full((p.shape[0],), 1.0)  # 1 per metre wherever a sample is
+    o, d = torch.tensor([[-1.5, 0.0, 0.0]]), torch.tensor([[1.0, 0.0, 0.0]])
+    out = render_rays(model, o, d, None, SamplingConfig(num_uniform=64, num_surface=0), with_color=False,
+                      with_features=False)
+    occupied = 0.4 * 2 + 2 * model.blocks.block_size  # allocated length along the ray, blocks rounded outward
+    assert 1.0 - float(out.opacity[0]) == pytest.approx(np.exp(-occupied), abs=0.08)
+    t = torch.tensor([[0.5, 1.0, 2.0, 3.0]])
+    edges, occ = torch.tensor([[0.0, 1.0, 2.0, 3.0, 4.0]]), torch.tensor([[1.0, 0.0, 0.0, 1.0]])
+    torch.testing.assert_close(occupied_distance((edges, occ), t), torch.tensor([[0.5, 1.0, 1.0, 1.0]]))
+
+
+def test_proposals_put_the_samples_of_rays_without_depth_at_the_surface():
+    model = make_field()
+    o, d = rays_along_x(256)
+    cfg = SamplingConfig()
+    out = render_rays(model, o, d, None, cfg, levels=("object",), jitter=True)
+    x = o[:, None, 0] + d[:, None, 0] * out.ts
+    near_slab = ((x > -0.2) & (x < 0.0)).float().sum(dim=1)  # the slab's front face is at x = -0.1
+    assert float(near_slab.mean()) >= 0.5 * cfg.num_surface
+    plain = render_rays(model, o, d, None, SamplingConfig(num_proposal=0), levels=("object",), jitter=True)
+    x_plain = o[:, None, 0] + d[:, None, 0] * plain.ts
+    assert float(((x_plain > -0.2) & (x_plain < 0.0)).float().sum(dim=1).mean()) < 0.25 * cfg.num_surface
+    # The ray's depth is found more exactly with the proposals (the face is at t = 1.4 / d_x).
+    face = 1.4 / d[:, 0]
+    assert float((out.depth - face).abs().mean()) < float((plain.depth - face).abs().mean())

@@ -38,9 +38,14 @@ COLUMNS = (  # (name, metrics.json key, metric, lower is better)
 )
 
 
-def opennerf(*args: str) -> None:
+def opennerf(*args: str, threads: int = 0) -> None:
+    """Run ``opennerf ARGS`` in its own process; ``threads`` > 0 caps its torch/OpenMP threads (replays at once
+    that each use every core were measured 2.7x slower per step than with one thread each on 2 cores)."""
     cmd = [sys.executable, "-c", "import sys; from ros2_opennerf.cli import main; sys.exit(main())", *args]
-    subprocess.run(cmd, check=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    if threads > 0 and "OMP_NUM_THREADS" not in os.environ:
+        env["OMP_NUM_THREADS"] = str(threads)
+    subprocess.run(cmd, check=True, env=env)
 
 
 def mean_std(values: list[float]) -> tuple[float, float]:
@@ -118,7 +123,8 @@ def main(argv: list[str] | None = None) -> int:
         if not (args.reuse and path.exists()):
             t = time.monotonic()
             opennerf("replay", str(bag), "--eval", "--quiet", "--iters", str(args.iters), "--seed", str(seed),
-                     *(["--no-integration"] if mode == MODES[1] else []), "--out", str(out))
+                     *(["--no-integration"] if mode == MODES[1] else []), "--out", str(out),
+                     threads=max(1, (os.cpu_count() or 1) // max(1, args.jobs)) if args.jobs > 1 else 0)
             wall[mode].append(time.monotonic() - t)
         m = json.loads(path.read_text())
         print(f"seed {seed}, {mode}: AUPRC {100 * m['mean']['auprc']:.1f} ({m.get('mean_of', 'label')}s), "

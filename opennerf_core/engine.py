@@ -14,7 +14,6 @@ training for longer than its copy.
 from __future__ import annotations
 
 import dataclasses
-
 import logging
 import threading
 import time

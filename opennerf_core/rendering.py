@@ -68,8 +68,8 @@ def _stratified(n: int, k: int, like: Tensor, jitter: bool | torch.Generator) ->
 
 def sample_pdf(edges: Tensor, weights: Tensor, fractions: Tensor) -> Tensor:
     """Inverse transform sampling of a piecewise-constant density: bin ``edges`` [N, B + 1] (increasing), bin
-    ``weights`` [N, B] (>= 0; a ray whose weights sum to 0 is sampled uniformly over its edges' span), ``fractions`` [N, K] in [0, 1)
-    -> [N, K] distances (as NeRF's hierarchical sampling)."""
+    ``weights`` [N, B] (>= 0; a ray whose weights sum to 0 is sampled uniformly over its edges' span),
+    ``fractions`` [N, K] in [0, 1) -> [N, K] distances (as NeRF's hierarchical sampling)."""
     w = weights.clamp_min(0.0)
     total = w.sum(dim=1, keepdim=True)
     w = torch.where(total > 0, w, (edges[:, 1:] - edges[:, :-1]).clamp_min(0.0) + 1e-12)

@@ -229,3 +229,25 @@ def test_a_missing_source_is_named_before_ray_starts(tmp_path, capsys):
     rc = cli.main(["batch", str(tmp_path / "nowhere.mcap"), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert rc == 2 and "nowhere.mcap: no such file" in err
+
+
+def test_the_driver_remembers_a_ctrl_c_whose_keyboard_interrupt_was_swallowed():
+    import os
+    import signal
+
+    from ros2_opennerf.batch import _latch_sigint
+
+    before = signal.getsignal(signal.SIGINT)
+    latch = _latch_sigint()
+    try:
+        assert not latch.is_set()
+        try:  # a library call that swallows the KeyboardInterrupt on its way
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(1000):  # the handler runs between bytecodes of the main thread
+                pass
+        except KeyboardInterrupt:
+            pass
+        assert latch.is_set()  # the driver's next turn raises it again
+    finally:
+        latch.restore()
+    assert signal.getsignal(signal.SIGINT) is before

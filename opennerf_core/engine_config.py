@@ -83,23 +83,25 @@ def config_to_dict(config: EngineConfig) -> dict:
     return asdict(config)
 
 
-def dataclass_from_dict(cls: type, data: dict) -> object:
+def dataclass_from_dict(cls: type, data: dict, defaults: object | None = None) -> object:
     """Rebuild a (nested) config dataclass from :func:`dataclasses.asdict` output; unknown keys are ignored (a
-    checkpoint from a newer version still loads) and lists become tuples where the field's default is a tuple."""
+    checkpoint from a newer version still loads), missing ones take ``defaults``' values (for a nested config, the
+    parent's default for that field: ``TrainerConfig.sampling`` differs from a bare ``SamplingConfig()``) and lists
+    become tuples where the field's default is a tuple."""
     kwargs = {}
-    defaults = cls()
+    defaults = cls() if defaults is None else defaults
     for f in dataclasses.fields(cls):
         if f.name not in data:
             continue
         value, current = data[f.name], getattr(defaults, f.name)
         if dataclasses.is_dataclass(current) and isinstance(value, dict):
-            value = dataclass_from_dict(type(current), value)
+            value = dataclass_from_dict(type(current), value, current)
         elif isinstance(current, tuple) and isinstance(value, list):
             value = tuple(value)
         elif f.name == "scene_box" and value is not None:
             value = tuple(value)
         kwargs[f.name] = value
-    return cls(**kwargs)
+    return dataclasses.replace(defaults, **kwargs)
 
 
 def config_from_dict(data: dict, overrides: dict) -> EngineConfig:

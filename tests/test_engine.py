@@ -375,3 +375,16 @@ def test_a_field_without_depth_gets_coarse_density_levels_and_one_with_depth_doe
         loaded = Engine.load_checkpoint(f"{tmp}/c.safetensors", backend=make_fast_backend(labels))
     pts = torch.rand(50, 3) * 0.3
     torch.testing.assert_close(loaded.model.density(pts), engine.model.density(pts), rtol=0, atol=0)
+
+
+def test_a_config_saved_before_a_nested_option_existed_takes_its_parents_default():
+    from opennerf_core.engine_config import config_to_dict
+
+    data = config_to_dict(EngineConfig())
+    for key in ("occupancy_bins", "num_proposal", "proposal_floor"):  # written before the sampler without depth
+        del data["trainer"]["sampling"][key]
+    del data["trainer"]["sampling_without_depth"]
+    config = dataclass_from_dict(EngineConfig, data)
+    assert config.trainer.sampling == TrainerConfig().sampling  # the plain sampler of a field with depth
+    assert config.trainer.sampling.num_proposal == 0 and config.trainer.sampling_without_depth.num_proposal > 0
+    assert config == EngineConfig()

@@ -260,7 +260,7 @@ class Engine:
         o, d, _ = pixel_rays(torch.as_tensor(frame.K, dtype=torch.float32),
                              torch.as_tensor(frame.pose_c2w, dtype=torch.float32), u, v)
         t = estimate_surface(model, o.to(self.device), d.to(self.device), self.config.eval_coarse_samples,
-                             occupancy_bins=self.sampling().occupancy_bins).cpu()
+                             occupancy_bins=sampling_for(model, self.config.trainer).occupancy_bins).cpu()
         ok = torch.isfinite(t)
         pts = (o[ok] + d[ok] * t[ok, None]).numpy()
         self.map.add_surface(pts, frame.rgb[v[ok].numpy(), u[ok].numpy()])
@@ -397,7 +397,7 @@ class Engine:
         """Volume-render a view: rgb [H,W,3] uint8, depth [H,W] (z), opacity [H,W], features [H,W,C] and the
         rays' directions [H*W, 3]."""
         model = self.ensure_field()
-        sampling = self.sampling()
+        sampling = sampling_for(model, self.config.trainer)
         o, d, cos = image_rays(K, c2w, width, height)
         outs = {"rgb": [], "depth": [], "opacity": [], "features": []}
         with self.locked():

@@ -87,8 +87,7 @@ def occupied_bins(model: EmbeddingField, origins: Tensor, dirs: Tensor, t_near: 
     """Cut each ray [N] between ``t_near`` and ``t_far`` into ``bins`` equal bins and test each bin's centre against
     the map's allocated blocks: ([N, bins + 1] edges, [N, bins] 1.0 where the bin or a neighbour is allocated).
     A ray with no allocated bin gets all ones (its samples read zero density anyway)."""
-    frac = torch.arange(bins + 1, dtype=t_near.dtype, device=t_near.device) / bins
-    edges = t_near[:, None] + (t_far - t_near)[:, None] * frac[None, :]
+    edges, _ = _whole(t_near, t_far, bins)
     centres = 0.5 * (edges[:, 1:] + edges[:, :-1])
     points = origins[:, None, :] + dirs[:, None, :] * centres[..., None]  # [N, bins, 3]
     blocks = model.blocks

@@ -197,6 +197,19 @@ def render_weights(sigma: Tensor, ts: Tensor, path: Tensor | None = None) -> Ten
     return alpha * trans
 
 
+def distortion_loss(weights: Tensor, path: Tensor) -> Tensor:
+    """Mip-NeRF 360's distortion loss, [N] per ray: sum_ij w_i w_j |m_i - m_j| + 1/3 sum_i w_i^2 d_i over the
+    samples' intervals (``path`` [N, S] their starts, as :func:`render_weights` measures them; m their midpoints,
+    d their widths; the last interval is as short as there). Small when a ray's weight sits in one short stretch,
+    so it pulls density into one surface and removes floaters. Computed in O(S) with prefix sums."""
+    d = torch.cat([path[:, 1:] - path[:, :-1], torch.full_like(path[:, :1], 1e-3)], dim=1).clamp_min(0.0)
+    m = path + 0.5 * d
+    w_before = torch.cumsum(weights, dim=1) - weights
+    wm_before = torch.cumsum(weights * m, dim=1) - weights * m
+    cross = 2.0 * (weights * (m * w_before - wm_before)).sum(dim=1)
+    return cross + (weights.square() * d).sum(dim=1) / 3.0
+
+
 @dataclass
 class RenderOutputs:
     rgb: Tensor | None
@@ -213,6 +226,10 @@ class RenderOutputs:
     """[N] where each ray leaves the scene box"""
     ts: Tensor | None = None
     """[N, S] the sample distances"""
+    weights: Tensor | None = None
+    """[N, S] each sample's weight T_n * alpha_n"""
+    path: Tensor | None = None
+    """[N, S] the distances that measure each sample's interval (``ts``, or occupied distance)"""
 
 
 def render_rays(
@@ -248,7 +265,8 @@ def render_rays(
     n, s = ts.shape
     points = (origins[:, None, :] + dirs[:, None, :] * ts[..., None]).reshape(-1, 3)
     sigma = model.density(points).view(n, s) * hit[:, None]
-    weights = render_weights(sigma, ts, None if occupancy is None else occupied_distance(occupancy, ts))  # [N, S]
+    path = ts if occupancy is None else occupied_distance(occupancy, ts)
+    weights = render_weights(sigma, ts, path)  # [N, S]
     opacity = weights.sum(dim=1)
     depth = (weights * ts).sum(dim=1) + (1.0 - opacity) * t_far.clamp_min(t_near)
     flat_w = weights.reshape(-1)
@@ -272,7 +290,7 @@ def render_rays(
         for level in levels:
             embeddings[level] = model.decode_embedding(features, level, op, dirs)
     return RenderOutputs(rgb=rgb, depth=depth, opacity=opacity, features=features, embeddings=embeddings, t_far=t_far,
-                         ts=ts)
+                         ts=ts, weights=weights, path=path)
 
 
 def _whole(t_near: Tensor, far: Tensor, bins: int) -> tuple[Tensor, Tensor]:

@@ -16,7 +16,7 @@ from opennerf_core.field import EmbeddingField
 from opennerf_core.geometry import pixel_rays
 from opennerf_core.knowledge import KeyframeKnowledge, KnowledgeBase
 from opennerf_core.optim import LazyGridAdam
-from opennerf_core.rendering import SamplingConfig, render_rays
+from opennerf_core.rendering import SamplingConfig, distortion_loss, render_rays
 from opennerf_core.types import Frame
 
 
@@ -42,6 +42,12 @@ class TrainerConfig:
     depth_loss_weight: float = 0.05
     """Weight of the L1 depth loss on rays with sensor depth (0 disables); triangulated depth is weighted per pixel
     by its reprojection error (DS-NeRF)."""
+    distortion_loss_weight: float = 0.0
+    """Weight of Mip-NeRF 360's distortion loss (:func:`opennerf_core.rendering.distortion_loss`, distances in
+    metres) on a field trained with sensor depth (0 disables)."""
+    distortion_loss_weight_without_depth: float = 0.1
+    """The same on a field built without sensor depth (``FieldConfig.without_depth``): nothing else keeps its
+    density in one surface, and the demo without depth had floaters in front of and holes in its small objects."""
     sparse_depth_rays: float = 0.25
     """Fraction of each step's rays drawn from pixels that have a sparse (triangulated) depth target, when there are
     such pixels: a random pixel rarely hits one of the few hundred points a view sees."""
@@ -72,6 +78,10 @@ class TrainerConfig:
             raise ValueError(f"embed_loss_weight {self.embed_loss_weight!r}: expected a finite value >= 0")
         if not (np.isfinite(self.huber_delta) and self.huber_delta > 0):
             raise ValueError(f"huber_delta {self.huber_delta!r}: expected a finite value > 0")
+        for name in ("distortion_loss_weight", "distortion_loss_weight_without_depth"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} {value!r}: expected a finite value >= 0")
 
     @property
     def embed_lr_scale(self) -> float:
@@ -431,6 +441,12 @@ class Trainer:
             loss_depth = (w * (out.depth[in_box] - surface_t[in_box]).abs()).sum() / w.sum().clamp_min(1e-6)
             loss = loss + cfg.depth_loss_weight * loss_depth
             result["depth"] = float(loss_depth.detach())
+        distortion = (cfg.distortion_loss_weight_without_depth if self.model.config.without_depth
+                      else cfg.distortion_loss_weight)
+        if distortion > 0:
+            loss_dist = distortion_loss(out.weights, out.path).mean()
+            loss = loss + distortion * loss_dist
+            result["distortion"] = float(loss_dist.detach())
         targets = self.targets(data, f, v, u)
         loss_embed = sum(huber(out.embeddings[lv], targets[lv], cfg.huber_delta) for lv in targets) / max(
             1, len(targets)

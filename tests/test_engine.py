@@ -362,11 +362,13 @@ def test_a_field_without_depth_gets_coarse_density_levels_and_one_with_depth_doe
     frames, labels = small_scene
     with_depth = build_engine(small_scene, n_frames=3, steps=1)
     assert len(with_depth.model.density_coarse) == 0
+    assert "distortion" not in with_depth.trainer.last_losses  # distortion_loss_weight 0 with depth
     engine = Engine(engine_config(triangulate=False), backend=make_fast_backend(labels))
     engine.set_labels(labels)
     for f in frames[1:4]:
         engine.add_keyframe(dataclasses.replace(f, depth=None))
     engine.train(2)
+    assert engine.trainer.last_losses["distortion"] > 0  # distortion_loss_weight_without_depth
     factors = engine.config.field.density_coarse_factors_without_depth
     assert [g.factor for g in engine.model.density_coarse] == list(factors)
     assert engine.config.field.density_coarse_factors == ()  # the engine's config itself is unchanged

@@ -8,6 +8,7 @@ from conftest import tiny_field_config
 
 from opennerf_core.rendering import (
     SamplingConfig,
+    distortion_loss,
     estimate_surface,
     occupied_distance,
     ray_box_intersection,
@@ -93,6 +94,23 @@ def test_render_weights_equal_a_direct_loop():
             assert float(w[r, s]) == pytest.approx(trans * alpha, rel=1e-4, abs=1e-6)
             trans *= 1.0 - alpha
     assert torch.all(w.sum(dim=1) <= 1.0 + 1e-6)
+
+
+def test_distortion_loss_equals_its_double_sum_and_prefers_one_surface():
+    g = torch.Generator().manual_seed(0)
+    w = torch.rand(4, 9, generator=g, dtype=torch.float64)
+    path = torch.sort(torch.rand(4, 9, generator=g, dtype=torch.float64) * 2, dim=1).values
+    d = torch.cat([path[:, 1:] - path[:, :-1], torch.full_like(path[:, :1], 1e-3)], dim=1)
+    m = path + d / 2
+    ref = (w[:, :, None] * w[:, None, :] * (m[:, :, None] - m[:, None, :]).abs()).sum((1, 2)) + (w**2 * d).sum(1) / 3
+    torch.testing.assert_close(distortion_loss(w, path), ref)
+    # The same total weight on one sample costs less than spread over two surfaces a metre apart.
+    path = torch.linspace(0.0, 2.0, 21, dtype=torch.float64)[None]
+    one = torch.zeros_like(path)
+    one[0, 10] = 0.9
+    two = torch.zeros_like(path)
+    two[0, 5] = two[0, 15] = 0.45
+    assert float(distortion_loss(one, path)) < 0.1 * float(distortion_loss(two, path))
 
 
 def test_render_rays_composites_colour_and_depth_with_its_weights():

@@ -305,7 +305,8 @@ def test_embedding_learning_rates_follow_the_weight(keyframes):
     assert trainer.grid_optimizer.param_groups[0]["lr"] == cfg.lr_density
     assert trainer.grid_optimizer.param_groups[1]["lr"] == cfg.lr_color
     assert trainer.optimizer.param_groups[0]["lr"] == pytest.approx(0.1 * cfg.lr_color)
-    for bad in ({"embed_loss_weight": -0.1}, {"embed_loss_weight": float("nan")}, {"huber_delta": 0.0}):
+    for bad in ({"embed_loss_weight": -0.1}, {"embed_loss_weight": float("nan")}, {"huber_delta": 0.0},
+                {"distortion_loss_weight": -1.0}, {"distortion_loss_weight_without_depth": float("inf")}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             TrainerConfig(**bad)
 

@@ -41,13 +41,13 @@ def _true_poses(frames):
 
 
 def test_generated_sequence_registers_every_frame_with_small_ate(frames, tmp_path):
-    result = run_sfm([f.rgb for f in frames], frames[0].K, SfmOptions(), workdir=tmp_path, progress=False)
+    result = run_sfm([f.rgb for f in frames], frames[0].K, SfmOptions(num_threads=1), workdir=tmp_path, progress=False)
     assert result.registered.all(), result.dropped_warning()
     alignment = align_trajectory(result.poses_c2w, _true_poses(frames))
     extent = trajectory_extent(_true_poses(frames))
     assert alignment.ate_rmse < 0.02 * extent, (alignment.ate_rmse, extent)
-    # Frames 5 degrees apart. Multi-threaded COLMAP is not repeatable run to run even with its seed set: the worst
-    # relative rotation error seen is 2.02 degrees (usually under 1).
+    # Frames 5 degrees apart. One thread (SfmOptions.num_threads) repeats the run exactly: with every core COLMAP's
+    # mapper registers in a different order run to run, and once in many runs frame 0 did not register.
     assert relative_rotation_errors_deg(result.poses_c2w, _true_poses(frames)).max() < 3.0
     np.testing.assert_allclose(result.K, np.broadcast_to(frames[0].K, result.K.shape))  # given K is held fixed
     assert len(result.points) > 100 and result.points.errors.mean() < 2.0
@@ -55,7 +55,7 @@ def test_generated_sequence_registers_every_frame_with_small_ate(frames, tmp_pat
 
 
 def test_shared_camera_is_estimated_without_intrinsics(frames, tmp_path):
-    result = run_sfm([f.rgb for f in frames], None, SfmOptions(), workdir=tmp_path, progress=False)
+    result = run_sfm([f.rgb for f in frames], None, SfmOptions(num_threads=1), workdir=tmp_path, progress=False)
     assert result.registered.all(), result.dropped_warning()
     alignment = align_trajectory(result.poses_c2w, _true_poses(frames))
     assert alignment.ate_rmse < 0.03 * trajectory_extent(_true_poses(frames))

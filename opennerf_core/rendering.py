@@ -187,11 +187,15 @@ def occupied_distance(occupancy: tuple[Tensor, Tensor], ts: Tensor) -> Tensor:
     return cum.gather(1, idx) + inside * occ.gather(1, idx)
 
 
+def interval_widths(path: Tensor) -> Tensor:
+    """[N, S] each sample's interval: the distance to the next sample along ``path`` [N, S], 1 mm for the last."""
+    return torch.cat([path[:, 1:] - path[:, :-1], torch.full_like(path[:, :1], 1e-3)], dim=1).clamp_min(0.0)
+
+
 def render_weights(sigma: Tensor, ts: Tensor, path: Tensor | None = None) -> Tensor:
     """Density [N, S] at distances [N, S] -> weights T_n * alpha_n [N, S] (eq. 1). ``path`` [N, S]: the distances
     that measure each sample's interval (:func:`occupied_distance`; default ``ts``)."""
-    path = ts if path is None else path
-    deltas = torch.cat([path[:, 1:] - path[:, :-1], torch.full_like(ts[:, :1], 1e-3)], dim=1).clamp_min(0.0)
+    deltas = interval_widths(ts if path is None else path)
     alpha = 1.0 - torch.exp(-sigma * deltas)
     trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1.0 - alpha[:, :-1] + 1e-10], dim=1), dim=1)
     return alpha * trans
@@ -202,7 +206,7 @@ def distortion_loss(weights: Tensor, path: Tensor) -> Tensor:
     samples' intervals (``path`` [N, S] their starts, as :func:`render_weights` measures them; m their midpoints,
     d their widths; the last interval is as short as there). Small when a ray's weight sits in one short stretch,
     so it pulls density into one surface and removes floaters. Computed in O(S) with prefix sums."""
-    d = torch.cat([path[:, 1:] - path[:, :-1], torch.full_like(path[:, :1], 1e-3)], dim=1).clamp_min(0.0)
+    d = interval_widths(path)
     m = path + 0.5 * d
     w_before = torch.cumsum(weights, dim=1) - weights
     wm_before = torch.cumsum(weights * m, dim=1) - weights * m

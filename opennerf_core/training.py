@@ -74,11 +74,9 @@ class TrainerConfig:
     occupied blocks only, and proposals from the field's own density on rays without a triangulated target."""
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.embed_loss_weight) and self.embed_loss_weight >= 0):
-            raise ValueError(f"embed_loss_weight {self.embed_loss_weight!r}: expected a finite value >= 0")
         if not (np.isfinite(self.huber_delta) and self.huber_delta > 0):
             raise ValueError(f"huber_delta {self.huber_delta!r}: expected a finite value > 0")
-        for name in ("distortion_loss_weight", "distortion_loss_weight_without_depth"):
+        for name in ("embed_loss_weight", "distortion_loss_weight", "distortion_loss_weight_without_depth"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} {value!r}: expected a finite value >= 0")

@@ -54,6 +54,30 @@ def test_generated_sequence_registers_every_frame_with_small_ate(frames, tmp_pat
     assert set(result.timings) == {"extraction", "matching", "mapping"}
 
 
+def test_a_second_mapping_pass_registers_the_images_the_first_left_out(frames, tmp_path):
+    # With every core the mapper's order varies and an image can stay out (frame 0 once did); run_sfm then maps
+    # again from the partial model. Here the first pass is made to leave frame 0 out.
+    from opennerf_core.sfm.features import extract_features, match_features, prepare_images
+    from opennerf_core.sfm.mapping import _mapping_pass, _pipeline_options, _result, register_remaining
+
+    options = SfmOptions(num_threads=1)
+    prepared = prepare_images([f.rgb for f in frames], tmp_path, None)
+    database = tmp_path / "database.db"
+    extract_features(prepared, database, frames[0].K, options, False)
+    match_features(prepared, database, options, tmp_path, False)
+    pipeline = _pipeline_options(options, fixed=True, max_error=options.error_threshold_px(200))
+    pipeline.image_names = prepared.names[1:]
+    partial = max(_mapping_pass(database, prepared.image_dir, tmp_path / "first", pipeline).values(),
+                  key=lambda r: r.num_reg_images())
+    assert partial.num_reg_images() == N_FRAMES - 1
+    pipeline.image_names = []
+    completed = register_remaining(partial, database, prepared.image_dir, tmp_path, pipeline)
+    result = _result(completed, prepared.names, "exhaustive", {})
+    assert result.registered.all(), result.dropped_warning()
+    alignment = align_trajectory(result.poses_c2w, _true_poses(frames))
+    assert alignment.ate_rmse < 0.02 * trajectory_extent(_true_poses(frames))
+
+
 def test_shared_camera_is_estimated_without_intrinsics(frames, tmp_path):
     result = run_sfm([f.rgb for f in frames], None, SfmOptions(num_threads=1), workdir=tmp_path, progress=False)
     assert result.registered.all(), result.dropped_warning()

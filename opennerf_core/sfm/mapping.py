@@ -73,7 +73,6 @@ def run_sfm(
     are marked in
     :attr:`SfmResult.registered`; fewer than ``options.min_registered`` is a :class:`TooFewRegisteredError`.
     """
-    import pycolmap
     from tqdm.auto import tqdm
 
     options = options or SfmOptions()
@@ -93,43 +92,24 @@ def run_sfm(
         extract_features(prepared, database, cameras, options, progress)
         matching = match_features(prepared, database, options, work, progress)
 
-        fixed = cameras is not None
-        pipeline = pycolmap.IncrementalPipelineOptions()
-        pipeline.num_threads = options.num_threads
-        pipeline.random_seed = options.seed
-        pipeline.extract_colors = True
-        pipeline.ba_refine_focal_length = not fixed
-        pipeline.ba_refine_principal_point = False
-        pipeline.ba_refine_extra_params = False
-        pipeline.mapper.abs_pose_refine_focal_length = not fixed
-        pipeline.mapper.abs_pose_refine_extra_params = False
-        pipeline.min_model_size = options.min_registered
-        pipeline.mapper.init_min_num_inliers = options.init_min_num_inliers
-        pipeline.mapper.abs_pose_min_num_inliers = options.abs_pose_min_num_inliers
-        max_error = options.error_threshold_px(max(max(s) for s in prepared.sizes))
-        pipeline.mapper.init_max_error = max_error
-        pipeline.mapper.abs_pose_max_error = 3.0 * max_error
-        pipeline.mapper.filter_max_reproj_error = max_error
-        pipeline.triangulation.merge_max_reproj_error = max_error
-        pipeline.triangulation.complete_max_reproj_error = max_error
-        pycolmap.set_random_seed(options.seed)
+        pipeline = _pipeline_options(options, fixed=cameras is not None,
+                                     max_error=options.error_threshold_px(max(max(s) for s in prepared.sizes)))
         t0 = time.monotonic()
         bar = tqdm(total=n, desc="SfM 3/3 mapping (registered)", unit="image", disable=not progress,
                    dynamic_ncols=True)
-        sparse = work / "sparse"
-        sparse.mkdir(exist_ok=True)
-        models = pycolmap.incremental_mapping(
-            database, prepared.image_dir, sparse, options=pipeline,
-            initial_image_pair_callback=lambda: bar.update(2), next_image_callback=lambda: bar.update(1),
-        )
+        models = _mapping_pass(database, prepared.image_dir, work / "sparse", pipeline,
+                               initial_image_pair_callback=lambda: bar.update(2),
+                               next_image_callback=lambda: bar.update(1))
         bar.close()
-        _quiet_colmap()
-        mapping_s = time.monotonic() - t0
         if not models:
             raise TooFewRegisteredError(
                 f"structure from motion found no model in {n} images (too few matches: images need overlap and "
                 "texture)")
         reconstruction = max(models.values(), key=lambda r: r.num_reg_images())
+        if options.min_registered <= reconstruction.num_reg_images() < n:
+            reconstruction = register_remaining(reconstruction, database, prepared.image_dir, work, pipeline)
+        _quiet_colmap()
+        mapping_s = time.monotonic() - t0
         result = _result(reconstruction, prepared.names, matching, {**prepared.timings, "mapping": mapping_s})
         if int(result.registered.sum()) < options.min_registered:
             raise TooFewRegisteredError(
@@ -140,6 +120,55 @@ def run_sfm(
             result.model_dir.mkdir(parents=True, exist_ok=True)
             reconstruction.write(result.model_dir)
         return result
+
+
+def _pipeline_options(options: SfmOptions, fixed: bool, max_error: float):
+    """pycolmap's incremental mapping options from ``options`` (``fixed``: the given intrinsics are held fixed;
+    ``max_error``: the reprojection threshold in pixels)."""
+    import pycolmap
+
+    pipeline = pycolmap.IncrementalPipelineOptions()
+    pipeline.num_threads = options.num_threads
+    pipeline.random_seed = options.seed
+    pipeline.extract_colors = True
+    pipeline.ba_refine_focal_length = not fixed
+    pipeline.ba_refine_principal_point = False
+    pipeline.ba_refine_extra_params = False
+    pipeline.mapper.abs_pose_refine_focal_length = not fixed
+    pipeline.mapper.abs_pose_refine_extra_params = False
+    pipeline.min_model_size = options.min_registered
+    pipeline.mapper.init_min_num_inliers = options.init_min_num_inliers
+    pipeline.mapper.abs_pose_min_num_inliers = options.abs_pose_min_num_inliers
+    pipeline.mapper.init_max_error = max_error
+    pipeline.mapper.abs_pose_max_error = 3.0 * max_error
+    pipeline.mapper.filter_max_reproj_error = max_error
+    pipeline.triangulation.merge_max_reproj_error = max_error
+    pipeline.triangulation.complete_max_reproj_error = max_error
+    return pipeline
+
+
+def _mapping_pass(database: Path, image_dir: Path, out: Path, pipeline, input_model: Path | None = None,
+                  **callbacks) -> dict:
+    """One run of COLMAP's incremental mapper into ``out`` (from ``input_model`` when given): its models."""
+    import pycolmap
+
+    out.mkdir(parents=True, exist_ok=True)
+    pycolmap.set_random_seed(pipeline.random_seed)
+    return pycolmap.incremental_mapping(database, image_dir, out, options=pipeline,
+                                        input_path=str(input_model) if input_model is not None else "", **callbacks)
+
+
+def register_remaining(reconstruction, database: Path, image_dir: Path, work: Path, pipeline):
+    """A second mapping pass that starts from ``reconstruction`` and tries again the images it left out: with
+    several threads the mapper's order of registration varies from run to run, and an image tried before its
+    neighbours were in the model can stay out (frame 0 of a 12-frame orbit, once in many runs). Returns the model
+    with more registered images (``reconstruction`` when the pass adds none)."""
+    start = work / "sparse_partial"
+    start.mkdir(parents=True, exist_ok=True)
+    reconstruction.write(start)
+    models = _mapping_pass(database, image_dir, work / "sparse_completed", pipeline, input_model=start)
+    best = max(models.values(), key=lambda r: r.num_reg_images(), default=None)
+    return best if best is not None and best.num_reg_images() > reconstruction.num_reg_images() else reconstruction
 
 
 def _result(reconstruction, names: list[str], matching: str, timings: dict[str, float]) -> SfmResult:

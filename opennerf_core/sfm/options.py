@@ -47,7 +47,8 @@ class SfmOptions:
     """Fewer registered frames than this is an error (:class:`TooFewRegisteredError`)."""
     num_threads: int = -1
     """Threads of extraction, matching and mapping (-1 = all cores). With several threads COLMAP's runs differ
-    (the mapper's order of registration, so sometimes which frames register); 1 repeats a run exactly with ``seed``."""
+    (the mapper's order of registration, so sometimes which frames register in the first pass: ``run_sfm`` then maps
+    again from the partial model); 1 repeats a run exactly with ``seed``."""
     seed: int = 0
     """Random seed of COLMAP's RANSAC and mapper (repeatable runs)."""
     extraction_chunk: int = 8

@@ -161,7 +161,9 @@ def proposal_samples(model: EmbeddingField, origins: Tensor, dirs: Tensor, occup
     w = render_weights(model.density(points).view(ts_p.shape), ts_p)  # [N, P]
     w = F.max_pool1d(w[:, None], 3, stride=1, padding=1)[:, 0]
     # Work in occupied distance (the ray with its gaps removed): an interval between two proposal samples on either
-    # side of a gap then holds no gap, and the floor is uniform over the occupied space.
+    # side of a gap then holds no gap, and the floor is uniform over the occupied space. (The weights above measure
+    # intervals in plain distance; weighting them in occupied distance, as the final pass does, was measured on the
+    # demo without depth, seed 0, 300 steps: AUPRC 81.7 -> 81.0, FPR95 15.1 -> 14.9, depth AbsRel 0.195 -> 0.241.)
     s_p = occupied_distance(occupancy, ts_p)  # [N, P]
     span = (edges[:, 1:] - edges[:, :-1]).mul(occ).sum(dim=1, keepdim=True).clamp_min(1e-12)
     s_edges = torch.cat([torch.zeros_like(span), 0.5 * (s_p[:, 1:] + s_p[:, :-1]), span], dim=1)  # [N, P + 1]

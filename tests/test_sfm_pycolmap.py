@@ -58,7 +58,13 @@ def test_a_second_mapping_pass_registers_the_images_the_first_left_out(frames, t
     # With every core the mapper's order varies and an image can stay out (frame 0 once did); run_sfm then maps
     # again from the partial model. Here the first pass is made to leave frame 0 out.
     from opennerf_core.sfm.features import extract_features, match_features, prepare_images
-    from opennerf_core.sfm.mapping import _mapping_pass, _pipeline_options, _result, register_remaining
+    from opennerf_core.sfm.mapping import (
+        _mapping_pass,
+        _pipeline_options,
+        _result,
+        largest_model,
+        register_remaining,
+    )
 
     options = SfmOptions(num_threads=1)
     prepared = prepare_images([f.rgb for f in frames], tmp_path, None)
@@ -67,8 +73,7 @@ def test_a_second_mapping_pass_registers_the_images_the_first_left_out(frames, t
     match_features(prepared, database, options, tmp_path, False)
     pipeline = _pipeline_options(options, fixed=True, max_error=options.error_threshold_px(200))
     pipeline.image_names = prepared.names[1:]
-    partial = max(_mapping_pass(database, prepared.image_dir, tmp_path / "first", pipeline).values(),
-                  key=lambda r: r.num_reg_images())
+    partial = largest_model(_mapping_pass(database, prepared.image_dir, tmp_path / "first", pipeline))
     assert partial.num_reg_images() == N_FRAMES - 1
     pipeline.image_names = []
     completed = register_remaining(partial, database, prepared.image_dir, tmp_path, pipeline)

@@ -105,7 +105,7 @@ def run_sfm(
             raise TooFewRegisteredError(
                 f"structure from motion found no model in {n} images (too few matches: images need overlap and "
                 "texture)")
-        reconstruction = max(models.values(), key=lambda r: r.num_reg_images())
+        reconstruction = largest_model(models)
         if options.min_registered <= reconstruction.num_reg_images() < n:
             reconstruction = register_remaining(reconstruction, database, prepared.image_dir, work, pipeline)
         _quiet_colmap()
@@ -147,6 +147,11 @@ def _pipeline_options(options: SfmOptions, fixed: bool, max_error: float):
     return pipeline
 
 
+def largest_model(models: dict):
+    """The model with the most registered images of a mapping pass's ``models`` (None when there is none)."""
+    return max(models.values(), key=lambda r: r.num_reg_images(), default=None)
+
+
 def _mapping_pass(database: Path, image_dir: Path, out: Path, pipeline, input_model: Path | None = None,
                   **callbacks) -> dict:
     """One run of COLMAP's incremental mapper into ``out`` (from ``input_model`` when given): its models."""
@@ -167,7 +172,7 @@ def register_remaining(reconstruction, database: Path, image_dir: Path, work: Pa
     start.mkdir(parents=True, exist_ok=True)
     reconstruction.write(start)
     models = _mapping_pass(database, image_dir, work / "sparse_completed", pipeline, input_model=start)
-    best = max(models.values(), key=lambda r: r.num_reg_images(), default=None)
+    best = largest_model(models)
     return best if best is not None and best.num_reg_images() > reconstruction.num_reg_images() else reconstruction
 
 

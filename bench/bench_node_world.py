@@ -11,8 +11,9 @@ back-projected from the renderer's depth and ids), target <= 10 cm within 2 minu
 
 ``memory``: the node's resident memory and map memory against the distance the camera has travelled, with
 ``max_map_memory_mb`` set low enough that the cap is reached; the map levels off at the cap while the robot drives
-on. Queries (a 256x192 relevancy image and cloud of the latest view) are timed through the engine's query path in
-the node's process while the bag plays; target p99 <= 100 ms.
+on. Queries (a 256x192 relevancy image and cloud of the latest view) are timed in the node's process while the
+bag plays, through the Query service's callback (its snapshot policy, the answer, the response's messages and the
+topics it publishes; not the DDS transport); target p99 <= 100 ms.
 """
 
 from __future__ import annotations
@@ -152,7 +153,9 @@ def run_memory(args) -> dict:
     samples, query_s, stop = [], [], threading.Event()
 
     def sample() -> None:
+        import msg_adapters
         from opennerf_core.geometry import scale_intrinsics
+        from opennerf_interfaces.srv import Query
 
         while not stop.is_set():
             store = node.engine.store
@@ -163,9 +166,16 @@ def run_memory(args) -> dict:
                 if node.engine.model is not None:
                     f = store.keyframes[-1].frame
                     K = scale_intrinsics(f.K, 256 / f.width, 192 / f.height)
+                    # The Query service's own callback: its snapshot policy (snapshot_max_age_steps), the answer,
+                    # the response's messages and the ~/ topics it publishes; only the DDS transport is left out.
+                    req = Query.Request(text="laptop", render_image=True,
+                                        camera=msg_adapters.intrinsics_to_camera_info(K, 256, 192),
+                                        view_pose=msg_adapters.matrix_to_pose(f.pose_c2w))
                     t = time.perf_counter()
-                    node.engine.query("laptop", view=(K, f.pose_c2w, 256, 192))
+                    response = node._on_query(req, Query.Response())
                     query_s.append(time.perf_counter() - t)
+                    if not response.success:
+                        raise SystemExit(f"bench: the node refused the query: {response.message}")
             stop.wait(1.0)
 
     th = threading.Thread(target=sample, daemon=True)
@@ -192,7 +202,7 @@ def run_memory(args) -> dict:
         print(f"{dist:10.1f} {rss:9.0f} {mb:8.0f} {pts:10d}")
     q = np.asarray(query_s) * 1e3
     if q.size:
-        print(f"query (latest view, 256x192 image + cloud) while driving: p50 {np.percentile(q, 50):.1f} ms, "
+        print(f"query service callback (latest view, 256x192 image + cloud) while driving: p50 {np.percentile(q, 50):.1f} ms, "
               f"p99 {np.percentile(q, 99):.1f} ms over {q.size} queries (target p99 <= 100 ms)")
     result = {"samples": samples, "query_ms": q.tolist(), "cap_mb": args.cap_mb,
               "evictions": node.engine.map.evictions[-5:], "path_m": float(travelled[-1])}

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 _CORNERS = torch.tensor([[dx, dy, dz] for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)])  # [8, 3]
@@ -264,6 +263,11 @@ class SparseBlockGrid(nn.Module):
         self.init = float(init)
         self.noise = float(noise)
         self.weight = nn.Parameter(self._fresh(blocks.capacity * self.n**3 + 1, channels))
+        self._gradient_sum: tuple[Tensor, Tensor] | None = None
+        """(sum [rows, C], touched [rows]) that a backward pass adds the corners' gradients into; zero between passes."""
+        self._handed: tuple[int, int] | None = None
+        """(data pointer, count) of the rows of the last gradient :meth:`row_gradient` made (see :meth:`_summed`)."""
+        self.weight.register_post_accumulate_grad_hook(self._summed)
         blocks.on_grow(self._grow)
         blocks.on_free(self._reset)
 
@@ -288,6 +292,7 @@ class SparseBlockGrid(nn.Module):
         new[: old.shape[0] - 1] = old[:-1]
         new[-1] = self.init
         self.weight.data = new  # the same Parameter: optimisers pad their state (LazyGridAdam)
+        self._gradient_sum = None  # made again at the new size by the next backward pass
 
     def slot_rows(self, slots: Tensor) -> Tensor:
         """[S] slots -> [S * n^3] their rows."""
@@ -334,13 +339,45 @@ class SparseBlockGrid(nn.Module):
 
     def forward(self, points: Tensor) -> tuple[Tensor, Tensor]:
         """[N, 3] world points -> ([N, C] trilinear values, [N] weight on allocated corners); unallocated corners read
-        the initial value."""
+        the initial value. The weight's gradient is row-sparse and coalesced (see :class:`_TrilinearRead`)."""
         rows, w, covered = self.corner_rows(points)
-        values = F.embedding(rows, self.weight, sparse=True)  # [N, 8, C]
-        out = (values * w[..., None]).sum(dim=1)
+        out = _TrilinearRead.apply(self.weight, rows, w, self)
         if self.init != 0.0:
             out = out + (1.0 - covered)[:, None] * self.init
         return out, covered
+
+    @torch.no_grad()
+    def row_gradient(self, rows: Tensor, w: Tensor, grad_out: Tensor) -> Tensor:
+        """The gradient of the weight for a read of ``rows`` [N, 8] with trilinear weights ``w`` [N, 8] whose output
+        got ``grad_out`` [N, C]: a coalesced sparse [rows, C] tensor of the touched rows, each summed once (in a
+        persistent sum). An embedding lookup's gradient instead lists all 8 N (row, [C] value) pairs, and the step
+        holds those of every layer from its backward pass to the next step's ``zero_grad``."""
+        weight = self.weight
+        acc = self._gradient_sum
+        if acc is None or acc[0].shape != weight.shape or acc[0].device != weight.device:
+            acc = (torch.zeros_like(weight), torch.zeros(weight.shape[0], dtype=torch.bool, device=weight.device))
+            self._gradient_sum = acc
+        total, flag = acc
+        flat = rows.reshape(-1)
+        total.index_add_(0, flat, (w[..., None] * grad_out.to(weight.dtype)[:, None, :]).reshape(flat.shape[0], -1))
+        flag[flat] = True
+        touched = torch.nonzero(flag, as_tuple=True)[0]
+        flag[touched] = False
+        values = total.index_select(0, touched)
+        total.index_fill_(0, touched, 0.0)
+        rows_of = touched[None]
+        self._handed = (rows_of.data_ptr(), int(touched.numel()))
+        return torch.sparse_coo_tensor(rows_of, values, weight.shape, is_coalesced=True, check_invariants=False)
+
+    def _summed(self, weight: Tensor) -> None:
+        """After autograd stored the weight's gradient: autograd keeps a gradient's rows and values but not its
+        coalesced flag; when the stored gradient is exactly the one :meth:`row_gradient` made (not a sum of several
+        reads), mark it coalesced again, so the optimiser takes its rows as they are instead of summing them again."""
+        handed, self._handed = self._handed, None
+        grad = weight.grad
+        if (handed is not None and grad is not None and grad.is_sparse and not grad.is_coalesced()
+                and (grad._indices().data_ptr(), grad._nnz()) == handed):
+            grad._coalesced_(True)
 
     @torch.no_grad()
     def set_nearest(self, points: Tensor, value: float) -> int:
@@ -356,6 +393,30 @@ class SparseBlockGrid(nn.Module):
 
     def bytes_per_block(self) -> int:
         return self.n**3 * self.channels * self.weight.element_size()
+
+
+class _TrilinearRead(torch.autograd.Function):
+    """``sum_k w[:, k] * weight[rows[:, k]]`` for rows [N, 8] and weights w [N, 8]; the backward pass hands the weight
+    a coalesced row gradient (:meth:`SparseBlockGrid.row_gradient`), the [N, 8, C] corner values exist only inside
+    the forward pass."""
+
+    @staticmethod
+    def forward(ctx, weight: Tensor, rows: Tensor, w: Tensor, grid: SparseBlockGrid) -> Tensor:  # noqa: ANN001
+        values = weight.index_select(0, rows.reshape(-1)).view(*rows.shape, weight.shape[1])  # [N, 8, C], freed here
+        out = (values * w[..., None].to(weight.dtype)).sum(dim=1)
+        ctx.save_for_backward(rows, w, weight)
+        ctx.grid = grid
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor):  # noqa: ANN001, ANN205 - autograd's signature
+        rows, w, weight = ctx.saved_tensors
+        grad_weight = ctx.grid.row_gradient(rows, w, grad_out) if ctx.needs_input_grad[0] else None
+        grad_w = None
+        if ctx.needs_input_grad[2]:
+            grad_w = torch.stack([(weight.index_select(0, rows[:, k]) * grad_out).sum(dim=1)
+                                  for k in range(rows.shape[1])], dim=1).to(w.dtype)
+        return grad_weight, None, grad_w, None
 
 
 __all__ = ["BlockMap", "SparseBlockGrid"]

@@ -174,7 +174,7 @@ class EmbeddingField(nn.Module):
         return self._aabb
 
     def block_bytes(self) -> int:
-        """Bytes of one block over every layer, with the optimiser's state (momentum and gradient buffer: x3)."""
+        """Bytes of one block over every layer, with the optimiser's momentum and the gradient sum (x3)."""
         return 3 * sum(g.bytes_per_block() for g in self.grids())
 
     def map_bytes(self) -> int:

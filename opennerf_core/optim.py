@@ -28,8 +28,12 @@ class LazyGridAdam(torch.optim.Optimizer):
             for p in group["params"]:
                 if p.grad is None:
                     continue
-                if p.grad.is_sparse:
-                    # Rows [V, C] read through VoxelGrid: the gradient lists (row, value) pairs with repeats.
+                if p.grad.is_sparse and p.grad.is_coalesced():
+                    # Rows [V, C] read through SparseBlockGrid: each touched row once, already summed.
+                    rows, g = p.grad._indices()[0], p.grad._values()
+                    self._update(p, p.data, rows, g, group, rows_first=True)
+                elif p.grad.is_sparse:
+                    # An embedding lookup's gradient lists (row, value) pairs with repeats.
                     # Summing them in a persistent buffer and flagging rows avoids coalesce()'s sort.
                     rows, g = self._sum_sparse(p)
                     self._update(p, p.data, rows, g, group, rows_first=True)

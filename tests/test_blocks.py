@@ -62,6 +62,49 @@ def test_unallocated_corners_read_the_initial_value_and_get_no_gradient():
     assert grid.weight.grad.coalesce().values().abs().sum() == 0
 
 
+def test_the_gradient_is_one_summed_row_each_and_matches_an_embedding_lookup():
+    """The read hands the weight a coalesced gradient (each touched row once, already summed), equal to that of a
+    plain embedding lookup with the same trilinear weights; a grid read twice in one graph still gets the sum of both
+    reads; in both cases the optimiser takes the same step as from the lookup's gradient."""
+    torch.manual_seed(3)
+    blocks = BlockMap(voxel=0.05, block_voxels=4)
+    blocks.allocate(torch.tensor([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 1]]))
+    grid = SparseBlockGrid(blocks, factor=1, channels=5, noise=0.1)
+    points = torch.rand(300, 3) * 2 * blocks.block_size
+    coef = torch.randn(300, 5)
+
+    def lookup(reads: int) -> torch.nn.Parameter:
+        """A copy of the weight with the gradient of ``reads`` embedding lookups (row, value) pairs with repeats."""
+        weight = torch.nn.Parameter(grid.weight.detach().clone())
+        rows, w, _ = grid.corner_rows(points)
+        out = (torch.nn.functional.embedding(rows, weight, sparse=True) * w[..., None]).sum(dim=1)
+        (out * coef * reads).sum().backward()
+        return weight
+
+    def lookup_gradient(reads: int) -> torch.Tensor:
+        return lookup(reads).grad.coalesce().to_dense()
+
+    (grid(points)[0] * coef).sum().backward()
+    grad = grid.weight.grad
+    assert grad.is_sparse and grad.is_coalesced()
+    assert grad._indices().unique().numel() == grad._nnz()
+    torch.testing.assert_close(grad.to_dense(), lookup_gradient(1))
+    single, before = lookup(1), grid.weight.detach().clone()
+    LazyGridAdam([grid.weight], lr=0.01).step()  # the summed rows, taken as they are
+    LazyGridAdam([single], lr=0.01).step()  # the lookup's pairs, summed by the optimiser
+    torch.testing.assert_close(grid.weight.detach(), single.detach())
+    grid.weight.data.copy_(before)
+
+    grid.weight.grad = None
+    ((grid(points)[0] + grid(points)[0]) * coef).sum().backward()
+    assert not grid.weight.grad.is_coalesced()  # two reads: the optimiser sums their rows itself
+    torch.testing.assert_close(grid.weight.grad.coalesce().to_dense(), lookup_gradient(2))
+    reference = lookup(2)
+    LazyGridAdam([grid.weight], lr=0.01).step()
+    LazyGridAdam([reference], lr=0.01).step()
+    torch.testing.assert_close(grid.weight.detach(), reference.detach())
+
+
 def test_growth_keeps_values_and_reuses_freed_blocks_with_fresh_state():
     blocks = BlockMap(0.1, block_voxels=2)
     grid = SparseBlockGrid(blocks, 1, 3, init=0.5)

@@ -62,9 +62,10 @@ def relevancy(embeddings: np.ndarray, text: np.ndarray) -> np.ndarray:
 def pairwise_relevancy(
     pos: np.ndarray, neg: np.ndarray, temperature: float = 10.0
 ) -> np.ndarray:
-    """LERF-style: pos [...] = e.t and neg [..., M] = e.n_m -> min_m softmax(T [pos, neg_m])[0]."""
-    diff = temperature * (neg - pos[..., None])
-    return np.min(1.0 / (1.0 + np.exp(diff)), axis=-1)
+    """LERF-style: pos [...] = e.t and neg [..., M] = e.n_m -> min_m softmax(T [pos, neg_m])[0]. The softmax falls as
+    neg_m rises, so the minimum is the one at the largest negative: one exponential per point, not M."""
+    diff = temperature * (np.max(neg, axis=-1) - pos)
+    return 1.0 / (1.0 + np.exp(diff))
 
 
 def choose_level(relevancies: Mapping[str, np.ndarray], min_pixels: float = 100,

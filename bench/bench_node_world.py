@@ -202,7 +202,8 @@ def run_memory(args) -> dict:
         print(f"{dist:10.1f} {rss:9.0f} {mb:8.0f} {pts:10d}")
     q = np.asarray(query_s) * 1e3
     if q.size:
-        print(f"query service callback (latest view, 256x192 image + cloud) while driving: p50 {np.percentile(q, 50):.1f} ms, "
+        print(f"query service callback (latest view, 256x192 image + cloud) while driving: "
+              f"p50 {np.percentile(q, 50):.1f} ms, "
               f"p99 {np.percentile(q, 99):.1f} ms over {q.size} queries (target p99 <= 100 ms)")
     result = {"samples": samples, "query_ms": q.tolist(), "cap_mb": args.cap_mb,
               "evictions": node.engine.map.evictions[-5:], "path_m": float(travelled[-1])}

@@ -110,9 +110,9 @@ class BlockMap:
         rel = blocks - self.lo.to(blocks.device)
         ok = ((rel >= 0) & (rel < torch.tensor(dims, device=blocks.device) - 1)).all(dim=-1)  # +1 stays inside
         flat = (torch.where(ok[:, None], rel, torch.zeros_like(rel)) * strides).sum(dim=1)  # [N]
-        step = at_edge.long() * strides  # [N, 3]
-        corners = _CORNERS.to(blocks.device)  # [8, 3]
-        flat8 = flat[:, None] + (corners[None] * step[:, None, :]).sum(dim=-1)  # [N, 8]
+        # The 8 possible at_edge patterns: each corner's offset into the index, looked up once per point.
+        steps = _corner_table(strides)  # [8 patterns, 8 corners]
+        flat8 = flat[:, None] + steps[edge_pattern(at_edge)]  # [N, 8]
         slots = self.index.view(-1).to(blocks.device)[flat8].long()
         return torch.where(ok[:, None], slots, torch.full_like(slots, -1))
 
@@ -264,7 +264,7 @@ class SparseBlockGrid(nn.Module):
         self.noise = float(noise)
         self.weight = nn.Parameter(self._fresh(blocks.capacity * self.n**3 + 1, channels))
         self._gradient_sum: tuple[Tensor, Tensor] | None = None
-        """(sum [rows, C], touched [rows]) that a backward pass adds the corners' gradients into; zero between passes."""
+        """(sum [rows, C], touched [rows]): a backward pass adds the corners' gradients there; zero between passes."""
         self._handed: tuple[int, int] | None = None
         """(data pointer, count) of the rows of the last gradient :meth:`row_gradient` made (see :meth:`_summed`)."""
         self.weight.register_post_accumulate_grad_hook(self._summed)
@@ -325,15 +325,16 @@ class SparseBlockGrid(nn.Module):
         base = base.long()
         bblk = torch.div(base, n, rounding_mode="floor")  # [N, 3] block of the lower corner
         bloc = base - bblk * n  # [N, 3] its place in the block
-        slots = self.blocks.corner_slots(bblk, bloc == n - 1)  # [N, 8]
+        at_edge = bloc == n - 1  # [N, 3] the upper corner lies in the next block along that axis
+        slots = self.blocks.corner_slots(bblk, at_edge)  # [N, 8]
         valid = slots >= 0
-        corners = _CORNERS.to(points.device)
-        local = bloc[:, None, :] + corners[None]  # [N, 8, 3]
-        local = torch.where(local == n, torch.zeros_like(local), local)
-        rows = slots * n**3 + local[..., 0] + n * (local[..., 1] + n * local[..., 2])
-        null = self.weight.shape[0] - 1
-        rows = torch.where(valid, rows, torch.full_like(rows, null))
-        w = torch.where(corners[None].bool(), frac[:, None, :], 1.0 - frac[:, None, :]).prod(dim=-1)  # [N, 8]
+        # A corner's place in its block: the lower corner's plus the corner's step, wrapped to 0 in the next block.
+        strides = torch.tensor([1, n, n * n], device=points.device)
+        local = (bloc * strides).sum(dim=1, keepdim=True) + _corner_table(strides, wrap=n)[edge_pattern(at_edge)]
+        rows = torch.where(valid, slots * n**3 + local, torch.full_like(slots, self.weight.shape[0] - 1))
+        # Trilinear weights, corner order x fastest: w[dz, dy, dx] = wz[dz] wy[dy] wx[dx].
+        wx, wy, wz = (torch.stack([1.0 - frac[:, a], frac[:, a]], dim=1) for a in range(3))  # [N, 2] each
+        w = (wz[:, :, None, None] * wy[:, None, :, None] * wx[:, None, None, :]).reshape(-1, 8)
         w = w * valid.to(w.dtype)
         return rows, w, w.sum(dim=1)
 
@@ -393,6 +394,23 @@ class SparseBlockGrid(nn.Module):
 
     def bytes_per_block(self) -> int:
         return self.n**3 * self.channels * self.weight.element_size()
+
+
+def edge_pattern(at_edge: Tensor) -> Tensor:
+    """[N, 3] bool (per axis: the voxel's upper corner is in the next block) -> [N] pattern 0..7 (x + 2 y + 4 z)."""
+    a = at_edge.long()
+    return a[:, 0] + 2 * a[:, 1] + 4 * a[:, 2]
+
+
+def _corner_table(strides: Tensor, wrap: int = 0) -> Tensor:
+    """[8 patterns, 8 corners] int64 offsets for each at_edge pattern (:func:`edge_pattern`) and corner (x fastest):
+    without ``wrap``, the corner's step in an index of ``strides`` [3] (it moves only along the axes where the
+    corner lies in the next block); with ``wrap`` (a block's corners per edge), the step within the block, where an
+    axis at the block's edge goes back to the block's start (+1 - wrap) instead of on."""
+    corners = _CORNERS.to(strides.device)[None]  # [1, 8, 3]
+    patterns = torch.stack([(torch.arange(8, device=strides.device) >> a) & 1 for a in range(3)], dim=1)[:, None]
+    factor = 1 - wrap * patterns if wrap else patterns  # [8, 1, 3]
+    return (corners * strides * factor).sum(dim=-1)
 
 
 class _TrilinearRead(torch.autograd.Function):

@@ -112,7 +112,7 @@ class BlockMap:
         flat = (torch.where(ok[:, None], rel, torch.zeros_like(rel)) * strides).sum(dim=1)  # [N]
         # The 8 possible at_edge patterns: each corner's offset into the index, looked up once per point.
         steps = _corner_table(strides)  # [8 patterns, 8 corners]
-        flat8 = flat[:, None] + steps[edge_pattern(at_edge)]  # [N, 8]
+        flat8 = flat[:, None] + steps[_edge_pattern(at_edge)]  # [N, 8]
         slots = self.index.view(-1).to(blocks.device)[flat8].long()
         return torch.where(ok[:, None], slots, torch.full_like(slots, -1))
 
@@ -330,7 +330,7 @@ class SparseBlockGrid(nn.Module):
         valid = slots >= 0
         # A corner's place in its block: the lower corner's plus the corner's step, wrapped to 0 in the next block.
         strides = torch.tensor([1, n, n * n], device=points.device)
-        local = (bloc * strides).sum(dim=1, keepdim=True) + _corner_table(strides, wrap=n)[edge_pattern(at_edge)]
+        local = (bloc * strides).sum(dim=1, keepdim=True) + _corner_table(strides, wrap=n)[_edge_pattern(at_edge)]
         rows = torch.where(valid, slots * n**3 + local, torch.full_like(slots, self.weight.shape[0] - 1))
         # Trilinear weights, corner order x fastest: w[dz, dy, dx] = wz[dz] wy[dy] wx[dx].
         wx, wy, wz = (torch.stack([1.0 - frac[:, a], frac[:, a]], dim=1) for a in range(3))  # [N, 2] each
@@ -396,14 +396,14 @@ class SparseBlockGrid(nn.Module):
         return self.n**3 * self.channels * self.weight.element_size()
 
 
-def edge_pattern(at_edge: Tensor) -> Tensor:
+def _edge_pattern(at_edge: Tensor) -> Tensor:
     """[N, 3] bool (per axis: the voxel's upper corner is in the next block) -> [N] pattern 0..7 (x + 2 y + 4 z)."""
     a = at_edge.long()
     return a[:, 0] + 2 * a[:, 1] + 4 * a[:, 2]
 
 
 def _corner_table(strides: Tensor, wrap: int = 0) -> Tensor:
-    """[8 patterns, 8 corners] int64 offsets for each at_edge pattern (:func:`edge_pattern`) and corner (x fastest):
+    """[8 patterns, 8 corners] int64 offsets for each at_edge pattern (:func:`_edge_pattern`) and corner (x fastest):
     without ``wrap``, the corner's step in an index of ``strides`` [3] (it moves only along the axes where the
     corner lies in the next block); with ``wrap`` (a block's corners per edge), the step within the block, where an
     axis at the block's edge goes back to the block's start (+1 - wrap) instead of on."""

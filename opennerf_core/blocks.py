@@ -14,6 +14,8 @@ unallocated block reads the layer's initial value and gets no gradient.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 from torch import Tensor, nn
@@ -98,10 +100,11 @@ class BlockMap:
         slots = self.index.view(-1).to(blocks.device)[flat].long()
         return torch.where(ok, slots, torch.full_like(slots, -1))
 
-    def corner_slots(self, blocks: Tensor, at_edge: Tensor) -> Tensor:
+    def corner_slots(self, blocks: Tensor, pattern: Tensor) -> Tensor:
         """Slots of the blocks that hold the 8 corners of a voxel: ``blocks`` [N, 3] is the block of the lower
-        corner and ``at_edge`` [N, 3] says, per axis, whether the upper corner is in the next block. Returns
-        [N, 8] slots (corner order x fastest), -1 where not allocated. One bounds check and one gather per corner."""
+        corner and ``pattern`` [N] (:func:`_edge_pattern`) says along which axes the upper corner is in the next
+        block. Returns [N, 8] slots (corner order x fastest), -1 where not allocated. One bounds check and one
+        gather per corner."""
         n = blocks.shape[0]
         if self.index.numel() == 0:
             return torch.full((n, 8), -1, dtype=torch.int64, device=blocks.device)
@@ -110,9 +113,8 @@ class BlockMap:
         rel = blocks - self.lo.to(blocks.device)
         ok = ((rel >= 0) & (rel < torch.tensor(dims, device=blocks.device) - 1)).all(dim=-1)  # +1 stays inside
         flat = (torch.where(ok[:, None], rel, torch.zeros_like(rel)) * strides).sum(dim=1)  # [N]
-        # The 8 possible at_edge patterns: each corner's offset into the index, looked up once per point.
-        steps = _corner_table(strides)  # [8 patterns, 8 corners]
-        flat8 = flat[:, None] + steps[_edge_pattern(at_edge)]  # [N, 8]
+        # The 8 possible edge patterns: each corner's offset into the index, looked up once per point.
+        flat8 = flat[:, None] + _corner_table(tuple(strides.tolist()), 0, blocks.device)[pattern]  # [N, 8]
         slots = self.index.view(-1).to(blocks.device)[flat8].long()
         return torch.where(ok[:, None], slots, torch.full_like(slots, -1))
 
@@ -325,12 +327,12 @@ class SparseBlockGrid(nn.Module):
         base = base.long()
         bblk = torch.div(base, n, rounding_mode="floor")  # [N, 3] block of the lower corner
         bloc = base - bblk * n  # [N, 3] its place in the block
-        at_edge = bloc == n - 1  # [N, 3] the upper corner lies in the next block along that axis
-        slots = self.blocks.corner_slots(bblk, at_edge)  # [N, 8]
+        pattern = _edge_pattern(bloc == n - 1)  # [N]: along which axes the upper corner lies in the next block
+        slots = self.blocks.corner_slots(bblk, pattern)  # [N, 8]
         valid = slots >= 0
         # A corner's place in its block: the lower corner's plus the corner's step, wrapped to 0 in the next block.
-        strides = torch.tensor([1, n, n * n], device=points.device)
-        local = (bloc * strides).sum(dim=1, keepdim=True) + _corner_table(strides, wrap=n)[_edge_pattern(at_edge)]
+        lower = bloc[:, 0] + n * (bloc[:, 1] + n * bloc[:, 2])
+        local = lower[:, None] + _corner_table((1, n, n * n), n, points.device)[pattern]  # [N, 8]
         rows = torch.where(valid, slots * n**3 + local, torch.full_like(slots, self.weight.shape[0] - 1))
         # Trilinear weights, corner order x fastest: w[dz, dy, dx] = wz[dz] wy[dy] wx[dx].
         wx, wy, wz = (torch.stack([1.0 - frac[:, a], frac[:, a]], dim=1) for a in range(3))  # [N, 2] each
@@ -402,15 +404,17 @@ def _edge_pattern(at_edge: Tensor) -> Tensor:
     return a[:, 0] + 2 * a[:, 1] + 4 * a[:, 2]
 
 
-def _corner_table(strides: Tensor, wrap: int = 0) -> Tensor:
-    """[8 patterns, 8 corners] int64 offsets for each at_edge pattern (:func:`_edge_pattern`) and corner (x fastest):
-    without ``wrap``, the corner's step in an index of ``strides`` [3] (it moves only along the axes where the
+@functools.lru_cache(maxsize=64)
+def _corner_table(strides: tuple[int, int, int], wrap: int, device: torch.device) -> Tensor:
+    """[8 patterns, 8 corners] int64 offsets for each edge pattern (:func:`_edge_pattern`) and corner (x fastest):
+    without ``wrap`` (0), the corner's step in an index of ``strides`` (it moves only along the axes where the
     corner lies in the next block); with ``wrap`` (a block's corners per edge), the step within the block, where an
-    axis at the block's edge goes back to the block's start (+1 - wrap) instead of on."""
-    corners = _CORNERS.to(strides.device)[None]  # [1, 8, 3]
-    patterns = torch.stack([(torch.arange(8, device=strides.device) >> a) & 1 for a in range(3)], dim=1)[:, None]
-    factor = 1 - wrap * patterns if wrap else patterns  # [8, 1, 3]
-    return (corners * strides * factor).sum(dim=-1)
+    axis at the block's edge goes back to the block's start (+1 - wrap) instead of on. Cached: a few shapes serve
+    every read."""
+    corners = _CORNERS[None]  # [1, 8, 3]
+    patterns = torch.stack([(torch.arange(8) >> a) & 1 for a in range(3)], dim=1)[:, None]  # [8, 1, 3]
+    factor = 1 - wrap * patterns if wrap else patterns
+    return (corners * torch.tensor(strides) * factor).sum(dim=-1).to(device)
 
 
 class _TrilinearRead(torch.autograd.Function):

@@ -105,6 +105,19 @@ def test_the_gradient_is_one_summed_row_each_and_matches_an_embedding_lookup():
     torch.testing.assert_close(grid.weight.detach(), reference.detach())
 
 
+def test_a_read_differentiates_its_trilinear_weights_too():
+    """Where the weights themselves need a gradient (points that require one), the read's own backward pass gives
+    it, checked against finite differences."""
+    from opennerf_core.blocks import _TrilinearRead
+
+    blocks = BlockMap(voxel=0.5, block_voxels=2)
+    blocks.allocate(torch.tensor([[0, 0, 0], [1, 0, 0]]))
+    grid = SparseBlockGrid(blocks, factor=1, channels=3, noise=0.5).double()
+    rows, w, _ = grid.corner_rows(torch.rand(6, 3, dtype=torch.float64) * 0.9)
+    w = w.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda x: _TrilinearRead.apply(grid.weight.detach(), rows, x, grid), (w,))
+
+
 def test_growth_keeps_values_and_reuses_freed_blocks_with_fresh_state():
     blocks = BlockMap(0.1, block_voxels=2)
     grid = SparseBlockGrid(blocks, 1, 3, init=0.5)

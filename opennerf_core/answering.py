@@ -89,14 +89,28 @@ class Snapshot:
 
     def negative_relevancies(self, negatives: tuple[str, ...], level: str,
                              embed: Callable[[str], np.ndarray]) -> np.ndarray:
-        """[P, M] relevancy of each point with each negative phrase at ``level``, computed once per snapshot (a
-        race between two queries computes it twice, with the same result)."""
+        """[P, 1] the largest relevancy of each point with a negative phrase at ``level`` (all that
+        :func:`~opennerf_core.query.pairwise_relevancy` reads of them), computed once per snapshot (a race between
+        two queries computes it twice, with the same result)."""
         key = (level, negatives)
         rel = self._memo.get(key)
         if rel is None:
-            rel = np.stack([self.point_relevancy(embed(n), level) for n in negatives], axis=-1)
+            rel = np.max([self.point_relevancy(embed(n), level) for n in negatives], axis=0)[:, None]
             self._memo[key] = rel
         return rel
+
+    def prepare(self, embed: Callable[[str], np.ndarray], levels: tuple[str, ...], voxel: float,
+                splats: SplatCache | None = None, negatives: tuple[str, ...] = DEFAULT_NEGATIVES) -> None:
+        """Compute ahead what every default query of this snapshot reads: the negatives' relevancies at each of
+        ``levels``, the points' pixels and the splat index of the latest keyframe's view. The engine's training
+        thread does it when it takes a snapshot, so that the first queries on it do not (on a CPU they took
+        several times as long as the next ones)."""
+        for level in levels:
+            self.negative_relevancies(tuple(negatives), level, embed)
+        self.point_pixels(voxel)
+        if splats is not None and self.latest_view is not None:
+            K, c2w, w, h = self.latest_view[:4]
+            splats.index(self, K, c2w, int(w), int(h))
 
     def point_pixels(self, voxel: float) -> np.ndarray | None:
         """[P] pixels each point covers in the latest keyframe (:func:`~opennerf_core.query.point_pixels`), computed

@@ -19,6 +19,7 @@ import functools
 import numpy as np
 import torch
 from torch import Tensor, nn
+from torch.nn import functional as F
 
 _CORNERS = torch.tensor([[dx, dy, dz] for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)])  # [8, 3]
 
@@ -301,6 +302,10 @@ class SparseBlockGrid(nn.Module):
         per = self.n**3
         return (slots[:, None] * per + torch.arange(per)[None, :]).reshape(-1).to(self.weight.device)
 
+    CORNER_VALUES_BYTES = 8 << 20
+    """Up to this size the backward pass adds the [N, 8, C] corner gradients at once (faster for a few channels);
+    above it, corner by corner, so that a step's reads make no temporaries of ~100 MB."""
+
     RESET_ROWS = 1 << 16
     """Rows re-initialised at a time when blocks are freed: an eviction of a third of a 1 GB map would otherwise
     build the fresh values of all its rows at once, a transient of a few hundred MB on top of the map."""
@@ -361,8 +366,13 @@ class SparseBlockGrid(nn.Module):
             acc = (torch.zeros_like(weight), torch.zeros(weight.shape[0], dtype=torch.bool, device=weight.device))
             self._gradient_sum = acc
         total, flag = acc
+        grad_out, w = grad_out.to(weight.dtype), w.to(weight.dtype)
         flat = rows.reshape(-1)
-        total.index_add_(0, flat, (w[..., None] * grad_out.to(weight.dtype)[:, None, :]).reshape(flat.shape[0], -1))
+        if flat.numel() * weight.shape[1] * weight.element_size() <= self.CORNER_VALUES_BYTES:
+            total.index_add_(0, flat, (w[..., None] * grad_out[:, None, :]).reshape(flat.shape[0], -1))
+        else:  # corner by corner: [N, C] at a time
+            for k in range(rows.shape[1]):
+                total.index_add_(0, rows[:, k], grad_out * w[:, k : k + 1])
         flag[flat] = True
         touched = torch.nonzero(flag, as_tuple=True)[0]
         flag[touched] = False
@@ -419,13 +429,13 @@ def _corner_table(strides: tuple[int, int, int], wrap: int, device: torch.device
 
 class _TrilinearRead(torch.autograd.Function):
     """``sum_k w[:, k] * weight[rows[:, k]]`` for rows [N, 8] and weights w [N, 8]; the backward pass hands the weight
-    a coalesced row gradient (:meth:`SparseBlockGrid.row_gradient`), the [N, 8, C] corner values exist only inside
-    the forward pass."""
+    a coalesced row gradient (:meth:`SparseBlockGrid.row_gradient`). Neither pass makes the [N, 8, C] corner values."""
 
     @staticmethod
     def forward(ctx, weight: Tensor, rows: Tensor, w: Tensor, grid: SparseBlockGrid) -> Tensor:  # noqa: ANN001
-        values = weight.index_select(0, rows.reshape(-1)).view(*rows.shape, weight.shape[1])  # [N, 8, C], freed here
-        out = (values * w[..., None].to(weight.dtype)).sum(dim=1)
+        # A bag of 8 rows per point summed with the trilinear weights: never the [N, 8, C] corner values (for a step's
+        # samples those were ~100 MB per layer, made and freed on every read).
+        out = F.embedding_bag(rows, weight, per_sample_weights=w.to(weight.dtype), mode="sum")
         ctx.save_for_backward(rows, w, weight)
         ctx.grid = grid
         return out

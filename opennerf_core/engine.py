@@ -17,7 +17,6 @@ import dataclasses
 import logging
 import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable
 from contextlib import contextmanager
 
@@ -41,15 +40,13 @@ from opennerf_core.geometry import (
 )
 from opennerf_core.imaging import resize_frame as resize_frame  # moved there; evaluation and tests import it here
 from opennerf_core.knowledge import KeyframeKnowledge, KnowledgeBase, prepare_keyframe
-from opennerf_core.query import (
-    choose_level,
-)
-from opennerf_core.rendering import SamplingConfig, estimate_surface, render_rays
+from opennerf_core.query import choose_level
+from opennerf_core.rendering import estimate_surface, render_rays
 from opennerf_core.scene_map import SceneMap
 from opennerf_core.surface import SurfaceCloud
+from opennerf_core.text_embeddings import TextEmbeddings
 from opennerf_core.training import Keyframe, RayStore, Trainer, sampling_for
 from opennerf_core.types import Frame, SceneLabels
-from opennerf_core.vocabulary import FOUND_VOCABULARY
 
 log = logging.getLogger("opennerf_core.engine")
 
@@ -70,12 +67,8 @@ class Engine:
         """Guards the field, the training set and the cloud. Take it with :meth:`locked` (ahead of training)."""
         self._waiting = 0  # threads other than training waiting for the lock
         self._waiting_guard = threading.Lock()
-        self._text_cache: OrderedDict[str, np.ndarray] = OrderedDict()  # bounded LRU, see text_embedding
-        self._text_cache_size = 1024
-        self._text_lock = threading.Lock()  # guards the cache; queries run in parallel
-        self._encode_lock = threading.Lock()  # one encoder call at a time (encoders need not be thread-safe)
+        self.texts = TextEmbeddings(lambda: self.backend.text_encoder)
         self._snapshot: Snapshot | None = None
-        self._vocab: np.ndarray | None = None
         self._triangulated: set[int] = set()  # frame indices of keyframes that got sparse depth
         self.triangulated_points = 0
         self._splats = SplatCache()
@@ -199,10 +192,6 @@ class Engine:
                 self.trainer = Trainer(self.model, self.kb, self.store, self.config.trainer, seed=self.config.seed)
             return self.model
 
-    def sampling(self) -> SamplingConfig:
-        """Where the field's samples go (:func:`~opennerf_core.training.sampling_for`)."""
-        return sampling_for(self.ensure_field(), self.config.trainer)
-
     def _sparse_points(self, position: int) -> np.ndarray | None:
         """World points of a keyframe's sparse (triangulated) depth targets, None when it has none."""
         kf = self.store.keyframes[position]
@@ -235,17 +224,21 @@ class Engine:
 
     def train_step(self) -> dict[str, float]:
         """One optimisation step; every ``snapshot_every`` steps the training thread also refreshes the query
-        snapshot, so queries find a recent one without waiting."""
+        snapshot and prepares it (:meth:`Snapshot.prepare`), so queries find a recent one without waiting."""
         self.ensure_field()
         deadline = time.monotonic() + 1.0
         while self._waiting and time.monotonic() < deadline:  # others first (see locked)
             time.sleep(0.0005)
+        snap = None
         with self.lock:
             losses = self.trainer.step()
             if self._without_depth and self.trainer.step_count >= self.config.rendered_cloud_after_steps:
                 self._add_rendered_depth(self._without_depth.pop(0))
             if self.config.snapshot_every > 0 and self.trainer.step_count % self.config.snapshot_every == 0:
-                self._take_snapshot()
+                snap = self._take_snapshot()
+        if snap is not None:  # outside the lock: what the first queries on it would compute
+            levels = tuple(lv for lv in AUTO_LEVELS if lv in self.config.field.levels)
+            snap.prepare(self.text_embedding, levels, self.cloud_voxel(), self._splats)
         return losses
 
     @torch.no_grad()
@@ -352,44 +345,11 @@ class Engine:
                 bar.close()
         return losses
 
-    # --- text ---
+    # --- text (opennerf_core.text_embeddings) ---
     def text_embedding(self, text: str) -> np.ndarray:
-        """[D] float32 embedding of ``text`` from the text encoder, cached in a bounded LRU (the 1024 most recently
-        asked texts). Thread-safe: parallel queries share the cache, and the encoder runs for one text at a time."""
-        with self._text_lock:
-            hit = self._text_cache.get(text)
-            if hit is not None:
-                self._text_cache.move_to_end(text)
-                return hit
-        with self._encode_lock:
-            with self._text_lock:
-                hit = self._text_cache.get(text)  # encoded by another thread while this one waited
-            if hit is None:
-                hit = np.asarray(self.backend.text_encoder.encode_text([text])[0], dtype=np.float32)
-        with self._text_lock:
-            self._text_cache[text] = hit
-            self._text_cache.move_to_end(text)
-            while len(self._text_cache) > self._text_cache_size:
-                self._text_cache.popitem(last=False)
-        return hit
-
-    def _vocabulary(self, text: str) -> tuple[np.ndarray, np.ndarray]:
-        """The found vocabulary's embeddings [V, D] (computed once) and which names stand for ``text`` itself [V]:
-        the name equal to it and its synonym, the vocabulary name nearest to it when it is also that name's nearest
-        text ("doughnut" and "donut": a query must not lose to its own synonym). Both tests are ranks, so they
-        hold in any embedding space."""
-        if self._vocab is None:
-            self._vocab = np.stack([self.text_embedding(n) for n in FOUND_VOCABULARY])
-            sims = self._vocab @ self._vocab.T
-            np.fill_diagonal(sims, -np.inf)
-            self._vocab_nearest = sims.max(axis=1)  # [V] each name's similarity to its nearest other name
-        key = text.strip().lower()
-        same = np.array([n == key for n in FOUND_VOCABULARY])
-        to_query = self._vocab @ self.text_embedding(text)
-        j = int(np.argmax(np.where(same, -np.inf, to_query)))
-        if to_query[j] > self._vocab_nearest[j]:
-            same[j] = True
-        return self._vocab, same
+        """[D] float32 embedding of ``text`` from the text encoder, through the engine's bounded LRU
+        (:class:`~opennerf_core.text_embeddings.TextEmbeddings`, shared by parallel queries)."""
+        return self.texts.embed(text)
 
     # --- rendering whole views (offline evaluation; on a CPU this is seconds per view) ---
     @torch.no_grad()
@@ -475,12 +435,13 @@ class Engine:
     def _take_snapshot(self) -> Snapshot:
         model = self.ensure_field()
         points, colors = self.cloud.arrays()
+        # Filled in place: a list of pieces and their concatenation would hold the features twice (with the
+        # previous snapshot, which queries may still read, three times) while the new snapshot is made.
+        features = np.empty((len(points), model.config.embed_channels), np.float32)
         with torch.no_grad():
-            feats = []
-            pts_t = torch.from_numpy(points.astype(np.float32)).to(self.device)
+            pts_t = torch.from_numpy(points)
             for s in range(0, len(points), 65536):
-                feats.append(model.embedding_features(pts_t[s : s + 65536]).cpu())
-            features = torch.cat(feats).numpy() if feats else np.zeros((0, model.config.embed_channels))
+                features[s : s + 65536] = model.embedding_features(pts_t[s : s + 65536].to(self.device)).cpu().numpy()
         objects = (self.kb.dense_table("object", model.embedding_dim)
                    if "object" in self.kb.config.levels and self.kb.num_rows("object") else None)
         snap = Snapshot(self.step_count, points, colors, features, self.heads(), self._latest_view,
@@ -513,7 +474,7 @@ class Engine:
         if level not in ("auto", *levels):
             raise ValueError(f"query level {level!r}: expected one of auto, {', '.join(levels)}")
         snap = snapshot or self.snapshot()
-        return answer_query(snap, text, self.text_embedding, self._vocabulary, self.config.query, levels,
+        return answer_query(snap, text, self.text_embedding, self.texts.vocabulary, self.config.query, levels,
                             self.cloud_voxel(), self._splats, level=level, threshold=threshold, negatives=negatives,
                             max_points=max_points, view=view, render_image=render_image)
 

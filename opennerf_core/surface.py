@@ -10,15 +10,23 @@ import numpy as np
 _KEY_BITS = 21  # per axis: voxel indices in [-2^20, 2^20) pack into one int64
 
 
+def _packed(keys: np.ndarray) -> np.ndarray | None:
+    """[N, 3] int64 voxel indices -> [N] int64 (21 bits per axis; the order of the packed values is the
+    lexicographic order of the indices), or None when an index is outside [-2^20, 2^20)."""
+    half = 1 << (_KEY_BITS - 1)
+    if keys.size and (keys.min() < -half or keys.max() >= half):
+        return None
+    k = keys + half
+    return (k[:, 0] << (2 * _KEY_BITS)) | (k[:, 1] << _KEY_BITS) | k[:, 2]
+
+
 def voxel_groups(keys: np.ndarray) -> np.ndarray:
     """[N, 3] int64 voxel indices -> [N] group of each (0..G-1, groups ordered as the indices sort).
 
     Indices that fit 21 bits per axis are packed into one int64 and grouped by a 1-D unique (17x faster than
     ``np.unique(axis=0)``, which this falls back to for a scene over a million voxels across)."""
-    half = 1 << (_KEY_BITS - 1)
-    if keys.size and keys.min() >= -half and keys.max() < half:
-        k = keys + half
-        packed = (k[:, 0] << (2 * _KEY_BITS)) | (k[:, 1] << _KEY_BITS) | k[:, 2]
+    packed = _packed(keys)
+    if packed is not None:
         return np.unique(packed, return_inverse=True)[1].reshape(-1)
     return np.unique(keys, axis=0, return_inverse=True)[1].reshape(-1)
 
@@ -30,6 +38,9 @@ class SurfaceCloud:
         self._points = np.zeros((0, 3), dtype=np.float64)
         self._colors = np.zeros((0, 3), dtype=np.float64)
         self._counts = np.zeros(0, dtype=np.int64)
+        self._keys: np.ndarray | None = np.zeros(0, dtype=np.int64)
+        """Each point's packed voxel index, ascending (points are kept in that order); None when unknown (after
+        ``set``, or for a cloud beyond the packed range), and the next ``add`` regroups the whole cloud."""
         self._voxel: float | None = None
         self._lock = threading.Lock()
         self.version = 0
@@ -39,30 +50,75 @@ class SurfaceCloud:
         return int(self._points.shape[0])
 
     def add(self, points: np.ndarray, colors: np.ndarray, voxel: float) -> None:
-        """Merge new points [N, 3] with colours [N, 3] (uint8) into the cloud at voxel size ``voxel``."""
+        """Merge new points [N, 3] with colours [N, 3] (uint8) into the cloud at voxel size ``voxel``.
+
+        Costs O(N log P) for a cloud of P points plus one copy of it where new voxels are inserted: the new points
+        are grouped among themselves and found in the cloud's sorted voxel keys (regrouping the whole cloud on
+        every keyframe made ~300 bytes of temporaries per cloud point each time)."""
         if points.shape[0] == 0:
             return
         with self._lock:
             self.version += 1
             if self._voxel is None:
                 self._voxel = float(voxel)
-            pts = np.concatenate([self._points, points.astype(np.float64)])
-            cols = np.concatenate([self._colors, colors.astype(np.float64)])
-            w = np.concatenate([self._counts, np.ones(points.shape[0], dtype=np.int64)])
-            inverse = voxel_groups(np.floor(pts / self._voxel).astype(np.int64))
-            m = int(inverse.max()) + 1
-            counts = np.bincount(inverse, weights=w, minlength=m)
-            sp = np.stack([np.bincount(inverse, weights=pts[:, i] * w, minlength=m) for i in range(3)], 1)
-            sc = np.stack([np.bincount(inverse, weights=cols[:, i] * w, minlength=m) for i in range(3)], 1)
-            self._points = sp / counts[:, None]
-            self._colors = sc / counts[:, None]
-            self._counts = counts.astype(np.int64)
+            pts = np.asarray(points, np.float64)
+            keys = _packed(np.floor(pts / self._voxel).astype(np.int64))
+            if keys is None or self._keys is None:
+                self._regroup(pts, np.asarray(colors, np.float64))
+                return
+            uk, inverse = np.unique(keys, return_inverse=True)
+            inverse = inverse.reshape(-1)
+            n = np.bincount(inverse, minlength=uk.size).astype(np.float64)
+            sp = np.stack([np.bincount(inverse, weights=pts[:, i], minlength=uk.size) for i in range(3)], 1)
+            sc = np.stack([np.bincount(inverse, weights=colors[:, i].astype(np.float64), minlength=uk.size)
+                           for i in range(3)], 1)
+            pos = np.searchsorted(self._keys, uk)
+            old = pos < self._keys.size
+            old[old] = self._keys[pos[old]] == uk[old]
+            at = pos[old]
+            c0, c1 = self._counts[at].astype(np.float64), n[old]
+            total = (c0 + c1)[:, None]
+            self._points[at] = (self._points[at] * c0[:, None] + sp[old]) / total
+            self._colors[at] = (self._colors[at] * c0[:, None] + sc[old]) / total
+            self._counts[at] += n[old].astype(np.int64)
+            new = ~old
+            if new.any():
+                ins = pos[new]
+                self._keys = np.insert(self._keys, ins, uk[new])
+                self._points = np.insert(self._points, ins, sp[new] / n[new, None], axis=0)
+                self._colors = np.insert(self._colors, ins, sc[new] / n[new, None], axis=0)
+                self._counts = np.insert(self._counts, ins, n[new].astype(np.int64))
+
+    def _regroup(self, points: np.ndarray, colors: np.ndarray) -> None:
+        """Group the whole cloud with new points (float64) by voxel: the path for a cloud without keys."""
+        pts = np.concatenate([self._points, points])
+        cols = np.concatenate([self._colors, colors])
+        w = np.concatenate([self._counts, np.ones(points.shape[0], dtype=np.int64)])
+        keys = np.floor(pts / self._voxel).astype(np.int64)
+        packed = _packed(keys)
+        if packed is None:
+            inverse = np.unique(keys, axis=0, return_inverse=True)[1].reshape(-1)
+            self._keys = None
+        else:
+            self._keys, inverse = np.unique(packed, return_inverse=True)
+            inverse = inverse.reshape(-1)
+        m = int(inverse.max()) + 1
+        counts = np.bincount(inverse, weights=w, minlength=m)
+        sp = np.stack([np.bincount(inverse, weights=pts[:, i] * w, minlength=m) for i in range(3)], 1)
+        sc = np.stack([np.bincount(inverse, weights=cols[:, i] * w, minlength=m) for i in range(3)], 1)
+        self._points = sp / counts[:, None]
+        self._colors = sc / counts[:, None]
+        self._counts = counts.astype(np.int64)
+
+    def _subset(self, keep: np.ndarray) -> None:
+        self._points, self._colors, self._counts = self._points[keep], self._colors[keep], self._counts[keep]
+        if self._keys is not None:
+            self._keys = self._keys[keep]
 
     def crop(self, box: np.ndarray) -> None:
         with self._lock:
             self.version += 1
-            inside = np.all((self._points >= box[0]) & (self._points <= box[1]), axis=1)
-            self._points, self._colors, self._counts = self._points[inside], self._colors[inside], self._counts[inside]
+            self._subset(np.all((self._points >= box[0]) & (self._points <= box[1]), axis=1))
 
     def crop_to(self, keep) -> None:  # noqa: ANN001 - callable(points [N, 3]) -> [N] bool
         """Keep the points for which ``keep(points)`` is true."""
@@ -71,7 +127,7 @@ class SurfaceCloud:
             if inside.all():
                 return
             self.version += 1
-            self._points, self._colors, self._counts = self._points[inside], self._colors[inside], self._counts[inside]
+            self._subset(inside)
 
     def drop_blocks(self, blocks: np.ndarray, block_size: float) -> int:
         """Drop the points inside the given blocks ([M, 3] integer block coordinates of edge ``block_size``);
@@ -86,8 +142,7 @@ class SurfaceCloud:
             gone = dropped_groups[groups[len(blocks) :]]
             if gone.any():
                 self.version += 1
-                keep = ~gone
-                self._points, self._colors, self._counts = self._points[keep], self._colors[keep], self._counts[keep]
+                self._subset(~gone)
             return int(gone.sum())
 
     def set(self, points: np.ndarray, colors: np.ndarray) -> None:
@@ -96,6 +151,7 @@ class SurfaceCloud:
             self._points = np.asarray(points, dtype=np.float64)
             self._colors = np.asarray(colors, dtype=np.float64)
             self._counts = np.ones(len(self._points), dtype=np.int64)
+            self._keys = None  # regrouped by the next add
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """(points [P, 3] float32, colours [P, 3] uint8) copies."""

@@ -62,10 +62,13 @@ def test_unallocated_corners_read_the_initial_value_and_get_no_gradient():
     assert grid.weight.grad.coalesce().values().abs().sum() == 0
 
 
-def test_the_gradient_is_one_summed_row_each_and_matches_an_embedding_lookup():
+@pytest.mark.parametrize("corner_values_bytes", [SparseBlockGrid.CORNER_VALUES_BYTES, 0])
+def test_the_gradient_is_one_summed_row_each_and_matches_an_embedding_lookup(corner_values_bytes, monkeypatch):
     """The read hands the weight a coalesced gradient (each touched row once, already summed), equal to that of a
     plain embedding lookup with the same trilinear weights; a grid read twice in one graph still gets the sum of both
-    reads; in both cases the optimiser takes the same step as from the lookup's gradient."""
+    reads; in both cases the optimiser takes the same step as from the lookup's gradient. Both ways of adding the
+    corners' gradients (all at once, and corner by corner for reads above ``CORNER_VALUES_BYTES``)."""
+    monkeypatch.setattr(SparseBlockGrid, "CORNER_VALUES_BYTES", corner_values_bytes)
     torch.manual_seed(3)
     blocks = BlockMap(voxel=0.05, block_voxels=4)
     blocks.allocate(torch.tensor([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 1]]))

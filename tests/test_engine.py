@@ -315,8 +315,8 @@ def test_text_embeddings_are_a_bounded_lru_encoded_once_per_text(engine, monkeyp
         return real(texts)
 
     monkeypatch.setattr(encoder, "encode_text", counting)
-    monkeypatch.setattr(engine, "_text_cache_size", 4)
-    engine._text_cache.clear()
+    monkeypatch.setattr(engine.texts, "size", 4)
+    engine.texts.clear()
     out = [None] * 8
     threads = [threading.Thread(target=lambda i=i: out.__setitem__(i, engine.text_embedding("lru mug")))
                for i in range(8)]
@@ -327,9 +327,9 @@ def test_text_embeddings_are_a_bounded_lru_encoded_once_per_text(engine, monkeyp
     assert calls == ["lru mug"] and all(np.array_equal(o, out[0]) for o in out)
     for text in ("a", "b", "c", "lru mug", "d"):  # "lru mug" asked again: most recent, kept
         engine.text_embedding(text)
-    assert list(engine._text_cache) == ["b", "c", "lru mug", "d"]
+    assert engine.texts.cached_texts() == ["b", "c", "lru mug", "d"]
     engine.text_embedding("a")  # evicted: encoded again
-    assert calls == ["lru mug", "a", "b", "c", "d", "a"] and len(engine._text_cache) == 4
+    assert calls == ["lru mug", "a", "b", "c", "d", "a"] and len(engine.texts.cached_texts()) == 4
 
 
 def test_parallel_queries_on_one_snapshot_answer_as_one_at_a_time(engine, small_scene):
@@ -356,6 +356,31 @@ def test_parallel_queries_on_one_snapshot_answer_as_one_at_a_time(engine, small_
         np.testing.assert_array_equal(a.points, b.points)
         np.testing.assert_array_equal(a.image, b.image)
         assert a.score == b.score
+
+
+def test_a_snapshot_taken_by_training_is_prepared_for_queries(small_scene):
+    """Every snapshot_every steps the training thread takes a snapshot and computes what the first queries on it
+    would: the negatives' relevancies per level, the points' pixels and the latest view's splat index; a query on
+    it answers as on an unprepared copy."""
+    from opennerf_core.answering import AUTO_LEVELS
+    from opennerf_core.query import DEFAULT_NEGATIVES
+
+    engine = build_engine(small_scene, n_frames=3, steps=1, snapshot_every=2)
+    engine.train_step()  # step 2: a snapshot
+    snap = engine._snapshot
+    assert snap is not None and snap.step == 2
+    levels = [lv for lv in AUTO_LEVELS if lv in engine.config.field.levels]
+    assert all((lv, DEFAULT_NEGATIVES) in snap._memo for lv in levels)
+    assert ("pixels", float(engine.cloud_voxel())) in snap._memo
+    K, c2w, w, h = snap.latest_view[:4]
+    cached = engine._splats.index(snap, K, c2w, int(w), int(h))
+    assert engine._splats.index(snap, K, c2w, int(w), int(h)) is cached
+    fresh = dataclasses.replace(snap, _memo={}, cloud_version=-1)  # nothing cached for it
+    for text in ("mug", "bowl"):
+        a, b = engine.query(text, snapshot=snap), engine.query(text, snapshot=fresh)
+        assert (a.level_used, a.found, a.score) == (b.level_used, b.found, b.score)
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.image, b.image)
 
 
 def test_a_field_without_depth_gets_coarse_density_levels_and_one_with_depth_does_not(small_scene):

@@ -41,6 +41,52 @@ def test_voxel_averaging_equals_a_direct_computation_over_several_adds():
     np.testing.assert_array_equal(cols, np.round(cloud._colors).astype(np.uint8))
 
 
+def test_incremental_adds_equal_a_direct_computation_and_keep_the_voxels_sorted():
+    # Many small adds that hit voxels of earlier ones and new voxels between them, then crops and evictions, then
+    # points beyond the packed range (the cloud regroups whole from then on): always the direct voxel average.
+    rng = np.random.default_rng(1)
+    voxel = 0.05
+    cloud = SurfaceCloud()
+    seen_p, seen_c = [], []
+    for i in range(40):
+        n = int(rng.integers(1, 400))
+        pts = rng.random((n, 3)) * (0.3 + 0.02 * i) - 0.1
+        cols = rng.integers(0, 256, (n, 3)).astype(np.uint8)
+        cloud.add(pts, cols, voxel)
+        seen_p.append(pts)
+        seen_c.append(cols)
+        keys = cloud._keys
+        assert keys is not None and np.all(np.diff(keys) > 0)
+    ref = direct_voxel_average(np.concatenate(seen_p), np.concatenate(seen_c), voxel)
+    got = as_dict(cloud._points, cloud._colors, voxel)
+    assert set(got) == set(ref)
+    for key, (p, c) in ref.items():
+        np.testing.assert_allclose(got[key][0], p, atol=1e-12)
+        np.testing.assert_allclose(got[key][1], c, atol=1e-9)
+    cloud.drop_blocks(np.array([[0, 0, 0]]), 0.2)  # a subset keeps its keys, still sorted
+    assert len(cloud._keys) == len(cloud) and np.all(np.diff(cloud._keys) > 0)
+    before = len(cloud)
+    cloud.add(cloud._points[:5] + 1e-4, np.zeros((5, 3), np.uint8), voxel)  # the same voxels: nothing new
+    assert len(cloud) == before
+    far = np.array([[1e5, 0.0, 0.0], [1e5 + 0.01, 0.0, 0.0]])  # 2e6 voxels out: beyond 21 bits per axis
+    cloud.add(far, np.zeros((2, 3), np.uint8), voxel)
+    assert len(cloud) == before + 1 and cloud._keys is None
+    cloud.add(far, np.full((2, 3), 100, np.uint8), voxel)
+    np.testing.assert_allclose(cloud._points[-1], [1e5 + 0.005, 0.0, 0.0])
+    np.testing.assert_allclose(cloud._colors[-1], [50.0] * 3)
+
+
+def test_a_set_cloud_is_regrouped_by_the_next_add():
+    cloud = SurfaceCloud()
+    cloud.add(np.array([[0.5, 0.5, 0.5]]), np.zeros((1, 3), np.uint8), 0.1)
+    cloud.set(np.full((4, 3), 0.01), np.full((4, 3), 8))  # e.g. a checkpoint's points: no voxel keys
+    cloud.add(np.array([[0.05, 0.05, 0.05]]), np.full((1, 3), 18, np.uint8), 0.1)
+    assert len(cloud) == 1
+    np.testing.assert_allclose(cloud._points[0], [0.018] * 3)
+    np.testing.assert_allclose(cloud._colors[0], [10.0] * 3)
+    assert cloud._keys is not None and cloud._keys.size == 1
+
+
 def test_the_first_voxel_size_is_kept():
     cloud = SurfaceCloud()
     cloud.add(np.array([[0.01, 0.01, 0.01]]), np.zeros((1, 3), np.uint8), 0.1)

@@ -78,8 +78,9 @@ opennerf:
     device: "auto"
     # Seed of ray sampling and the simulated backend.
     seed: 0
-    # Cap on the map's block memory (MiB, every layer with its optimiser state); at the cap the least recently
-    # observed regions are dropped from the field (their objects stay in the fused table). 0 = no cap.
+    # Cap on the map's memory (MiB): its blocks (every layer with its optimiser state) and, up to 15 % of it, the
+    # surface cloud that queries read; at the cap the least recently observed regions are dropped from the field
+    # (their objects stay in the fused table). 0 = no cap.
     max_map_memory_mb: 3072.0
     # Voxels along the longest side of the first keyframes' bound: fixes the voxel size of the map, which then grows
     # wherever the cameras look (density, colour).

@@ -31,8 +31,15 @@ class MapConfig:
     """How the map grows and what bounds it."""
 
     max_map_memory_mb: float = 3072.0
-    """Cap on the field's block memory (voxels of every layer with the optimiser's state); at the cap the least
-    recently observed blocks are dropped. 0: no cap."""
+    """Cap on the map's memory: the field's blocks (voxels of every layer with the optimiser's state) and the
+    surface cloud (``cloud_share`` of it); at the cap the least recently observed blocks are dropped with their
+    surface points. 0: no cap."""
+    cloud_share: float = 0.15
+    """The surface cloud's share of ``max_map_memory_mb``, counted at :meth:`SceneMap.point_bytes` per point (the
+    cloud and the two query snapshots of it, with their features, that exist while one is replaced); the blocks
+    get the rest. A surface seen once fills well under it; a cloud that thickens (a drifting pose, depth noise) is
+    kept to it: its least recently observed points are dropped. 0: the cloud is not bounded and the blocks get the
+    whole cap."""
     max_depth: float = 0.0
     """Depth beyond this (metres) neither allocates blocks nor joins the surface cloud (what lies farther is the
     environment map's); 0: ``auto_depth_factor`` times the median depth of the first keyframes."""
@@ -65,6 +72,8 @@ class SceneMap:
         self.max_depth = float(config.max_depth)
         """Depth range that grows the map (fixed at ``attach`` when automatic)."""
         self.evicted_blocks = 0
+        self.cloud_points_dropped = 0
+        """Surface points dropped to keep the cloud to its share of the cap (``MapConfig.cloud_share``)."""
         self.evictions: list[dict] = []
         """One record per eviction (blocks dropped, points dropped, memory before and after), newest last."""
 
@@ -115,7 +124,7 @@ class SceneMap:
             else:
                 new = field.allocate_points(self._frustum_points(frame), margin=0.0)
         if add_to_cloud and pts is not None and len(pts):
-            self.cloud.add(pts, cols, self.voxel)
+            self.cloud.add(pts, cols, self.voxel, stamp=self._clock())
         if field is not None:
             self.evict_to_cap()
         return new
@@ -132,7 +141,10 @@ class SceneMap:
             else:
                 self.field.allocate_points(points, margin=self.config.surface_margin_voxels * self.field.voxel_size)
             self.evict_to_cap()
-        self.cloud.add(points, colors, self.voxel)
+        self.cloud.add(points, colors, self.voxel, stamp=self._clock())
+
+    def _clock(self) -> int:
+        return 0 if self.field is None else int(self.field.blocks.clock)
 
     def _allocate_sparse(self, points: np.ndarray) -> int:
         bs = self.field.blocks.block_size
@@ -160,7 +172,23 @@ class SceneMap:
 
     # --- memory ---
     def memory_bytes(self) -> int:
+        """The blocks' bytes (``map_memory_mb`` in the node's status)."""
         return 0 if self.field is None else self.field.map_bytes()
+
+    def point_bytes(self) -> int:
+        """Bytes one surface point costs: the cloud's own (position and colour in float64, count, voxel key, stamp:
+        72), two query snapshots' (position, colour, the embedding features at the point, the per-level values a
+        snapshot keeps for its queries): the one queries read and the next, while it is made; and ~120 of
+        temporaries (a query's relevancies and threshold, an eviction's block keys)."""
+        channels = 48 if self.field is None else self.field.config.embed_channels
+        return 72 + 2 * (12 + 3 + 4 * channels + 16) + 120
+
+    def cloud_cap_points(self) -> int:
+        """Points the surface cloud may hold (0: no bound)."""
+        cap = self.config.max_map_memory_mb * 2**20
+        if cap <= 0 or self.config.cloud_share <= 0:
+            return 0
+        return max(1, int(self.config.cloud_share * cap // self.point_bytes()))
 
     def reserved_bytes(self) -> int:
         """What the field's grids hold in memory, free slots included."""
@@ -170,15 +198,29 @@ class SceneMap:
         """Drop the least recently observed blocks while the map is over ``max_map_memory_mb``; returns how many.
         Also keeps the grids' growth within the cap (the slots they reserve)."""
         field, cap = self.field, self._apply_cap()
-        if field is None or cap <= 0 or field.map_bytes() <= cap:
+        if field is None or cap <= 0:
             return 0
-        target = int(self.config.evict_to * cap)
-        return self._evict(int(np.ceil((field.map_bytes() - target) / field.block_bytes())))
+        evicted = 0
+        if field.map_bytes() > cap:
+            target = int(self.config.evict_to * cap)
+            evicted += self._evict(int(np.ceil((field.map_bytes() - target) / field.block_bytes())))
+        limit = self.cloud_cap_points()
+        if limit and len(self.cloud) > limit:
+            # Points, not blocks: a cloud thickens inside blocks the map keeps observing (each lap of a drifting
+            # pose adds a layer beside the last), so the least recently observed points go.
+            before = len(self.cloud)
+            dropped = self.cloud.drop_oldest(int(self.config.evict_to * limit))
+            log.info("surface cloud at its share of the map's cap (%d points, at most %d): dropped the %d least "
+                     "recently observed", before, limit, dropped)
+            self.cloud_points_dropped += dropped
+        return evicted
 
     def _apply_cap(self) -> float:
-        """Give the grids' growth the cap's slots (before every allocation: the cap may have changed); the cap in
-        bytes (0: none)."""
+        """Give the grids' growth the slots of the blocks' part of the cap (before every allocation: the cap may
+        have changed); that part in bytes (0: no cap)."""
         cap = self.config.max_map_memory_mb * 2**20
+        if cap > 0 and self.config.cloud_share > 0:
+            cap *= 1.0 - min(self.config.cloud_share, 0.9)
         if self.field is not None:
             blocks = self.field.blocks
             blocks.limit = max(1, int(cap // self.field.block_bytes())) if cap > 0 else 0

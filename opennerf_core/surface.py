@@ -38,6 +38,8 @@ class SurfaceCloud:
         self._points = np.zeros((0, 3), dtype=np.float64)
         self._colors = np.zeros((0, 3), dtype=np.float64)
         self._counts = np.zeros(0, dtype=np.int64)
+        self._stamps = np.zeros(0, dtype=np.int64)
+        """When each point's voxel last got a sample (the ``stamp`` of that ``add``)."""
         self._keys: np.ndarray | None = np.zeros(0, dtype=np.int64)
         """Each point's packed voxel index, ascending (points are kept in that order); None when unknown (after
         ``set``, or for a cloud beyond the packed range), and the next ``add`` regroups the whole cloud."""
@@ -49,8 +51,9 @@ class SurfaceCloud:
     def __len__(self) -> int:
         return int(self._points.shape[0])
 
-    def add(self, points: np.ndarray, colors: np.ndarray, voxel: float) -> None:
-        """Merge new points [N, 3] with colours [N, 3] (uint8) into the cloud at voxel size ``voxel``.
+    def add(self, points: np.ndarray, colors: np.ndarray, voxel: float, stamp: int = 0) -> None:
+        """Merge new points [N, 3] with colours [N, 3] (uint8) into the cloud at voxel size ``voxel``; the voxels
+        they fall in are stamped ``stamp`` (the map's observation clock, see :meth:`drop_oldest`).
 
         Costs O(N log P) for a cloud of P points plus one copy of it where new voxels are inserted: the new points
         are grouped among themselves and found in the cloud's sorted voxel keys (regrouping the whole cloud on
@@ -64,7 +67,7 @@ class SurfaceCloud:
             pts = np.asarray(points, np.float64)
             keys = _packed(np.floor(pts / self._voxel).astype(np.int64))
             if keys is None or self._keys is None:
-                self._regroup(pts, np.asarray(colors, np.float64))
+                self._regroup(pts, np.asarray(colors, np.float64), stamp)
                 return
             uk, inverse = np.unique(keys, return_inverse=True)
             inverse = inverse.reshape(-1)
@@ -81,6 +84,7 @@ class SurfaceCloud:
             self._points[at] = (self._points[at] * c0[:, None] + sp[old]) / total
             self._colors[at] = (self._colors[at] * c0[:, None] + sc[old]) / total
             self._counts[at] += n[old].astype(np.int64)
+            self._stamps[at] = stamp
             new = ~old
             if new.any():
                 ins = pos[new]
@@ -88,12 +92,14 @@ class SurfaceCloud:
                 self._points = np.insert(self._points, ins, sp[new] / n[new, None], axis=0)
                 self._colors = np.insert(self._colors, ins, sc[new] / n[new, None], axis=0)
                 self._counts = np.insert(self._counts, ins, n[new].astype(np.int64))
+                self._stamps = np.insert(self._stamps, ins, stamp)
 
-    def _regroup(self, points: np.ndarray, colors: np.ndarray) -> None:
+    def _regroup(self, points: np.ndarray, colors: np.ndarray, stamp: int) -> None:
         """Group the whole cloud with new points (float64) by voxel: the path for a cloud without keys."""
         pts = np.concatenate([self._points, points])
         cols = np.concatenate([self._colors, colors])
         w = np.concatenate([self._counts, np.ones(points.shape[0], dtype=np.int64)])
+        stamps = np.concatenate([self._stamps, np.full(points.shape[0], stamp, dtype=np.int64)])
         keys = np.floor(pts / self._voxel).astype(np.int64)
         packed = _packed(keys)
         if packed is None:
@@ -109,9 +115,12 @@ class SurfaceCloud:
         self._points = sp / counts[:, None]
         self._colors = sc / counts[:, None]
         self._counts = counts.astype(np.int64)
+        self._stamps = np.zeros(m, dtype=np.int64)
+        np.maximum.at(self._stamps, inverse, stamps)
 
     def _subset(self, keep: np.ndarray) -> None:
         self._points, self._colors, self._counts = self._points[keep], self._colors[keep], self._counts[keep]
+        self._stamps = self._stamps[keep]
         if self._keys is not None:
             self._keys = self._keys[keep]
 
@@ -145,12 +154,24 @@ class SurfaceCloud:
                 self._subset(~gone)
             return int(gone.sum())
 
+    def drop_oldest(self, keep: int) -> int:
+        """Keep the ``keep`` most recently stamped points (ties broken by voxel order); returns how many went."""
+        with self._lock:
+            n = len(self._points)
+            if n <= keep:
+                return 0
+            self.version += 1
+            newest = np.sort(np.argsort(-self._stamps, kind="stable")[: max(0, int(keep))])
+            self._subset(newest)
+            return n - len(newest)
+
     def set(self, points: np.ndarray, colors: np.ndarray) -> None:
         with self._lock:
             self.version += 1
             self._points = np.asarray(points, dtype=np.float64)
             self._colors = np.asarray(colors, dtype=np.float64)
             self._counts = np.ones(len(self._points), dtype=np.int64)
+            self._stamps = np.zeros(len(self._points), dtype=np.int64)
             self._keys = None  # regrouped by the next add
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:

@@ -234,3 +234,44 @@ def test_eviction_at_the_cap_drops_the_least_recently_observed_and_keeps_the_fus
         assert ids <= set(engine.kb.table.table(lv)[0].tolist())
     engine.train_step()
     assert engine.query("mug", render_image=False).text == "mug"
+
+
+def test_a_cloud_that_thickens_is_kept_to_its_share_of_the_cap(small_scene):
+    """The same views again and again, each lap 1 cm higher (a drifting pose): every lap adds a layer of surface
+    points inside blocks the map already has and keeps observing. The cloud stops at its share of the cap by
+    dropping its least recently observed points; the blocks stay (within the rest of the cap), and so does the
+    latest lap's surface."""
+    frames, _ = small_scene
+    engine = small_engine(small_scene)
+    smap = engine.map
+    points_per_lap = len(engine.cloud)
+    blocks_mb = engine.model.map_bytes() / 2**20
+    # A cap the blocks fit in with room to spare, whose cloud share holds about three laps' points.
+    share = 3 * points_per_lap * smap.point_bytes() / 2**20
+    smap.config.max_map_memory_mb = share + 3 * blocks_mb
+    smap.config.cloud_share = share / smap.config.max_map_memory_mb
+    limit = smap.cloud_cap_points()
+    assert 2 * points_per_lap < limit < 4 * points_per_lap
+    sizes = []
+    for lap in range(1, 9):
+        for f in frames[1:5]:
+            pose = f.pose_c2w.copy()
+            pose[2, 3] += 0.01 * lap
+            engine.add_keyframe(dataclasses.replace(f, pose_c2w=pose, index=100 * lap + f.index))
+        sizes.append(len(engine.cloud))
+    assert max(sizes) <= limit and sizes[-1] > 0.5 * limit, (sizes, limit)
+    assert smap.cloud_points_dropped > 0 and not smap.evictions  # points went, no block did
+    assert engine.model.map_bytes() <= (1 - smap.config.cloud_share) * smap.config.max_map_memory_mb * 2**20
+    # The latest lap's surface is in the cloud: its depth back-projected lands on cloud points.
+    from opennerf_core.geometry import backproject_depth
+
+    f = frames[4]
+    pose = f.pose_c2w.copy()
+    pose[2, 3] += 0.08
+    near = np.where(f.depth < smap.max_depth, f.depth, 0.0)  # what the map takes of a keyframe's depth
+    latest, _ = backproject_depth(near, f.K, pose, stride=4)
+    pts, _ = engine.cloud.arrays()
+    voxel = engine.cloud_voxel()
+    have = {tuple(k) for k in np.floor(pts / voxel).astype(np.int64)}
+    hit = np.mean([tuple(k) in have for k in np.floor(latest / voxel).astype(np.int64)])
+    assert hit > 0.9, hit

@@ -76,6 +76,17 @@ def test_incremental_adds_equal_a_direct_computation_and_keep_the_voxels_sorted(
     np.testing.assert_allclose(cloud._colors[-1], [50.0] * 3)
 
 
+def test_drop_oldest_keeps_the_most_recently_stamped_points():
+    cloud = SurfaceCloud()
+    for stamp, x in enumerate((0.05, 0.15, 0.25, 0.35)):
+        cloud.add(np.array([[x, 0.05, 0.05]]), np.zeros((1, 3), np.uint8), 0.1, stamp=stamp)
+    cloud.add(np.array([[0.06, 0.05, 0.05]]), np.zeros((1, 3), np.uint8), 0.1, stamp=9)  # the first voxel again
+    assert cloud.drop_oldest(2) == 2
+    np.testing.assert_allclose(cloud._points[:, 0], [0.055, 0.35])  # voxel order kept
+    assert cloud._stamps.tolist() == [9, 3] and np.all(np.diff(cloud._keys) > 0)
+    assert cloud.drop_oldest(5) == 0
+
+
 def test_a_set_cloud_is_regrouped_by_the_next_add():
     cloud = SurfaceCloud()
     cloud.add(np.array([[0.5, 0.5, 0.5]]), np.zeros((1, 3), np.uint8), 0.1)

@@ -158,9 +158,10 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               check=lambda v: v in ("auto", "cpu") or v.startswith("cuda"), expected="auto, cpu or cuda[:N]"),
     ParamSpec("seed", 0, "Seed of ray sampling and the simulated backend.", check=lambda v: v >= 0,
               expected="an integer >= 0"),
-    ParamSpec("max_map_memory_mb", 3072.0, "Cap on the map's block memory (MiB, every layer with its optimiser "
-              "state); at the cap the least recently observed regions are dropped from the field (their objects "
-              "stay in the fused table). 0 = no cap.", check=lambda v: v >= 0 and v == v,
+    ParamSpec("max_map_memory_mb", 3072.0, "Cap on the map's memory (MiB): its blocks (every layer with its "
+              "optimiser state) and, up to 15 % of it, the surface cloud that queries read; at the cap the least "
+              "recently observed regions are dropped from the field (their objects stay in the fused table). "
+              "0 = no cap.", check=lambda v: v >= 0 and v == v,
               expected="a finite value >= 0"),
     ParamSpec("field_resolution", 128, "Voxels along the longest side of the first keyframes' bound: fixes the voxel "
               "size of the map, which then grows wherever the cameras look (density, colour).",

@@ -37,6 +37,7 @@ class StatusMixin:
             "map_blocks": 0 if e.model is None else e.model.blocks.num_blocks,
             "map_points": len(e.cloud),
             "map_blocks_evicted": e.map.evicted_blocks,
+            "map_points_dropped": e.map.cloud_points_dropped,
             "training_steps": e.step_count,
             "training": self.can_train(),
             "loss": float(losses.get("loss", float("nan"))),

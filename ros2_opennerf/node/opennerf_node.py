@@ -22,6 +22,7 @@ from std_srvs.srv import Trigger
 from opennerf_core.types import Frame, SceneLabels
 from ros2_opennerf.frames import FrameAssembler
 from ros2_opennerf.keyframes import BufferConfig, KeyframeBuffer, KeyframeSelector
+from ros2_opennerf.node.core_log import forward_core_logs, stop_forwarding
 from ros2_opennerf.node.edge import OdometryCamera
 from ros2_opennerf.node.guard import GuardMixin
 from ros2_opennerf.node.heap import Heap
@@ -50,6 +51,7 @@ class OpenNerfNode(GuardMixin, ParametersMixin, IngestMixin, WorkersMixin, Servi
             # Measured with bench/bench_node.py on 2 cores while training: image callback p99 108-222 ms -> 10 ms,
             # query p99 (one view) 125-185 ms -> 52 ms.
             sys.setswitchinterval(p["python_switch_interval_ms"] / 1000.0)
+        self._core_log = forward_core_logs(self.get_logger())  # the map's evictions, in the node's log
         self.heap = Heap()
         self.heap.limit_arenas(p["malloc_arena_max"])
         if p["torch_threads"]:
@@ -161,6 +163,11 @@ class OpenNerfNode(GuardMixin, ParametersMixin, IngestMixin, WorkersMixin, Servi
     def executor_threads(self) -> int:
         """Threads for a MultiThreadedExecutor spinning this node: the streams' and ``query_threads`` for queries."""
         return STREAM_THREADS + int(self._params["query_threads"])
+
+    def destroy_node(self) -> None:
+        stop_forwarding(getattr(self, "_core_log", None))
+        self._core_log = None
+        super().destroy_node()
 
     def shutdown(self) -> None:
         """Stop the workers (a 2D stage or training step in progress finishes first); then, with

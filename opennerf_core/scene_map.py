@@ -140,8 +140,9 @@ class SceneMap:
                 self._allocate_sparse(points)
             else:
                 self.field.allocate_points(points, margin=self.config.surface_margin_voxels * self.field.voxel_size)
-            self.evict_to_cap()
         self.cloud.add(points, colors, self.voxel, stamp=self._clock())
+        if self.field is not None:
+            self.evict_to_cap()  # after the points joined: the cloud's share counts them
 
     def _clock(self) -> int:
         return 0 if self.field is None else int(self.field.blocks.clock)

@@ -31,6 +31,12 @@ from opennerf_core.surface import fill_splat, splat_index
 
 AUTO_LEVELS = ("object", "part", "background")
 """The levels a query with level "auto" chooses among (those the field has)."""
+
+
+def auto_levels(levels) -> tuple[str, ...]:  # noqa: ANN001 - any iterable of level names
+    """The :data:`AUTO_LEVELS` a field with ``levels`` has, in their order."""
+    return tuple(lv for lv in AUTO_LEVELS if lv in levels)
+
 SPLAT_CACHE_VIEWS = 8
 """Views whose splat z-buffer is kept (per cloud version)."""
 SEE_THROUGH_RADIUS = 3
@@ -204,7 +210,7 @@ def answer_query(
     qc = config
     if level == "auto":
         # choose_level's rule over the field's levels; a point counts the pixels it covers in the latest keyframe
-        rels = snap.point_relevancies(t, tuple(lv for lv in AUTO_LEVELS if lv in levels))
+        rels = snap.point_relevancies(t, auto_levels(levels))
         level = choose_level(rels, qc.part_min_pixels, snap.point_pixels(cloud_voxel))
         rel = rels[level]
     else:
@@ -265,4 +271,4 @@ def answer_query(
 
 
 
-__all__ = ["QueryResult", "Snapshot", "SplatCache", "answer_query"]
+__all__ = ["QueryResult", "Snapshot", "SplatCache", "answer_query", "auto_levels"]

@@ -23,7 +23,7 @@ from contextlib import contextmanager
 import numpy as np
 import torch
 
-from opennerf_core.answering import AUTO_LEVELS, QueryResult, Snapshot, SplatCache, answer_query
+from opennerf_core.answering import QueryResult, Snapshot, SplatCache, answer_query, auto_levels
 from opennerf_core.backends.base import Backend2D, make_backend
 from opennerf_core.engine_checkpoint import CHECKPOINT_VERSION as CHECKPOINT_VERSION  # imported from here too
 from opennerf_core.engine_checkpoint import engine_state, load_engine, save_engine
@@ -237,8 +237,7 @@ class Engine:
             if self.config.snapshot_every > 0 and self.trainer.step_count % self.config.snapshot_every == 0:
                 snap = self._take_snapshot()
         if snap is not None:  # outside the lock: what the first queries on it would compute
-            levels = tuple(lv for lv in AUTO_LEVELS if lv in self.config.field.levels)
-            snap.prepare(self.text_embedding, levels, self.cloud_voxel(), self._splats)
+            snap.prepare(self.text_embedding, auto_levels(self.config.field.levels), self.cloud_voxel(), self._splats)
         return losses
 
     @torch.no_grad()
@@ -407,7 +406,7 @@ class Engine:
     def view_relevancy_auto(self, rendered: dict[str, np.ndarray], text: str) -> tuple[np.ndarray, str]:
         """The relevancy image at the level :func:`~opennerf_core.query.choose_level` picks among the field's object,
         part and background levels (N = ``part_min_pixels`` pixels of this view), and that level."""
-        levels = [lv for lv in AUTO_LEVELS if lv in self.config.field.levels]
+        levels = auto_levels(self.config.field.levels)
         rels = {lv: self.view_relevancy(rendered, text, lv) for lv in levels}
         level = choose_level(rels, self.config.query.part_min_pixels)
         return rels[level], level

@@ -314,13 +314,25 @@ def _occupancy(model: EmbeddingField, origins: Tensor, dirs: Tensor, t_near: Ten
     return occupied_bins(model, origins, dirs, t_near, torch.maximum(t_far, t_near + 1e-3), bins)
 
 
+SURFACE_SAMPLES = 1 << 17
+"""Density samples :func:`estimate_surface` reads at once. A keyframe without depth joins the surface cloud through it
+(4,800 rays of 128 samples in the node's soak): read at once, its grid reads made temporaries of ~150 MB, above
+glibc's mmap threshold, so the node's resident set jumped by that much every time; in pieces of 131,072 samples each
+temporary stays under ~10 MB and reuses the heap's free memory."""
+
+
 @torch.no_grad()
 def estimate_surface(model: EmbeddingField, origins: Tensor, dirs: Tensor, num_samples: int = 128,
                      near: float = 0.05, max_range: float = SamplingConfig.max_range,
                      occupancy_bins: int = SamplingConfig.occupancy_bins) -> Tensor:
     """Distance [N] where each ray's transmittance falls below 0.5, from density alone (NaN: the ray stays
     transparent). Used as the surface for a second, band-limited pass when no sensor depth is given. The samples
-    cover the ray's occupied bins (``occupancy_bins``, see :class:`SamplingConfig`; 0: the whole bound)."""
+    cover the ray's occupied bins (``occupancy_bins``, see :class:`SamplingConfig`; 0: the whole bound). Rays go
+    in pieces of at most ``SURFACE_SAMPLES`` samples (the result does not depend on it)."""
+    step = max(1, SURFACE_SAMPLES // max(1, num_samples))
+    if origins.shape[0] > step:
+        return torch.cat([estimate_surface(model, origins[s : s + step], dirs[s : s + step], num_samples, near,
+                                           max_range, occupancy_bins) for s in range(0, origins.shape[0], step)])
     t_near, t_far = ray_box_intersection(origins, dirs, model.aabb, near, max_range)
     n = t_near.shape[0]
     far = torch.maximum(t_far, t_near + 1e-3)

@@ -181,6 +181,7 @@ class FrameAssembler:
         """The TF tree fed by ``add_transform``."""
         self._tf_newest: int | None = None
         self._decided_up_to: int | None = None  # stamp of the newest image decided (emitted or dropped)
+        self._depth_newest: int | None = None  # stamp of the newest depth image received (kept past pruning)
         self._stats = FrameStats()
         self._drops: deque[str] = deque(maxlen=1000)
 
@@ -249,7 +250,14 @@ class FrameAssembler:
             self._depth.add(int(stamp_ns), depth_to_metres(depth))
         except ValueError as exc:
             return self.record_drop("invalid depth", str(exc))
+        self._depth_newest = max(self._depth_newest or int(stamp_ns), int(stamp_ns))
         return None
+
+    def depth_streaming(self, stamp_ns: int, window_ns: int) -> bool:
+        """Whether the depth stream runs at ``stamp_ns``: a depth image stamped later, or at most ``window_ns``
+        earlier, has arrived. A frame without depth at such a time lost its own depth image (a best-effort stream
+        drops messages); one after the stream stopped is a frame of an RGB-only stretch."""
+        return self._depth_newest is not None and self._depth_newest >= int(stamp_ns) - int(window_ns)
 
     def add_annotation(self, kind: str, stamp_ns: int, ids: np.ndarray) -> str | None:
         """One [H, W] integer id image of ``kind`` "objects" or "parts" (0 = none)."""

@@ -140,6 +140,18 @@ def test_depth_and_annotations_matched_by_stamp_within_slop():
     assert frames[1].gt_parts is None  # nothing within slop
 
 
+def test_depth_streaming_tells_a_lost_depth_image_from_a_stream_that_stopped():
+    a = FrameAssembler(slop_ns=10 * MS)
+    assert not a.depth_streaming(0, 1000 * MS)  # no depth ever
+    a.add_depth(500 * MS, np.ones((H_TEST, W_TEST), np.float32))
+    assert a.depth_streaming(0, 1000 * MS)  # a later depth image: this one's was lost
+    assert a.depth_streaming(1400 * MS, 1000 * MS)
+    assert not a.depth_streaming(1600 * MS, 1000 * MS)  # the stream stopped a second before
+    a.flush()  # pruning the matched samples does not forget the stream
+    a.add_depth(-5000 * MS, np.ones((H_TEST, W_TEST), np.float32))  # an old one does not move it back
+    assert a.depth_streaming(1400 * MS, 1000 * MS)
+
+
 def test_distorted_camera_is_undistorted():
     D = np.array([-0.2, 0.05, 0.001, -0.001, 0.0])
     model = CameraModel(K=K_TEST, width=W_TEST, height=H_TEST, distortion_model="plumb_bob", D=D)

@@ -454,6 +454,20 @@ def test_checkpoint_restart_answers_the_same_at_once(world):
     wait_for(lambda: restored.engine.step_count > loaded_step + 5, 240.0, what="training to go on")
     res = call(client, request("mug"))
     assert res.success and res.num_points > 0
+
+    # A frame whose depth image was lost while the depth stream runs is no keyframe candidate (the next frame with
+    # depth is): counted, not warned; frames with their depth never are.
+    import msg_adapters
+
+    f = frames[10]
+    lost = base + 3_000_000_000
+    pub.publish_frame(dataclasses.replace(f, stamp_ns=lost, depth=None))
+    pub.publish_pose(f.pose_c2w, lost + 500_000_000)
+    pub.depth.publish(msg_adapters.numpy_to_image(f.depth.astype(np.float32), "32FC1", lost + 500_000_000))
+    wait_for(lambda: restored.status()["keyframes_skipped_without_depth"] >= 1, 30.0,
+             what="the frame without its depth skipped")
+    assert restored.status()["keyframes_skipped_without_depth"] == 1
+    assert all(kf.frame.depth is not None for kf in restored.engine.store.keyframes)
     restored.shutdown()
 
 

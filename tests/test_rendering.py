@@ -264,3 +264,13 @@ def test_proposals_put_the_samples_of_rays_without_depth_at_the_surface():
     # The ray's depth is found more exactly with the proposals (the face is at t = 1.4 / d_x).
     face = 1.4 / d[:, 0]
     assert float((out.depth - face).abs().mean()) < float((plain.depth - face).abs().mean())
+
+
+def test_estimate_surface_in_pieces_equals_one_pass(monkeypatch):
+    import opennerf_core.rendering as rendering
+
+    model = make_field()
+    o, d = rays_along_x(100)
+    whole = estimate_surface(model, o, d, num_samples=64)
+    monkeypatch.setattr(rendering, "SURFACE_SAMPLES", 64 * 7)  # 7 rays a piece, the last piece short
+    torch.testing.assert_close(estimate_surface(model, o, d, num_samples=64), whole, equal_nan=True)

@@ -26,6 +26,9 @@ IMAGE_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_TYPE = "sensor_msgs/msg/CompressedImage"
 POSE_STAMPED_TYPE = "geometry_msgs/msg/PoseStamped"
 ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
+DEPTH_STREAMING_NS = 1_000_000_000
+"""A frame without depth is not a keyframe candidate while a depth image stamped at most this much earlier (or any
+later) has arrived: its own depth image was lost, the stream itself runs."""
 
 
 def _latched(depth: int = 1) -> QoSProfile:
@@ -259,6 +262,12 @@ class IngestMixin:
         if self.engine.config.backend == "simulated" and frame.gt_objects is None:
             self.reject("no gt objects", f"image at {frame.stamp_ns} ns: no {self._params['gt_objects_topic']} id "
                         "image within slop_s; expected one per image for the simulated backend")
+            return
+        if frame.depth is None and self.assembler.depth_streaming(frame.stamp_ns, DEPTH_STREAMING_NS):
+            # Its depth image was lost (a best-effort stream under load) or the depth camera runs slower than the
+            # colour one: as a keyframe without depth it would allocate its whole view frustum in the map, be
+            # triangulated and get rendered depth; the next frame with depth serves better. Counted, not warned.
+            self.count("keyframes_skipped_without_depth")
             return
         accepted, _why = self.selector.consider(frame.stamp_ns, frame.pose_c2w)
         if not accepted:

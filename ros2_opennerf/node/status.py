@@ -29,6 +29,7 @@ class StatusMixin:
             "keyframes": len(e.store),
             "keyframes_selected": c.get("keyframes_selected", 0),
             "keyframes_dropped": c.get("keyframes_dropped_at_cap", 0) + c.get("keyframes_dropped_behind", 0),
+            "keyframes_skipped_without_depth": c.get("keyframes_skipped_without_depth", 0),
             "keyframe_queue": self._keyframes.qsize(),
             "keyframe_memory_mb": round(self.buffer.nbytes / 2**20, 2),
             "objects_tracked": e.kb.tracked_objects(),

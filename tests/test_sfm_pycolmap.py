@@ -59,11 +59,11 @@ def test_a_second_mapping_pass_registers_the_images_the_first_left_out(frames, t
     # again from the partial model. Here the first pass is made to leave frame 0 out.
     from opennerf_core.sfm.features import extract_features, match_features, prepare_images
     from opennerf_core.sfm.mapping import (
-        _mapping_pass,
-        _pipeline_options,
-        _result,
         largest_model,
+        mapping_options,
+        mapping_pass,
         register_remaining,
+        sfm_result,
     )
 
     options = SfmOptions(num_threads=1)
@@ -71,13 +71,13 @@ def test_a_second_mapping_pass_registers_the_images_the_first_left_out(frames, t
     database = tmp_path / "database.db"
     extract_features(prepared, database, frames[0].K, options, False)
     match_features(prepared, database, options, tmp_path, False)
-    pipeline = _pipeline_options(options, fixed=True, max_error=options.error_threshold_px(200))
+    pipeline = mapping_options(options, fixed=True, max_error=options.error_threshold_px(200))
     pipeline.image_names = prepared.names[1:]
-    partial = largest_model(_mapping_pass(database, prepared.image_dir, tmp_path / "first", pipeline))
+    partial = largest_model(mapping_pass(database, prepared.image_dir, tmp_path / "first", pipeline))
     assert partial.num_reg_images() == N_FRAMES - 1
     pipeline.image_names = []
     completed = register_remaining(partial, database, prepared.image_dir, tmp_path, pipeline)
-    result = _result(completed, prepared.names, "exhaustive", {})
+    result = sfm_result(completed, prepared.names, "exhaustive", {})
     assert result.registered.all(), result.dropped_warning()
     alignment = align_trajectory(result.poses_c2w, _true_poses(frames))
     assert alignment.ate_rmse < 0.02 * trajectory_extent(_true_poses(frames))

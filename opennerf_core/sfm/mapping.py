@@ -92,12 +92,12 @@ def run_sfm(
         extract_features(prepared, database, cameras, options, progress)
         matching = match_features(prepared, database, options, work, progress)
 
-        pipeline = _pipeline_options(options, fixed=cameras is not None,
+        pipeline = mapping_options(options, fixed=cameras is not None,
                                      max_error=options.error_threshold_px(max(max(s) for s in prepared.sizes)))
         t0 = time.monotonic()
         bar = tqdm(total=n, desc="SfM 3/3 mapping (registered)", unit="image", disable=not progress,
                    dynamic_ncols=True)
-        models = _mapping_pass(database, prepared.image_dir, work / "sparse", pipeline,
+        models = mapping_pass(database, prepared.image_dir, work / "sparse", pipeline,
                                initial_image_pair_callback=lambda: bar.update(2),
                                next_image_callback=lambda: bar.update(1))
         bar.close()
@@ -110,7 +110,7 @@ def run_sfm(
             reconstruction = register_remaining(reconstruction, database, prepared.image_dir, work, pipeline)
         _quiet_colmap()
         mapping_s = time.monotonic() - t0
-        result = _result(reconstruction, prepared.names, matching, {**prepared.timings, "mapping": mapping_s})
+        result = sfm_result(reconstruction, prepared.names, matching, {**prepared.timings, "mapping": mapping_s})
         if int(result.registered.sum()) < options.min_registered:
             raise TooFewRegisteredError(
                 f"only {int(result.registered.sum())} of {n} images registered; structure from motion needs at "
@@ -122,14 +122,10 @@ def run_sfm(
         return result
 
 
-def _pipeline_options(options: SfmOptions, fixed: bool, max_error: float):
+def mapping_options(options: SfmOptions, fixed: bool, max_error: float):
     """pycolmap's incremental mapping options from ``options`` (``fixed``: the given intrinsics are held fixed;
     ``max_error``: the reprojection threshold in pixels)."""
-    import pycolmap
-
-    pipeline = pycolmap.IncrementalPipelineOptions()
-    pipeline.num_threads = options.num_threads
-    pipeline.random_seed = options.seed
+    pipeline = options.colmap_pipeline(max_error)
     pipeline.extract_colors = True
     pipeline.ba_refine_focal_length = not fixed
     pipeline.ba_refine_principal_point = False
@@ -141,9 +137,6 @@ def _pipeline_options(options: SfmOptions, fixed: bool, max_error: float):
     pipeline.mapper.abs_pose_min_num_inliers = options.abs_pose_min_num_inliers
     pipeline.mapper.init_max_error = max_error
     pipeline.mapper.abs_pose_max_error = 3.0 * max_error
-    pipeline.mapper.filter_max_reproj_error = max_error
-    pipeline.triangulation.merge_max_reproj_error = max_error
-    pipeline.triangulation.complete_max_reproj_error = max_error
     return pipeline
 
 
@@ -152,7 +145,7 @@ def largest_model(models: dict):
     return max(models.values(), key=lambda r: r.num_reg_images(), default=None)
 
 
-def _mapping_pass(database: Path, image_dir: Path, out: Path, pipeline, input_model: Path | None = None,
+def mapping_pass(database: Path, image_dir: Path, out: Path, pipeline, input_model: Path | None = None,
                   **callbacks) -> dict:
     """One run of COLMAP's incremental mapper into ``out`` (from ``input_model`` when given): its models."""
     import pycolmap
@@ -171,12 +164,12 @@ def register_remaining(reconstruction, database: Path, image_dir: Path, work: Pa
     start = work / "sparse_partial"
     start.mkdir(parents=True, exist_ok=True)
     reconstruction.write(start)
-    models = _mapping_pass(database, image_dir, work / "sparse_completed", pipeline, input_model=start)
+    models = mapping_pass(database, image_dir, work / "sparse_completed", pipeline, input_model=start)
     best = largest_model(models)
     return best if best is not None and best.num_reg_images() > reconstruction.num_reg_images() else reconstruction
 
 
-def _result(reconstruction, names: list[str], matching: str, timings: dict[str, float]) -> SfmResult:
+def sfm_result(reconstruction, names: list[str], matching: str, timings: dict[str, float]) -> SfmResult:
     n = len(names)
     registered = np.zeros(n, dtype=bool)
     poses = np.full((n, 4, 4), np.nan)

@@ -60,6 +60,19 @@ class SfmOptions:
             return float(self.max_error_px)
         return float(min(4.0, max(1.0, 4.0 * min(max_side, self.sfm_max_size) / 1000.0)))
 
+    def colmap_pipeline(self, max_error: float):  # noqa: ANN201 - pycolmap.IncrementalPipelineOptions
+        """pycolmap's pipeline options that mapping and triangulation with known poses share: threads, seed, and
+        ``max_error`` (pixels) for filtering points and for merging and completing tracks."""
+        import pycolmap
+
+        pipeline = pycolmap.IncrementalPipelineOptions()
+        pipeline.num_threads = self.num_threads
+        pipeline.random_seed = self.seed
+        pipeline.mapper.filter_max_reproj_error = max_error
+        pipeline.triangulation.merge_max_reproj_error = max_error
+        pipeline.triangulation.complete_max_reproj_error = max_error
+        return pipeline
+
     def validate(self) -> None:
         """Raise ValueError naming the first field out of range."""
         if self.sfm_max_size < 64:

@@ -72,13 +72,7 @@ def triangulate_with_poses(
                 db_image = by_name[name]
                 image = pycolmap.Image(name=name, camera_id=db_image.camera_id, image_id=db_image.image_id)
                 reconstruction.add_image_with_trivial_frame(image, c2w_to_cam_from_world(pose))
-        pipeline = pycolmap.IncrementalPipelineOptions()
-        pipeline.num_threads = options.num_threads
-        pipeline.random_seed = options.seed
-        max_error = options.error_threshold_px(max(max(s) for s in prepared.sizes))
-        pipeline.mapper.filter_max_reproj_error = max_error
-        pipeline.triangulation.merge_max_reproj_error = max_error
-        pipeline.triangulation.complete_max_reproj_error = max_error
+        pipeline = options.colmap_pipeline(options.error_threshold_px(max(max(s) for s in prepared.sizes)))
         # Two-view tracks are what a pair of keyframes gives; with known poses they are trustworthy.
         pipeline.triangulation.ignore_two_view_tracks = False
         model_dir = work / "colmap"

@@ -43,6 +43,7 @@ from opennerf_core.knowledge import KeyframeKnowledge, KnowledgeBase, prepare_ke
 from opennerf_core.query import choose_level
 from opennerf_core.rendering import estimate_surface, render_rays
 from opennerf_core.scene_map import SceneMap
+from opennerf_core.snapshots import FeatureBuffers, take_snapshot
 from opennerf_core.surface import SurfaceCloud
 from opennerf_core.text_embeddings import TextEmbeddings
 from opennerf_core.training import Keyframe, RayStore, Trainer, sampling_for
@@ -69,6 +70,7 @@ class Engine:
         self._waiting_guard = threading.Lock()
         self.texts = TextEmbeddings(lambda: self.backend.text_encoder)
         self._snapshot: Snapshot | None = None
+        self._feature_buffers = FeatureBuffers()
         self._triangulated: set[int] = set()  # frame indices of keyframes that got sparse depth
         self.triangulated_points = 0
         self._splats = SplatCache()
@@ -432,19 +434,8 @@ class Engine:
             return self._take_snapshot()
 
     def _take_snapshot(self) -> Snapshot:
-        model = self.ensure_field()
-        points, colors = self.cloud.arrays()
-        # Filled in place: a list of pieces and their concatenation would hold the features twice (with the
-        # previous snapshot, which queries may still read, three times) while the new snapshot is made.
-        features = np.empty((len(points), model.config.embed_channels), np.float32)
-        with torch.no_grad():
-            pts_t = torch.from_numpy(points)
-            for s in range(0, len(points), 65536):
-                features[s : s + 65536] = model.embedding_features(pts_t[s : s + 65536].to(self.device)).cpu().numpy()
-        objects = (self.kb.dense_table("object", model.embedding_dim)
-                   if "object" in self.kb.config.levels and self.kb.num_rows("object") else None)
-        snap = Snapshot(self.step_count, points, colors, features, self.heads(), self._latest_view,
-                        self.cloud.version, objects)
+        snap = take_snapshot(self.ensure_field(), self.cloud, self.kb, self.heads(), self._latest_view, self.step_count,
+                             self._feature_buffers)
         self._snapshot = snap
         return snap
 

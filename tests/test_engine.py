@@ -208,6 +208,44 @@ def test_snapshot_is_reused_until_training_moves_on(small_scene):
     assert engine.snapshot() is not s2
 
 
+def test_snapshots_reuse_feature_arrays_no_query_holds(small_scene):
+    engine = build_engine(small_scene, n_frames=2, steps=1)
+    held = engine.snapshot()  # array A
+    kept = held.features.copy()
+    row = held.features[3]  # a view of the features holds A as well
+    del held
+    for _ in range(4):
+        engine.train_step()
+        snap = engine.snapshot()
+        assert not np.shares_memory(snap.features, row)  # never A while it is held
+    np.testing.assert_array_equal(row, kept[3])
+    # A, and two that alternate: a snapshot's array is free once the next one has replaced it.
+    assert engine._feature_buffers.allocated == 3
+    del row, snap
+    engine.train_step()
+    snap = engine.snapshot()
+    assert engine._feature_buffers.allocated == 3
+    np.testing.assert_array_equal(snap.features, engine._take_snapshot().features)  # filled, nothing stale
+
+
+def test_feature_buffers_hand_out_an_array_again_once_free():
+    from opennerf_core.snapshots import FeatureBuffers
+
+    pool = FeatureBuffers(keep=2)
+    a = pool.take(100, 4)
+    b = pool.take(100, 4)
+    assert not np.shares_memory(a, b) and pool.allocated == 2
+    del a
+    c = pool.take(90, 4)  # a's array, free again
+    assert pool.allocated == 2 and c.shape == (90, 4)
+    d = pool.take(100, 4)  # both held: a new one, not kept
+    assert pool.allocated == 3 and not np.shares_memory(d, b) and not np.shares_memory(d, c)
+    del b, c, d
+    big = pool.take(1000, 4)  # larger than any: one free array is replaced
+    assert pool.allocated == 4 and big.shape == (1000, 4)
+    assert pool.take(5, 8).shape == (5, 8)  # other channels
+
+
 def test_snapshot_every_refreshes_from_the_training_thread(small_scene):
     engine = build_engine(small_scene, n_frames=2, steps=4, snapshot_every=2)
     assert engine._snapshot is not None and engine._snapshot.step == 4

@@ -109,9 +109,9 @@ def main() -> int:
     ap.add_argument("--worker-nice", type=int, default=0,
                     help="the node's worker_nice (default 0: on a CPU shared with other work, niced workers starve)")
     ap.add_argument("--map-cap-mb", type=float, default=1024.0,
-                    help="the node's max_map_memory_mb (default 1024: each lap of the bag is 1 cm higher, so its depth "
-                         "adds surface the whole run, as a drifting pose would; the map reaches its cap within minutes "
-                         "and evicts from then on)")
+                    help="the node's max_map_memory_mb (default 1024, where the map levels off near 400 MB: each "
+                         "lap of the bag is 1 cm higher, as a drifting pose would be, and one pass of the bag holds 5 "
+                         "laps; a smaller cap, e.g. 384, keeps the map evicting all run long)")
     ap.add_argument("--arena-max", type=int, default=2,
                     help="the node's malloc_arena_max (default 2, the node's default; 0: glibc's 8 per core)")
     ap.add_argument("--heap-trim-s", type=float, default=0.0,

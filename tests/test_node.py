@@ -458,16 +458,32 @@ def test_checkpoint_restart_answers_the_same_at_once(world):
     # A frame whose depth image was lost while the depth stream runs is no keyframe candidate (the next frame with
     # depth is): counted, not warned; frames with their depth never are.
     import msg_adapters
+    from ros2_opennerf.node.ingest import DEPTH_SKIPS_AT_MOST
 
-    f = frames[10]
+    f, depth_topic = frames[10], "/restored/depth"
     lost = base + 3_000_000_000
+
+    def depth_at(stamp: int) -> None:
+        pub.publish_pose(f.pose_c2w, stamp)
+        pub.depth.publish(msg_adapters.numpy_to_image(f.depth.astype(np.float32), "32FC1", stamp))
+
     pub.publish_frame(dataclasses.replace(f, stamp_ns=lost, depth=None))
-    pub.publish_pose(f.pose_c2w, lost + 500_000_000)
-    pub.depth.publish(msg_adapters.numpy_to_image(f.depth.astype(np.float32), "32FC1", lost + 500_000_000))
+    depth_at(lost + 500_000_000)
     wait_for(lambda: restored.status()["keyframes_skipped_without_depth"] >= 1, 30.0,
              what="the frame without its depth skipped")
     assert restored.status()["keyframes_skipped_without_depth"] == 1
     assert all(kf.frame.depth is not None for kf in restored.engine.store.keyframes)
+    assert not any(f"had no {depth_topic} image within slop_s" in w for w in restored.warnings)
+    # Depth stamped 50 ms after each image (slop_s 20 ms): past DEPTH_SKIPS_AT_MOST in a row, frames go on without
+    # depth, with a warning.
+    for k in range(DEPTH_SKIPS_AT_MOST):
+        stamp = lost + (k + 6) * 100_000_000
+        pub.publish_frame(dataclasses.replace(f, stamp_ns=stamp, depth=None))
+        depth_at(stamp + 50_000_000)
+        time.sleep(0.05)
+    wait_for(lambda: any(f"had no {depth_topic} image within slop_s" in w for w in restored.warnings) or None, 30.0,
+             what="a warning that depth never matches")
+    assert restored.status()["keyframes_skipped_without_depth"] == DEPTH_SKIPS_AT_MOST
     restored.shutdown()
 
 

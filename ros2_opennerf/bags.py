@@ -21,6 +21,7 @@ import os
 import re
 import sqlite3
 import sys
+import threading
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -131,8 +132,19 @@ class BagDamage(NamedTuple):
                 f"messages read before it; lost {self.lost}")
 
 
+_warned: set[tuple[str, int, int]] = set()
+_warned_lock = threading.Lock()
+
+
 def warn_damage(damage: BagDamage) -> None:
-    """The default report of a damaged file: one warning line on stderr (the reading goes on)."""
+    """The default report of a damaged file: one warning line on stderr (the reading goes on), once per process for
+    each damage of a file: replay scans a bag for its topics and then reads its messages, and `play --loop` reads it
+    again every lap, each time through a new reader."""
+    key = (str(Path(damage.path).resolve()), int(damage.offset), int(damage.size))
+    with _warned_lock:
+        if key in _warned:
+            return
+        _warned.add(key)
     print(f"warning: {damage}", file=sys.stderr, flush=True)
 
 

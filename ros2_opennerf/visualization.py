@@ -246,7 +246,10 @@ class NodeVisualization:
         self.markers_pub = node.create_publisher(MarkerArray, "~/markers", latched)
         self.camera_info_pub = node.create_publisher(CameraInfo, "~/relevancy/camera_info", latched)
         self.throttle = MapCloudThrottle(period_s)
-        self.timer = node.create_timer(period_s, self.refresh_map, callback_group=callback_group)
+        # The node's guard (a throttled log and a count, never a dead node) when it has one.
+        guarded = getattr(node, "guarded", None)
+        tick = guarded("~/map_cloud", self.refresh_map) if guarded is not None else self.refresh_map
+        self.timer = node.create_timer(period_s, tick, callback_group=callback_group)
 
     def _now_ns(self) -> int:
         return int(self.node.get_clock().now().nanoseconds)

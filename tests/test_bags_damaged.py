@@ -194,6 +194,19 @@ def test_inspect_a_cut_bag_warns_once_and_lists_what_is_left(small_bag, tmp_path
     assert res.returncode == 2 and "nothing usable" in res.stderr and "Traceback" not in res.stderr
 
 
+def test_a_damage_is_warned_once_however_often_the_bag_is_opened(small_bag, tmp_path, capsys):
+    data, messages = small_bag
+    path = tmp_path / "cut.mcap"
+    path.write_bytes(data[: len(data) * 4 // 10])
+    for _ in range(3):  # replay scans the topics, then reads the messages; play --loop reads it every lap
+        with open_bag(path) as bag:
+            bag.topics()
+            read = list(bag.messages())
+    assert 0 < len(read) < len(messages)
+    err = capsys.readouterr().err
+    assert err.count("warning:") == 1 and "damaged at byte" in err, err
+
+
 def test_service_events_and_unparsable_schemas_are_listed_never_fatal(tmp_path):
     from mcap.writer import Writer as RawWriter
 

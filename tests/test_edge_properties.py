@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import traceback
 from types import SimpleNamespace as NS
 
 import cv2
@@ -25,6 +26,8 @@ from ros2_opennerf.node.services import QueryRejected, parse_request
 MANY = settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 """Generated inputs per property: the issue asks for thousands each (about 2 minutes for the module on 2 cores)."""
 LEVELS = ("object", "part", "background")
+OWN_PACKAGES = ("msg_adapters", "ros2_opennerf", "opennerf_core")
+"""Where a documented error is raised."""
 
 u32 = st.integers(0, 2**32 - 1)
 small = st.integers(0, 12)
@@ -57,9 +60,15 @@ def images(draw):
 
 
 def expect_named(call, *args):
+    """``call(*args)``, or None when it refuses the input with a documented error: a ValueError (all of the adapters'
+    and the edge's are) raised by this project's own code, with a message. One that a library raised inside
+    (numpy's "cannot reshape", say) is an input the code failed to check, and fails the test."""
     try:
         return call(*args)
-    except ValueError:  # every documented error of the adapters and the edge is a ValueError
+    except ValueError as exc:
+        where = traceback.extract_tb(exc.__traceback__)[-1].filename
+        assert str(exc) and any(f"/{pkg}/" in where for pkg in OWN_PACKAGES), (
+            f"{type(exc).__name__} raised in {where}, not by the project's checks: {exc}")
         return None
 
 

@@ -363,6 +363,22 @@ def test_a_programming_error_in_a_callback_is_reported_once_per_site_and_counted
     assert site[1] == "AttributeError" and site[2].endswith("test_node.py")
 
 
+def test_a_query_whose_results_cannot_be_published_is_still_answered(world, monkeypatch):
+    node = world["node"]
+    before = node.status()["rejected"].get("internal error", 0)
+
+    def broken(*args):
+        raise RuntimeError("a publisher that fails")
+
+    monkeypatch.setattr(node.visualization, "publish_answer", broken)
+    res = call(world["client"], request("mug"))
+    assert res.success and res.num_points > 0
+    assert node.status()["rejected"]["internal error"] == before + 1
+    assert any(s[0] == "~/query results" for s in node.error_sites)
+    # The map cloud's timer is guarded like every other callback.
+    assert node.visualization.timer.callback.__name__ == "guarded_refresh_map"
+
+
 def test_bad_parameters_are_refused_with_a_reason(world):
     node = world["node"]
     results = node.set_parameters([Parameter("slop_s", value=-1.0)])

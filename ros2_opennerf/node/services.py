@@ -151,7 +151,7 @@ class ServicesMixin:
             response.success, response.message = False, str(exc)
             self.reject("query", f"~/query {str(request.text)[:60]!r} refused: {exc}")
             if not str(request.text).strip():
-                self.visualization.clear()  # an empty query clears ~/markers
+                self.guarded("~/markers", self.visualization.clear)()  # an empty query clears ~/markers
             return response
         except Exception as exc:  # noqa: BLE001 - a failed response, not a dead node
             self.internal_error("~/query", exc)
@@ -160,14 +160,18 @@ class ServicesMixin:
         response.message = (f"{response.num_points} points at level {result.level_used} (threshold "
                             f"{result.threshold:.3f}, training step {step})")
         if self._params["publish_results"]:
-            with self._publish_lock:  # the ~/ topics show one query's cloud, relevancy and overlay together
-                self.cloud_pub.publish(response.cloud)
-                if result.image is not None:
-                    self.relevancy_pub.publish(response.relevancy)
-                    self.overlay_pub.publish(response.overlay)
-                self.visualization.publish_answer(request, result, response)
+            # The answer stands even if publishing its topics fails (reported like any callback's error).
+            self.guarded("~/query results", self._publish_results)(request, result, response)
         self.query_seconds.append((t_answer, time.perf_counter() - t0))
         return response
+
+    def _publish_results(self, request: Any, result: Any, response: Any) -> None:
+        with self._publish_lock:  # the ~/ topics show one query's cloud, relevancy and overlay together
+            self.cloud_pub.publish(response.cloud)
+            if result.image is not None:
+                self.relevancy_pub.publish(response.relevancy)
+                self.overlay_pub.publish(response.overlay)
+            self.visualization.publish_answer(request, result, response)
 
     def save_checkpoint_now(self) -> Path:
         """Write the checkpoint to ``checkpoint_path`` and ``trajectory.tum`` (the keyframes' poses) beside it;

@@ -279,8 +279,8 @@ class IngestMixin:
                 return
             self.warn("no depth within slop_s", f"the last {self._without_depth_in_a_row} images had no "
                       f"{self._params['depth_topic']} image within slop_s ({self._params['slop_s']} s) although that "
-                      "stream publishes: their keyframes go on without depth; expected depth stamped like the images "
-                      "(or a larger slop_s)")
+                      "stream publishes (depth images lost under load, or stamps that never match): their keyframes "
+                      "go on without depth; expected a depth image stamped within slop_s of each image")
         accepted, _why = self.selector.consider(frame.stamp_ns, frame.pose_c2w)
         if not accepted:
             self.count("keyframes_skipped")

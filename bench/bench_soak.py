@@ -3,7 +3,7 @@ round and round and a planner asks a query every few seconds. Resident memory of
 the verdict is whether it stays flat within 5 % over the last 20 minutes (printed as a table; a PNG plot as well
 when matplotlib is installed).
 
-    python bench/bench_soak.py --minutes 32 [--cap 24] [--plot soak.png]
+    python bench/bench_soak.py --minutes 32 [--cap 24] [--compressed] [--no-depth] [--plot soak.png]
 
 The node runs as its own process (``python -m ros2_opennerf.node``), as on a robot; so does the player. ROS_DOMAIN_ID
 71, localhost only.
@@ -48,8 +48,11 @@ def process_memory_mb(pid: int) -> dict[str, float]:
     return out
 
 
-def write_bag(path: Path, frames_in_bag: int, rendered: int = 60) -> None:
-    """``frames_in_bag`` 640x480 frames at 30 Hz: ``rendered`` views of the demo orbit, then again 1 cm higher."""
+def write_bag(path: Path, frames_in_bag: int, rendered: int = 60, compressed: bool = False,
+              depth: bool = True) -> None:
+    """``frames_in_bag`` 640x480 frames at 30 Hz: ``rendered`` views of the demo orbit, then again 1 cm higher;
+    ``compressed``: JPEG images; ``depth=False``: no depth topic (the field's surfaces come from triangulation and
+    its own rendered depth)."""
     from opennerf_core.scenes import SceneConfig, generate_frames
     from ros2_opennerf.bag_writer import write_scene_bag
 
@@ -66,7 +69,7 @@ def write_bag(path: Path, frames_in_bag: int, rendered: int = 60) -> None:
             pose[2, 3] += 0.01 * (i // len(frames))
             yield dataclasses.replace(f, index=i, pose_c2w=pose)
 
-    write_scene_bag(path, laps(), labels, rate_hz=30.0, progress=False)
+    write_scene_bag(path, laps(), labels, rate_hz=30.0, progress=False, compressed=compressed, depth=depth)
 
 
 def flatness(samples: list[dict], window_s: float) -> tuple[float, float, float, int]:
@@ -117,6 +120,8 @@ def main() -> int:
     ap.add_argument("--heap-trim-s", type=float, default=0.0,
                     help="the node's heap_trim_period_s (default 0, the node's default: never trim)")
     ap.add_argument("--frames", type=int, default=300, help="frames per pass of the bag (default 300, 10 s)")
+    ap.add_argument("--compressed", action="store_true", help="JPEG images (sensor_msgs/CompressedImage)")
+    ap.add_argument("--no-depth", action="store_true", help="a bag without a depth topic (RGB only)")
     ap.add_argument("--sample-s", type=float, default=10.0, help="seconds between samples (default 10)")
     ap.add_argument("--query-s", type=float, default=5.0, help="seconds between the planner's queries (default 5)")
     ap.add_argument("--plot", default="", help="also write a PNG plot here (needs matplotlib)")
@@ -130,7 +135,7 @@ def main() -> int:
 
     tmp = tempfile.TemporaryDirectory(prefix="bench_soak_")
     bag = Path(tmp.name) / "soak.mcap"
-    write_bag(bag, args.frames)
+    write_bag(bag, args.frames, compressed=args.compressed, depth=not args.no_depth)
     env = os.environ.copy()
     params = dict(min_keyframes=8, max_keyframes=args.cap, keyframe_queue_size=16, max_pending_images=64,
                   sensor_queue_depth=60, ready_steps=20, torch_threads=1, worker_nice=args.worker_nice,
@@ -212,6 +217,7 @@ def main() -> int:
     at_cap = [s for s in samples if s["t"] >= samples[-1]["t"] - window]
     rows = [
         ("run", f"{samples[-1]['t'] / 60:.1f} min, keyframe cap {args.cap}, map cap {args.map_cap_mb:g} MB, 640x480 "
+                f"{'JPEG' if args.compressed else 'raw'} images {'without' if args.no_depth else 'with'} depth "
                 f"at 30 Hz looped, field {args.field_resolution}, keyframes at {args.train_max_width} px wide, "
                 f"malloc arenas {args.arena_max or 'glibc default'}, heap trim every "
                 f"{f'{args.heap_trim_s:g} s' if args.heap_trim_s > 0 else '(never)'}"),

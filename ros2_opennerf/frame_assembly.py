@@ -182,6 +182,8 @@ class FrameAssembler:
         self._tf_newest: int | None = None
         self._decided_up_to: int | None = None  # stamp of the newest image decided (emitted or dropped)
         self._depth_newest: int | None = None  # stamp of the newest depth image received (kept past pruning)
+        self._depth_oldest: int | None = None  # stamp of the first depth image received
+        self._depth_matched: int | None = None  # stamp of the newest frame emitted with its depth image
         self._stats = FrameStats()
         self._drops: deque[str] = deque(maxlen=1000)
 
@@ -251,6 +253,7 @@ class FrameAssembler:
         except ValueError as exc:
             return self.record_drop("invalid depth", str(exc))
         self._depth_newest = max(self._depth_newest or int(stamp_ns), int(stamp_ns))
+        self._depth_oldest = min(self._depth_oldest or int(stamp_ns), int(stamp_ns))
         return None
 
     def depth_streaming(self, stamp_ns: int, window_ns: int) -> bool:
@@ -258,6 +261,14 @@ class FrameAssembler:
         earlier, has arrived. A frame without depth at such a time lost its own depth image (a best-effort stream
         drops messages); one after the stream stopped is a frame of an RGB-only stretch."""
         return self._depth_newest is not None and self._depth_newest >= int(stamp_ns) - int(window_ns)
+
+    def depth_unmatched_ns(self, stamp_ns: int) -> int:
+        """How long, in stamps up to ``stamp_ns``, the depth stream has run without a frame matched to one of its
+        images: since the newest frame emitted with depth, or since the first depth image; 0 without depth."""
+        if self._depth_oldest is None:
+            return 0
+        since = max(self._depth_oldest, self._depth_matched or self._depth_oldest)
+        return max(0, int(stamp_ns) - since)
 
     def add_annotation(self, kind: str, stamp_ns: int, ids: np.ndarray) -> str | None:
         """One [H, W] integer id image of ``kind`` "objects" or "parts" (0 = none)."""
@@ -313,6 +324,8 @@ class FrameAssembler:
         if isinstance(result, Frame):
             result.index = self._stats.emitted
             self._stats.emitted += 1
+            if result.depth is not None:
+                self._depth_matched = max(self._depth_matched or result.stamp_ns, result.stamp_ns)
         elif result is not None:
             self.record_drop(result[0], result[1])
 

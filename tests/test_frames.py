@@ -152,6 +152,24 @@ def test_depth_streaming_tells_a_lost_depth_image_from_a_stream_that_stopped():
     assert a.depth_streaming(1400 * MS, 1000 * MS)
 
 
+def test_depth_unmatched_counts_stamps_since_the_last_frame_with_depth():
+    a = FrameAssembler(slop_ns=10 * MS)
+    a.add_camera_info(0, CAMERA)
+    assert a.depth_unmatched_ns(5000 * MS) == 0  # no depth stream: nothing is waited for
+    a.add_depth(1000 * MS, np.ones((H_TEST, W_TEST), np.float32))
+    assert a.depth_unmatched_ns(3000 * MS) == 2000 * MS  # since the first depth image, no frame matched yet
+    a.add_pose(2000 * MS, camera_pose(2.0))
+    a.add_depth(2000 * MS, np.ones((H_TEST, W_TEST), np.float32))
+    a.add_image(2000 * MS, pattern_image(0), OPTICAL_FRAME)
+    (frame,) = a.flush()
+    assert frame.depth is not None
+    assert a.depth_unmatched_ns(4500 * MS) == 2500 * MS  # since that frame
+    a.add_pose(5000 * MS, camera_pose(5.0))
+    a.add_image(5000 * MS, pattern_image(1), OPTICAL_FRAME)  # no depth near it: it does not move the count
+    (frame,) = a.flush()
+    assert frame.depth is None and a.depth_unmatched_ns(6000 * MS) == 4000 * MS
+
+
 def test_distorted_camera_is_undistorted():
     D = np.array([-0.2, 0.05, 0.001, -0.001, 0.0])
     model = CameraModel(K=K_TEST, width=W_TEST, height=H_TEST, distortion_model="plumb_bob", D=D)

@@ -474,7 +474,7 @@ def test_checkpoint_restart_answers_the_same_at_once(world):
     # A frame whose depth image was lost while the depth stream runs is no keyframe candidate (the next frame with
     # depth is): counted, not warned; frames with their depth never are.
     import msg_adapters
-    from ros2_opennerf.node.ingest import DEPTH_SKIPS_AT_MOST
+    from ros2_opennerf.node.ingest import DEPTH_UNMATCHED_NS
 
     f, depth_topic = frames[10], "/restored/depth"
     lost = base + 3_000_000_000
@@ -489,17 +489,20 @@ def test_checkpoint_restart_answers_the_same_at_once(world):
              what="the frame without its depth skipped")
     assert restored.status()["keyframes_skipped_without_depth"] == 1
     assert all(kf.frame.depth is not None for kf in restored.engine.store.keyframes)
-    assert not any(f"had no {depth_topic} image within slop_s" in w for w in restored.warnings)
-    # Depth stamped 50 ms after each image (slop_s 20 ms): past DEPTH_SKIPS_AT_MOST in a row, frames go on without
-    # depth, with a warning.
-    for k in range(DEPTH_SKIPS_AT_MOST):
-        stamp = lost + (k + 6) * 100_000_000
+    assert not any(f"had a {depth_topic} image within slop_s" in w for w in restored.warnings)
+    # Depth stamped 50 ms after each image (slop_s 20 ms): past DEPTH_UNMATCHED_NS of stamps since the last frame
+    # matched to a depth image, frames go on without depth, with a warning.
+    since = lost - restored.assembler.depth_unmatched_ns(lost)  # the last frame with depth
+    stamps = [lost + 600_000_000 + k * 500_000_000 for k in range(12)]
+    for stamp in stamps:
         pub.publish_frame(dataclasses.replace(f, stamp_ns=stamp, depth=None))
         depth_at(stamp + 50_000_000)
         time.sleep(0.05)
-    wait_for(lambda: any(f"had no {depth_topic} image within slop_s" in w for w in restored.warnings) or None, 30.0,
+    wait_for(lambda: any(f"had a {depth_topic} image within slop_s" in w for w in restored.warnings) or None, 30.0,
              what="a warning that depth never matches")
-    assert restored.status()["keyframes_skipped_without_depth"] == DEPTH_SKIPS_AT_MOST
+    waited = sum(1 for stamp in stamps if stamp - since <= DEPTH_UNMATCHED_NS)
+    assert 0 < waited < len(stamps)
+    assert restored.status()["keyframes_skipped_without_depth"] == 1 + waited
     restored.shutdown()
 
 

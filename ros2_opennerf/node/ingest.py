@@ -29,9 +29,11 @@ ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
 DEPTH_STREAMING_NS = 1_000_000_000
 """A frame without depth is not a keyframe candidate while a depth image stamped at most this much earlier (or any
 later) has arrived: its own depth image was lost, the stream itself runs."""
-DEPTH_SKIPS_AT_MOST = 30
-"""Frames without depth skipped in a row at most: past it the depth stamps never match the images' (a wrong slop_s or
-clock), and frames go on without depth, with a warning."""
+DEPTH_UNMATCHED_NS = 5_000_000_000
+"""Frames without depth are skipped for at most this long in stamps since the last frame matched to a depth image (or
+the first depth image): past it the depth stamps never match the images' (a wrong slop_s or clock, or a node so loaded
+that it loses most depth images), and frames go on without depth, with a warning. In time rather than in frames, so
+that a 30 Hz camera and a 1 Hz one wait alike."""
 
 
 def _latched(depth: int = 1) -> QoSProfile:
@@ -266,21 +268,19 @@ class IngestMixin:
             self.reject("no gt objects", f"image at {frame.stamp_ns} ns: no {self._params['gt_objects_topic']} id "
                         "image within slop_s; expected one per image for the simulated backend")
             return
-        if frame.depth is not None:
-            self._without_depth_in_a_row = 0
-        elif self.assembler.depth_streaming(frame.stamp_ns, DEPTH_STREAMING_NS):
+        if frame.depth is None and self.assembler.depth_streaming(frame.stamp_ns, DEPTH_STREAMING_NS):
             # Its depth image was lost (a best-effort stream under load) or the depth camera runs slower than the
             # colour one: as a keyframe without depth it would allocate its whole view frustum in the map, be
             # triangulated and get rendered depth; the next frame with depth serves better. Counted, not warned,
-            # unless no frame has had depth for a while (then the stamps never match: go on without depth).
-            self._without_depth_in_a_row += 1
-            if self._without_depth_in_a_row <= DEPTH_SKIPS_AT_MOST:
+            # unless no frame has matched a depth image for a while (then go on without depth).
+            unmatched = self.assembler.depth_unmatched_ns(frame.stamp_ns)
+            if unmatched <= DEPTH_UNMATCHED_NS:
                 self.count("keyframes_skipped_without_depth")
                 return
-            self.warn("no depth within slop_s", f"the last {self._without_depth_in_a_row} images had no "
-                      f"{self._params['depth_topic']} image within slop_s ({self._params['slop_s']} s) although that "
-                      "stream publishes (depth images lost under load, or stamps that never match): their keyframes "
-                      "go on without depth; expected a depth image stamped within slop_s of each image")
+            self.warn("no depth within slop_s", f"no image has had a {self._params['depth_topic']} image within "
+                      f"slop_s ({self._params['slop_s']} s) for {unmatched / 1e9:.1f} s of stamps although that "
+                      "stream publishes (depth images lost under load, or stamps that never match): keyframes go on "
+                      "without depth; expected a depth image stamped within slop_s of each image")
         accepted, _why = self.selector.consider(frame.stamp_ns, frame.pose_c2w)
         if not accepted:
             self.count("keyframes_skipped")

@@ -79,7 +79,6 @@ class OpenNerfNode(GuardMixin, ParametersMixin, IngestMixin, WorkersMixin, Servi
         self._publish_lock = threading.Lock()
         self._save_lock = threading.Lock()
         self._keyframe_shape: tuple[int, int] | None = None  # (H, W) of the first keyframe: all must share it
-        self._without_depth_in_a_row = 0  # frames offered without depth while the depth stream runs (ingest)
         self._newest_stamp: int | None = None
         self._last_stamp: dict[str, int] = {}
         self.callback_seconds: deque[float] = deque(maxlen=10000)

@@ -96,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=72)
     ap.add_argument("--size", default="200x150")
     ap.add_argument("--no-depth", action="store_true", help="write the scene without its depth topic")
+    ap.add_argument("--no-stereo", action="store_true", help="replay with --no-stereo (triangulated depth only)")
     ap.add_argument("--modes", default=",".join(MODES), help=f"comma-separated subset of {', '.join(MODES)}")
     ap.add_argument("--work", default="runs/bench_seeds", help="scene and runs go here")
     ap.add_argument("--reuse", action="store_true", help="keep the metrics.json of runs already in --work")
@@ -118,12 +119,13 @@ def main(argv: list[str] | None = None) -> int:
     runs = [(seed, mode) for seed in seeds for mode in modes]
 
     def run_one(seed: int, mode: str) -> dict:
-        out = work / f"seed{seed}{'_nodepth' if args.no_depth else ''}" / mode
+        out = work / f"seed{seed}{'_nodepth' if args.no_depth else ''}{'_nostereo' if args.no_stereo else ''}" / mode
         path = out / "metrics.json"
         if not (args.reuse and path.exists()):
             t = time.monotonic()
             opennerf("replay", str(bag), "--eval", "--quiet", "--iters", str(args.iters), "--seed", str(seed),
-                     *(["--no-integration"] if mode == MODES[1] else []), "--out", str(out),
+                     *(["--no-integration"] if mode == MODES[1] else []),
+                     *(["--no-stereo"] if args.no_stereo else []), "--out", str(out),
                      threads=max(1, (os.cpu_count() or 1) // max(1, args.jobs)) if args.jobs > 1 else 0)
             wall[mode].append(time.monotonic() - t)
         m = json.loads(path.read_text())

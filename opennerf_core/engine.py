@@ -275,7 +275,7 @@ class Engine:
             Ks = np.stack([np.asarray(kf.frame.K, np.float64) for kf in todo])
             poses = np.stack([np.asarray(kf.frame.pose_c2w, np.float64) for kf in todo])
             indices = [kf.frame.index for kf in todo]
-        from opennerf_core.sfm import sparse_depth_maps, triangulate_with_poses
+        from opennerf_core.sfm import sparse_depth_maps, triangulate_with_poses, with_stereo_depth
         from opennerf_core.sfm.errors import SfmError
 
         try:
@@ -284,6 +284,8 @@ class Engine:
             log.warning("triangulation of %d keyframes without depth failed: %s", len(todo), exc)
             return 0
         maps = sparse_depth_maps(tri, Ks, poses, [(im.shape[1], im.shape[0]) for im in images])
+        if self.config.stereo_depth:
+            maps = with_stereo_depth(maps, images, Ks, poses)
         done = 0
         with self.locked():
             positions = {kf.frame.index: i for i, kf in enumerate(self.store.keyframes)}

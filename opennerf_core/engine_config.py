@@ -51,6 +51,10 @@ class EngineConfig:
     triangulate: bool = True
     """Keyframes without sensor depth get sparse geometry from feature matches triangulated with their known poses
     (pycolmap): density seeds, DS-NeRF depth targets weighted by reprojection error, and map blocks around them."""
+    stereo_depth: bool = True
+    """Keyframes without sensor depth also get dense depth targets where two stereo partners agree (OpenCV's
+    rectification and semi-global matching with their known poses; ``sfm/stereo.py``), between the triangulated
+    points."""
     triangulate_window: int = 32
     """Triangulate over at most this many of the latest keyframes without depth at a time (the node runs it
     incrementally, off the callback threads)."""

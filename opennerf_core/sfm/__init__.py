@@ -2,7 +2,8 @@
 
 - :func:`run_sfm` (``mapping``): poses and one shared (or the given) pinhole camera from images alone.
 - :func:`triangulate_with_poses` (``triangulation``): sparse points from images with known poses and intrinsics;
-  :func:`sparse_depth_maps` (``sparse_depth``) turns them into per-view depth targets (DS-NeRF style).
+  :func:`sparse_depth_maps` (``sparse_depth``) turns them into per-view depth targets (DS-NeRF style);
+  :func:`with_stereo_depth` (``stereo``) fills in dense targets between them from rectified stereo pairs (OpenCV).
 - :func:`umeyama`, :func:`align_trajectory` (``alignment``): Sim(3) alignment and the absolute trajectory error.
 - :func:`scale_from_depth`, :func:`scale_from_reference` (``scale``): metric scale of an SfM model.
 - :func:`write_tum`, :func:`read_tum` (``tum``): TUM trajectory files.
@@ -28,6 +29,9 @@ _EXPORTS = {
     "TriangulatedPoints": "triangulation",
     "triangulate_with_poses": "triangulation",
     "sparse_depth_maps": "sparse_depth",
+    "StereoOptions": "stereo",
+    "stereo_depth_maps": "stereo",
+    "with_stereo_depth": "stereo",
     "umeyama": "alignment",
     "align_trajectory": "alignment",
     "AlignmentResult": "alignment",

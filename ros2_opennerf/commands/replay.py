@@ -31,6 +31,9 @@ def add_parser(p: argparse.ArgumentParser) -> None:
                    help="ground truth of a query: ids or label names (repeatable)")
     p.add_argument("--no-integration", action="store_true",
                    help="the paper's ablation: distil each view's own embeddings, no fusion")
+    p.add_argument("--no-stereo", action="store_true",
+                   help="without depth, train on the triangulated points' depth alone, not also on the stereo depth "
+                   "between them (EngineConfig.stereo_depth)")
     p.add_argument("--no-centering", action="store_true",
                    help="fuse and distil the raw embeddings, as the paper does, not the embeddings minus their "
                    "model's mean (the default; see KnowledgeConfig.center_embeddings)")
@@ -97,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
         device=args.device, seed=args.seed, knowledge=KnowledgeConfig(integration=not args.no_integration,
                                                                 center_embeddings=not args.no_centering)
     )
+    config.stereo_depth = not args.no_stereo
     if args.models:
         config.backend = "onnx"
         config.backend_options = {"models_dir": args.models}

@@ -1,0 +1,126 @@
+"""Dense depth from posed stereo pairs (opennerf_core.sfm.stereo) against the renderer's exact depth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from opennerf_core.scenes import build_scene, intrinsics, look_at, render_view
+from opennerf_core.sfm.stereo import StereoOptions, choose_partners, pair_depth, stereo_depth_maps, with_stereo_depth
+
+W, H = 320, 240
+TARGET = np.array([0.0, 0.0, 0.8])  # the demo table's top
+EYE = np.array([2.0, -1.2, 1.6])
+
+
+@pytest.fixture(scope="module")
+def views():
+    scene, K = build_scene(0), intrinsics(W, H, 60.0)
+    pose = look_at(EYE, TARGET)
+    right, down, forward = pose[:3, 0], pose[:3, 1], pose[:3, 2]
+    eyes = {"ref": EYE, "right": EYE + 0.25 * right, "left": EYE - 0.25 * right, "up": EYE - 0.25 * down,
+            "forward": EYE + 0.3 * forward}
+    out = {}
+    for name, eye in eyes.items():
+        p = look_at(eye, TARGET)
+        out[name] = (render_view(scene, K, p, W, H), K, p)
+    return out
+
+
+def depth_error(depth: np.ndarray, truth: np.ndarray) -> tuple[float, float, float]:
+    """(share of the pixels with a true depth that got one, median relative error, share more than 5 % off)."""
+    has = truth > 0
+    ok = np.isfinite(depth) & has
+    rel = np.abs(depth[ok] - truth[ok]) / truth[ok]
+    return float(ok.sum() / has.sum()), float(np.median(rel)), float((rel > 0.05).mean())
+
+
+@pytest.mark.parametrize("partner", ["right", "left", "up"])
+def test_a_pair_gives_the_rendered_depth_whichever_side_the_partner_is_on(views, partner):
+    # Right: SGBM's own orientation; left: the pair mirrored; up: a vertical baseline, transposed.
+    (ref, K, pose), (other, _, other_pose) = views["ref"], views[partner]
+    truth = ref.depth
+    near_far = (0.8 * truth[truth > 0].min(), 1.25 * truth.max())
+    depth = pair_depth(ref.rgb, K, pose, other.rgb, K, other_pose, near_far, StereoOptions())
+    coverage, median, wrong = depth_error(depth, truth)
+    assert coverage > 0.4
+    assert median < 0.015
+    assert wrong < 0.2  # occlusion borders and textureless patches; two partners that agree remove most
+
+
+def test_two_partners_that_agree_leave_few_wrong_depths(views):
+    names = ["ref", "right", "left", "up"]
+    images = [views[n][0].rgb for n in names]
+    Ks = np.stack([views[n][1] for n in names])
+    poses = np.stack([views[n][2] for n in names])
+    truth = views["ref"][0].depth
+    ranges = [(0.8 * truth[truth > 0].min(), 1.25 * truth.max())] * len(names)
+    (depth, weight), *_ = stereo_depth_maps(images, Ks, poses, ranges)
+    coverage, median, wrong = depth_error(depth, truth)
+    assert coverage > 0.3 and median < 0.01 and wrong < 0.03  # one pair alone: 13-18 % more than 5 % off
+    assert set(np.unique(weight)) <= {0.0, StereoOptions().weight}
+    assert np.all(np.isfinite(depth) == (weight > 0))
+
+
+def test_partners_are_sideways_within_the_baseline_bounds(views):
+    names = ["ref", "right", "left", "up", "forward"]
+    poses = np.stack([views[n][2] for n in names])
+    z = float(np.linalg.norm(EYE - TARGET))
+    partners = choose_partners(poses, [z] * len(names), StereoOptions(), count=2)
+    assert set(partners[0]) == {1, 2}  # one on either side; never the view ahead along its axis (index 4)
+    assert 4 not in partners[0]
+    assert choose_partners(poses, [np.nan] * len(names), StereoOptions())[0] == []  # no depth scale: no pair
+    far = choose_partners(poses, [100 * z] * len(names), StereoOptions())  # baselines too short at that depth
+    assert far[0] == []
+
+
+def test_triangulated_points_keep_their_pixels_and_stereo_fills_between(views):
+    names = ["ref", "right", "left"]
+    images = [views[n][0].rgb for n in names]
+    Ks = np.stack([views[n][1] for n in names])
+    poses = np.stack([views[n][2] for n in names])
+    rng = np.random.default_rng(0)
+    sparse = []
+    for n in names:
+        truth = views[n][0].depth
+        d, w = np.full((H, W), np.nan, np.float32), np.zeros((H, W), np.float32)
+        ys, xs = np.nonzero(truth > 0)
+        pick = rng.choice(len(ys), 200, replace=False)
+        d[ys[pick], xs[pick]], w[ys[pick], xs[pick]] = truth[ys[pick], xs[pick]], 0.9
+        sparse.append((d, w))
+    (depth, weight), *_ = with_stereo_depth(sparse, images, Ks, poses)
+    kept = np.isfinite(sparse[0][0])
+    np.testing.assert_array_equal(depth[kept], sparse[0][0][kept])
+    assert np.all(weight[kept] == 0.9)
+    filled = np.isfinite(depth) & ~kept
+    assert filled.sum() > 20 * kept.sum()
+    assert np.all(weight[filled] == StereoOptions().weight)
+
+
+@pytest.mark.parametrize("stereo", [True, False])
+def test_keyframes_without_depth_get_stereo_targets_between_their_triangulated_points(stereo):
+    import dataclasses
+
+    from opennerf_core.engine import Engine
+    from opennerf_core.scenes import SceneConfig, generate_frames
+    from tests.conftest import make_fast_backend
+    from tests.test_engine import engine_config
+
+    frames, labels = generate_frames(SceneConfig(num_frames=48, width=200, height=150))
+    frames = list(frames)[:8]  # 7.5 degrees apart around the table
+    engine = Engine(engine_config(stereo_depth=stereo), backend=make_fast_backend(labels))
+    engine.set_labels(labels)
+    for f in frames:
+        engine.add_keyframe(dataclasses.replace(f, depth=None))
+    assert engine.triangulate_keyframes(window=0) == len(frames)
+    slots = engine.store.stacked()
+    depth, weight = slots["depth"].numpy(), slots["depth_weight"].numpy()
+    truth = np.stack([f.depth for f in frames])
+    has = np.isfinite(depth)
+    stereo_pixels = has & (weight == StereoOptions().weight)
+    assert (stereo_pixels.sum() > 10 * (has & ~stereo_pixels).sum()) == stereo
+    if stereo:
+        ok = stereo_pixels & (truth > 0)
+        rel = np.abs(depth[ok] - truth[ok]) / truth[ok]
+        assert ok.sum() > 0.1 * (truth > 0).sum()  # a tenth of the views' pixels, where SfM gives a few hundred
+        assert np.median(rel) < 0.02 and (rel > 0.05).mean() < 0.1

@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 
 from opennerf_core.scenes import build_scene, intrinsics, look_at, render_view
-from opennerf_core.sfm.stereo import StereoOptions, choose_partners, pair_depth, stereo_depth_maps, with_stereo_depth
+from opennerf_core.sfm.stereo import (
+    StereoOptions,
+    choose_partners,
+    depth_range,
+    pair_depth,
+    stereo_depth_maps,
+    with_stereo_depth,
+)
 
 W, H = 320, 240
 TARGET = np.array([0.0, 0.0, 0.8])  # the demo table's top
@@ -124,3 +131,30 @@ def test_keyframes_without_depth_get_stereo_targets_between_their_triangulated_p
         rel = np.abs(depth[ok] - truth[ok]) / truth[ok]
         assert ok.sum() > 0.1 * (truth > 0).sum()  # a tenth of the views' pixels, where SfM gives a few hundred
         assert np.median(rel) < 0.02 and (rel > 0.05).mean() < 0.1
+
+
+def test_real_frames_without_two_partners_get_no_stereo_depth():
+    """3DMatch's five real frames (poses of a reconstruction): three are 1.5-3 cm apart at 3 m (disparities of a
+    few pixels, below what their poses hold), the other two 1.1-1.4 m and 15-44 degrees from everything. No view
+    has two partners, so none gets stereo depth; a lone pair of them matched mostly garbage (median error > 80 %)."""
+    from ros2_opennerf.sources import open_folder
+    from tests.helpers_bags import REAL_DATA
+
+    frames = open_folder(REAL_DATA / "nvblox-3dmatch/seq-01").frames
+    sparse = []
+    for f in frames:
+        d = np.full(f.depth.shape, np.nan, np.float32)
+        d[::40, ::40] = np.where(f.depth[::40, ::40] > 0, f.depth[::40, ::40], np.nan)  # a sparse grid of the sensor's
+        sparse.append((d, np.where(np.isfinite(d), 0.9, 0.0).astype(np.float32)))
+    out = with_stereo_depth(sparse, [f.rgb for f in frames], np.stack([f.K for f in frames]),
+                            np.stack([f.pose_c2w for f in frames]))
+    for (d, w), (d0, w0) in zip(out, sparse):
+        np.testing.assert_array_equal(d, d0)
+        np.testing.assert_array_equal(w, w0)
+
+    i, j = 3, 4  # frames 116 and 422, the one pair the baseline bounds allow
+    truth = frames[i].depth
+    near_far = depth_range(np.where(truth > 0, truth, np.nan))
+    depth = pair_depth(frames[i].rgb, frames[i].K, frames[i].pose_c2w, frames[j].rgb, frames[j].K,
+                       frames[j].pose_c2w, near_far, StereoOptions())
+    assert depth_error(depth, truth)[1] > 0.5

@@ -44,9 +44,8 @@ class StereoOptions:
     agreement: float = 0.03
     """Two partners' depths agree when they differ by at most this fraction of their mean."""
     weight: float = 0.5
-    """Weight of a stereo depth target where two partners agree (a sensor's depth weighs 1)."""
-    single_weight: float = 0.25
-    """Weight where a view has one usable partner only (its left-right checked depth alone)."""
+    """Weight of a stereo depth target where two partners agree (a sensor's depth weighs 1). A view with one
+    partner gets none: on real frames (3DMatch, poses of a reconstruction) a lone wide pair matched garbage."""
     edge_radius: int = 3
     """Depths within this many pixels of a depth jump are dropped: block matching fattens a foreground object over
     the background beside it (on the demo, most depths more than 5 % off lay there)."""
@@ -182,8 +181,8 @@ def stereo_depth_maps(images: Sequence[np.ndarray], Ks: np.ndarray, poses_c2w: n
                       z_ranges: Sequence[tuple[float, float] | None],
                       options: StereoOptions | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
     """One ``(depth [H, W] float32, weight [H, W] float32)`` per view (input order): the depths two partners agree
-    on (weight ``options.weight``), or one partner's where a view has only one (``options.single_weight``); NaN
-    and 0 elsewhere. ``z_ranges`` per view (near, far), e.g. from its triangulated points; None skips a view."""
+    on (weight ``options.weight``); NaN and 0 elsewhere, and everywhere in a view with fewer than two partners.
+    ``z_ranges`` per view (near, far), e.g. from its triangulated points; None skips a view."""
     options = options or StereoOptions()
     poses = np.asarray(poses_c2w, dtype=np.float64)
     Ks = np.asarray(Ks, dtype=np.float64)
@@ -196,7 +195,7 @@ def stereo_depth_maps(images: Sequence[np.ndarray], Ks: np.ndarray, poses_c2w: n
     for a, chosen in enumerate(partners):
         H, W = images[a].shape[:2]
         depth, weight = np.full((H, W), np.nan, np.float32), np.zeros((H, W), np.float32)
-        if z_ranges[a] is not None and chosen:
+        if z_ranges[a] is not None and len(chosen) >= 2:
             maps = [pair_depth(images[a], Ks[a], poses[a], images[b], Ks[b], poses[b], z_ranges[a], options)
                     for b in chosen if images[b].shape[:2] == (H, W)]
             maps = [drop_depth_edges(m, options.edge_radius, options.edge_jump) for m in maps]
@@ -206,9 +205,6 @@ def stereo_depth_maps(images: Sequence[np.ndarray], Ks: np.ndarray, poses_c2w: n
                     agree = np.abs(d1 - d2) <= options.agreement * 0.5 * (d1 + d2)
                 depth[agree] = 0.5 * (d1[agree] + d2[agree])
                 weight[agree] = options.weight
-            elif maps:
-                ok = np.isfinite(maps[0])
-                depth[ok], weight[ok] = maps[0][ok], options.single_weight
         out.append((depth, weight))
     return out
 

@@ -42,6 +42,12 @@ def depth_error(depth: np.ndarray, truth: np.ndarray) -> tuple[float, float, flo
     return float(ok.sum() / has.sum()), float(np.median(rel)), float((rel > 0.05).mean())
 
 
+def on_background(depth: np.ndarray, truth: np.ndarray) -> float:
+    """Share of the depths given where there is no surface (the renderer's sky, depth 0)."""
+    given = np.isfinite(depth)
+    return float((given & ~(truth > 0)).sum() / max(1, given.sum()))
+
+
 @pytest.mark.parametrize("partner", ["right", "left", "up"])
 def test_a_pair_gives_the_rendered_depth_whichever_side_the_partner_is_on(views, partner):
     # Right: SGBM's own orientation; left: the pair mirrored; up: a vertical baseline, transposed.
@@ -64,7 +70,8 @@ def test_two_partners_that_agree_leave_few_wrong_depths(views):
     ranges = [(0.8 * truth[truth > 0].min(), 1.25 * truth.max())] * len(names)
     (depth, weight), *_ = stereo_depth_maps(images, Ks, poses, ranges)
     coverage, median, wrong = depth_error(depth, truth)
-    assert coverage > 0.3 and median < 0.01 and wrong < 0.03  # one pair alone: 13-18 % more than 5 % off
+    assert coverage > 0.08 and median < 0.01 and wrong < 0.03  # one pair alone: 13-18 % more than 5 % off
+    assert on_background(depth, truth) < 0.01  # a flat sky matches anywhere; outlines fatten over it
     assert set(np.unique(weight)) <= {0.0, StereoOptions().weight}
     assert np.all(np.isfinite(depth) == (weight > 0))
 
@@ -129,8 +136,9 @@ def test_keyframes_without_depth_get_stereo_targets_between_their_triangulated_p
     if stereo:
         ok = stereo_pixels & (truth > 0)
         rel = np.abs(depth[ok] - truth[ok]) / truth[ok]
-        assert ok.sum() > 0.1 * (truth > 0).sum()  # a tenth of the views' pixels, where SfM gives a few hundred
+        assert ok.sum() > 0.05 * (truth > 0).sum()  # thousands of pixels a view, where SfM gives a few hundred
         assert np.median(rel) < 0.02 and (rel > 0.05).mean() < 0.1
+        assert on_background(np.where(stereo_pixels, depth, np.nan), truth) < 0.01
 
 
 def test_real_frames_without_two_partners_get_no_stereo_depth():

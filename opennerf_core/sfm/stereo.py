@@ -41,6 +41,9 @@ class StereoOptions:
     """SGBM's matching window (odd)."""
     uniqueness_ratio: int = 10
     """SGBM: how much the best match must beat the second best, per cent."""
+    min_texture: float = 4.0
+    """Smallest standard deviation of the grey level (0-255) over the matching window: a flat patch (a white wall,
+    the sky) matches at any disparity, and two partners can agree on a wrong one."""
     agreement: float = 0.03
     """Two partners' depths agree when they differ by at most this fraction of their mean."""
     weight: float = 0.5
@@ -51,6 +54,10 @@ class StereoOptions:
     the background beside it (on the demo, most depths more than 5 % off lay there)."""
     edge_jump: float = 0.12
     """A depth jump: neighbours within ``edge_radius`` whose depths differ by more than this fraction."""
+    unknown_radius: int = 2
+    """Depths within this many pixels of an unmatched pixel are dropped too: the outline of an object against a
+    flat background is a jump with no depth on its far side (on the demo, 3 % of the depths lay on the sky beside
+    outlines without this, 0.4 % with it)."""
 
 
 def choose_partners(poses_c2w: np.ndarray, median_depths: Sequence[float], options: StereoOptions,
@@ -126,6 +133,12 @@ def pair_depth(rgb_a: np.ndarray, K_a: np.ndarray, pose_a: np.ndarray, rgb_b: np
             for im, (mx, my) in zip((rgb_a, rgb_b), maps))
     inside = cv2.remap(np.full((H, W), 255, np.uint8), *maps[0], cv2.INTER_NEAREST, borderValue=0) > 0
 
+    def textured(img: np.ndarray) -> np.ndarray:
+        # The grey level's standard deviation over the matching window.
+        g = img.astype(np.float32)
+        mean = cv2.blur(g, (bs, bs))
+        return np.sqrt(np.maximum(cv2.blur(g * g, (bs, bs)) - mean * mean, 0.0)) >= options.min_texture
+
     def to_rows(img: np.ndarray) -> np.ndarray:
         # SGBM matches along rows with the reference (a) as the left view: transpose a vertical pair, mirror a
         # pair whose b lies on a's left.
@@ -133,10 +146,10 @@ def pair_depth(rgb_a: np.ndarray, K_a: np.ndarray, pose_a: np.ndarray, rgb_b: np
         return np.ascontiguousarray(img[:, ::-1] if offset > 0 else img)
 
     near, far = z_range
+    bs = options.block_size
     d_min = max(0, int(np.floor(f * baseline / far)))
     d_max = int(np.ceil(f * baseline / max(near, 1e-6)))
     span = int(np.clip(16 * np.ceil((d_max - d_min + 1) / 16), 16, options.max_disparities))
-    bs = options.block_size
     sgbm = cv2.StereoSGBM_create(minDisparity=d_min, numDisparities=span, blockSize=bs, P1=8 * bs * bs,
                                  P2=32 * bs * bs, disp12MaxDiff=1, uniquenessRatio=options.uniqueness_ratio,
                                  speckleWindowSize=50, speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
@@ -146,7 +159,9 @@ def pair_depth(rgb_a: np.ndarray, K_a: np.ndarray, pose_a: np.ndarray, rgb_b: np
     disparity = sgbm.compute(left, right)[:, pad:].astype(np.float32) / 16.0
     disparity = disparity[:, ::-1] if offset > 0 else disparity
     disparity = disparity.T if vertical else disparity
-    disparity[~((disparity >= max(d_min, 0.5)) & inside)] = np.nan
+    # A disparity at either end of the search is content outside its range: beyond the far bound (a sky, a
+    # featureless distance) or nearer than the range cut to max_disparities. A flat patch matches anywhere.
+    disparity[~((disparity > max(d_min, 0.5)) & (disparity < d_min + span - 1) & inside & textured(A))] = np.nan
     # Each of a's pixels looks up its rectified position (nearest: a disparity is not interpolated across an
     # outline): z in the rectified frame is f * baseline / disparity, and a's z is that over the ray's z there.
     v, u = np.mgrid[0:H, 0:W].astype(np.float64)
@@ -160,9 +175,9 @@ def pair_depth(rgb_a: np.ndarray, K_a: np.ndarray, pose_a: np.ndarray, rgb_b: np
     return depth
 
 
-def drop_depth_edges(depth: np.ndarray, radius: int, jump: float) -> np.ndarray:
+def drop_depth_edges(depth: np.ndarray, radius: int, jump: float, unknown_radius: int = 0) -> np.ndarray:
     """``depth`` [H, W] (NaN where unknown) with NaN wherever the depths within ``radius`` pixels span more than
-    ``jump`` of the pixel's own."""
+    ``jump`` of the pixel's own, and within ``unknown_radius`` pixels of an unknown one."""
     import cv2
 
     if radius <= 0:
@@ -174,6 +189,9 @@ def drop_depth_edges(depth: np.ndarray, radius: int, jump: float) -> np.ndarray:
     out = depth.copy()
     with np.errstate(invalid="ignore"):
         out[~(high - low <= jump * depth)] = np.nan
+    if unknown_radius > 0:  # beside an unmatched patch lies a jump unseen (an outline against a flat background)
+        k = np.ones((2 * unknown_radius + 1, 2 * unknown_radius + 1), np.uint8)
+        out[cv2.erode(known.astype(np.uint8), k) == 0] = np.nan
     return out
 
 
@@ -198,7 +216,7 @@ def stereo_depth_maps(images: Sequence[np.ndarray], Ks: np.ndarray, poses_c2w: n
         if z_ranges[a] is not None and len(chosen) >= 2:
             maps = [pair_depth(images[a], Ks[a], poses[a], images[b], Ks[b], poses[b], z_ranges[a], options)
                     for b in chosen if images[b].shape[:2] == (H, W)]
-            maps = [drop_depth_edges(m, options.edge_radius, options.edge_jump) for m in maps]
+            maps = [drop_depth_edges(m, options.edge_radius, options.edge_jump, options.unknown_radius) for m in maps]
             if len(maps) >= 2:
                 d1, d2 = maps[0], maps[1]
                 with np.errstate(invalid="ignore"):

@@ -105,8 +105,9 @@ def _grey(rgb: np.ndarray) -> np.ndarray:
 
 def pair_depth(rgb_a: np.ndarray, K_a: np.ndarray, pose_a: np.ndarray, rgb_b: np.ndarray, K_b: np.ndarray,
                pose_b: np.ndarray, z_range: tuple[float, float], options: StereoOptions) -> np.ndarray:
-    """[H, W] float32 z-depth of view a's pixels matched in view b (NaN where unmatched or rejected by SGBM's
-    left-right check). Both images [H, W, 3] uint8 of one size, ``K`` [3, 3], poses camera-to-world [4, 4];
+    """[H, W] float32 z-depth of view a's pixels matched in view b (NaN where unmatched, rejected by SGBM's
+    left-right check, on a flat patch, or at either end of the disparity search). Both images [H, W, 3] uint8 of
+    one size, ``K`` [3, 3], poses camera-to-world [4, 4];
     ``z_range`` (near, far) bounds the disparity search."""
     import cv2
 
@@ -180,15 +181,14 @@ def drop_depth_edges(depth: np.ndarray, radius: int, jump: float, unknown_radius
     ``jump`` of the pixel's own, and within ``unknown_radius`` pixels of an unknown one."""
     import cv2
 
-    if radius <= 0:
-        return depth
-    kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
     known = np.isfinite(depth)
-    high = cv2.dilate(np.where(known, depth, 0.0).astype(np.float32), kernel)
-    low = cv2.erode(np.where(known, depth, np.inf).astype(np.float32), kernel)
     out = depth.copy()
-    with np.errstate(invalid="ignore"):
-        out[~(high - low <= jump * depth)] = np.nan
+    if radius > 0:
+        kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+        high = cv2.dilate(np.where(known, depth, 0.0).astype(np.float32), kernel)
+        low = cv2.erode(np.where(known, depth, np.inf).astype(np.float32), kernel)
+        with np.errstate(invalid="ignore"):
+            out[~(high - low <= jump * depth)] = np.nan
     if unknown_radius > 0:  # beside an unmatched patch lies a jump unseen (an outline against a flat background)
         k = np.ones((2 * unknown_radius + 1, 2 * unknown_radius + 1), np.uint8)
         out[cv2.erode(known.astype(np.uint8), k) == 0] = np.nan

@@ -253,7 +253,7 @@ class FrameAssembler:
         except ValueError as exc:
             return self.record_drop("invalid depth", str(exc))
         self._depth_newest = max(self._depth_newest or int(stamp_ns), int(stamp_ns))
-        self._depth_oldest = min(self._depth_oldest or int(stamp_ns), int(stamp_ns))
+        self._depth_oldest = int(stamp_ns) if self._depth_oldest is None else min(self._depth_oldest, int(stamp_ns))
         return None
 
     def depth_streaming(self, stamp_ns: int, window_ns: int) -> bool:
@@ -267,7 +267,7 @@ class FrameAssembler:
         images: since the newest frame emitted with depth, or since the first depth image; 0 without depth."""
         if self._depth_oldest is None:
             return 0
-        since = max(self._depth_oldest, self._depth_matched or self._depth_oldest)
+        since = self._depth_oldest if self._depth_matched is None else max(self._depth_oldest, self._depth_matched)
         return max(0, int(stamp_ns) - since)
 
     def add_annotation(self, kind: str, stamp_ns: int, ids: np.ndarray) -> str | None:

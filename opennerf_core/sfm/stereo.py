@@ -57,7 +57,7 @@ class StereoOptions:
     unknown_radius: int = 2
     """Depths within this many pixels of an unmatched pixel are dropped too: the outline of an object against a
     flat background is a jump with no depth on its far side (on the demo, 3 % of the depths lay on the sky beside
-    outlines without this, 0.4 % with it)."""
+    outlines without this, 0.4 % with it: bench/bench_stereo.py)."""
 
 
 def choose_partners(poses_c2w: np.ndarray, median_depths: Sequence[float], options: StereoOptions,

@@ -98,9 +98,9 @@ def run(args: argparse.Namespace) -> int:
         topics.pose_topic = TopicConfig.pose_topic
     config = EngineConfig(
         device=args.device, seed=args.seed, knowledge=KnowledgeConfig(integration=not args.no_integration,
-                                                                center_embeddings=not args.no_centering)
+                                                                center_embeddings=not args.no_centering),
+        stereo_depth=not args.no_stereo,
     )
-    config.stereo_depth = not args.no_stereo
     if args.models:
         config.backend = "onnx"
         config.backend_options = {"models_dir": args.models}

@@ -203,6 +203,13 @@ def render_weights(sigma: Tensor, ts: Tensor, path: Tensor | None = None) -> Ten
     return alpha * trans
 
 
+def free_space_loss(weights: Tensor, ts: Tensor, limit: Tensor) -> Tensor:
+    """[N] per ray: the weight of the samples at distances ``ts`` [N, S] nearer than ``limit`` [N], a stretch of the
+    ray that the camera saw through to a surface measured behind it (the line-of-sight prior of depth-supervised
+    NeRFs: what lies in front of a measured surface is empty). ``weights`` [N, S] as :func:`render_weights`."""
+    return (weights * (ts < limit[:, None])).sum(dim=1)
+
+
 def distortion_loss(weights: Tensor, path: Tensor) -> Tensor:
     """Mip-NeRF 360's distortion loss, [N] per ray: sum_ij w_i w_j |m_i - m_j| + 1/3 sum_i w_i^2 d_i over the
     samples' intervals (``path`` [N, S] their starts, as :func:`render_weights` measures them; m their midpoints,

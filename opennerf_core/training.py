@@ -16,7 +16,7 @@ from opennerf_core.field import EmbeddingField
 from opennerf_core.geometry import pixel_rays
 from opennerf_core.knowledge import KeyframeKnowledge, KnowledgeBase
 from opennerf_core.optim import LazyGridAdam
-from opennerf_core.rendering import SamplingConfig, distortion_loss, render_rays
+from opennerf_core.rendering import SamplingConfig, distortion_loss, free_space_loss, render_rays
 from opennerf_core.types import Frame
 
 
@@ -48,6 +48,18 @@ class TrainerConfig:
     distortion_loss_weight_without_depth: float = 0.1
     """The same on a field built without sensor depth (``FieldConfig.without_depth``): nothing else keeps its
     density in one surface, and the demo without depth had floaters in front of and holes in its small objects."""
+    free_space_loss_weight: float = 0.0
+    """Weight of the free-space loss (:func:`opennerf_core.rendering.free_space_loss`) on a field trained with
+    sensor depth: on a ray with a depth target, the weight of its samples in front of the target, nearer than it by
+    ``free_space_margin`` of it plus the surface band, is pushed to 0 (0 disables)."""
+    free_space_loss_weight_without_depth: float = 0.5
+    """The same on a field built without sensor depth, on the rays with a triangulated or stereo target, weighted
+    per pixel as the depth loss is. Without it the demo without depth grew fog above the table: views see the
+    background through it, nothing measures depth there, and the depth loss alone moves only a ray's mean depth;
+    a ray that sees the table behind the fog is evidence that the fog is not there."""
+    free_space_margin: float = 0.05
+    """See ``free_space_loss_weight``: the fraction of the target depth in front of it that is not pushed empty
+    (a triangulated or stereo depth is off by a few per cent)."""
     sparse_depth_rays: float = 0.25
     """Fraction of each step's rays drawn from pixels that have a sparse (triangulated) depth target, when there are
     such pixels: a random pixel rarely hits one of the few hundred points a view sees."""
@@ -76,7 +88,8 @@ class TrainerConfig:
     def __post_init__(self) -> None:
         if not (np.isfinite(self.huber_delta) and self.huber_delta > 0):
             raise ValueError(f"huber_delta {self.huber_delta!r}: expected a finite value > 0")
-        for name in ("embed_loss_weight", "distortion_loss_weight", "distortion_loss_weight_without_depth"):
+        for name in ("embed_loss_weight", "distortion_loss_weight", "distortion_loss_weight_without_depth",
+                     "free_space_loss_weight", "free_space_loss_weight_without_depth", "free_space_margin"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} {value!r}: expected a finite value >= 0")
@@ -439,6 +452,16 @@ class Trainer:
             loss_depth = (w * (out.depth[in_box] - surface_t[in_box]).abs()).sum() / w.sum().clamp_min(1e-6)
             loss = loss + cfg.depth_loss_weight * loss_depth
             result["depth"] = float(loss_depth.detach())
+        free = (cfg.free_space_loss_weight_without_depth if self.model.config.without_depth
+                else cfg.free_space_loss_weight)
+        if free > 0 and in_box.any():
+            band = self.sampling.surface_width_voxels * self.model.voxel_size
+            limit = surface_t[in_box] * (1.0 - cfg.free_space_margin) - band
+            w = data["depth_weight"][f, v, u][in_box]
+            loss_free = free_space_loss(out.weights[in_box], out.ts[in_box], limit)
+            loss_free = (w * loss_free).sum() / w.sum().clamp_min(1e-6)
+            loss = loss + free * loss_free
+            result["free_space"] = float(loss_free.detach())
         distortion = (cfg.distortion_loss_weight_without_depth if self.model.config.without_depth
                       else cfg.distortion_loss_weight)
         if distortion > 0:

@@ -426,6 +426,7 @@ def test_a_field_without_depth_gets_coarse_density_levels_and_one_with_depth_doe
     with_depth = build_engine(small_scene, n_frames=3, steps=1)
     assert len(with_depth.model.density_coarse) == 0
     assert "distortion" not in with_depth.trainer.last_losses  # distortion_loss_weight 0 with depth
+    assert "free_space" not in with_depth.trainer.last_losses  # free_space_loss_weight 0 with depth
     engine = Engine(engine_config(triangulate=False), backend=make_fast_backend(labels))
     engine.set_labels(labels)
     for f in frames[1:4]:

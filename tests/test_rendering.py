@@ -10,6 +10,7 @@ from opennerf_core.rendering import (
     SamplingConfig,
     distortion_loss,
     estimate_surface,
+    free_space_loss,
     occupied_distance,
     ray_box_intersection,
     render_rays,
@@ -111,6 +112,23 @@ def test_distortion_loss_equals_its_double_sum_and_prefers_one_surface():
     two = torch.zeros_like(path)
     two[0, 5] = two[0, 15] = 0.45
     assert float(distortion_loss(one, path)) < 0.1 * float(distortion_loss(two, path))
+
+
+def test_free_space_loss_is_the_weight_in_front_of_the_limit_and_carves_a_floater():
+    ts = torch.linspace(0.0, 2.0, 21, dtype=torch.float64)[None].repeat(2, 1)  # samples every 0.1 m
+    w = torch.zeros_like(ts)
+    w[:, 15] = 0.8  # a surface at 1.5 m
+    w[1, 5] = 0.15  # a floater at 0.5 m, in front of it
+    limit = torch.tensor([1.4, 1.4], dtype=torch.float64)
+    torch.testing.assert_close(free_space_loss(w, ts, limit), torch.tensor([0.0, 0.15], dtype=torch.float64))
+    # Its gradient, through the rendering weights, lowers the density in front of the limit (the weight there is
+    # 1 - transmittance at the limit) and leaves the surface's alone.
+    sigma = torch.zeros_like(ts)
+    sigma[:, 15], sigma[1, 5] = 50.0, 5.0
+    sigma.requires_grad_(True)
+    free_space_loss(render_weights(sigma, ts), ts, limit).sum().backward()
+    front = ts[0] < 1.4
+    assert torch.all(sigma.grad[:, front] > 0) and torch.all(sigma.grad[:, ~front] == 0)
 
 
 def test_render_rays_composites_colour_and_depth_with_its_weights():

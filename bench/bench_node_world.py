@@ -2,12 +2,16 @@
 
     python bench/bench_node_world.py explore               # explore bag (table, 4.5 m walk, desk), with depth
     python bench/bench_node_world.py explore --no-depth    # the same bag without its depth topic
+    python bench/bench_node_world.py table [--no-depth]    # the demo's table-top bag, 72 frames
     python bench/bench_node_world.py memory                # the explore layout 4 times along a 31 m corridor
 
 ``explore``: after the bag ends, every ``--every`` seconds for ``--minutes``, the node is asked for each desk object
 (which the camera sees only in the second half of the bag) and for each first-table object; printed: found and the
 distance of the answer's centroid from the object's true centroid (the mean of its surface points in every frame,
 back-projected from the renderer's depth and ids), target <= 10 cm within 2 minutes of the bag's end.
+
+``table``: the same for the demo's table-top bag and its 9 objects on the table, asked for 3 minutes after the bag
+ends, an answer right within 4 cm (issue 9: without a depth topic, as right as with it within 3 minutes).
 
 ``memory``: the node's resident memory and map memory against the distance the camera has travelled, with
 ``max_map_memory_mb`` set low enough that the cap is reached; the map levels off at the cap while the robot drives
@@ -83,16 +87,29 @@ def play(bag: Path, rate: float) -> subprocess.Popen:
                             env=os.environ.copy())
 
 
-def run_explore(args) -> dict:
+def object_groups(layout: str, labels) -> dict[str, list[tuple[int, str]]]:
+    """The objects asked for, by group: explore's desk objects and first-table objects; the table's objects."""
     from opennerf_core.scene.desk import DESK_OBJECTS
+
+    objects = [(g, n) for g, n in sorted(labels.objects.items())
+               if n not in ("desk", "table", "floor", "wall", "ceiling")]
+    if layout == "table":
+        return {"table": objects}
+    return {"desk": [(g, n) for g, n in objects if n in DESK_OBJECTS],
+            "first table": [(g, n) for g, n in objects if n not in DESK_OBJECTS]}
+
+
+def run_world(args) -> dict:
     from opennerf_core.scenes import SceneConfig, generate_frames
     from ros2_opennerf.bag_writer import write_scene_bag
 
-    frames, labels = generate_frames(SceneConfig(layout="explore", num_frames=args.frames))
+    layout = "table" if args.what == "table" else "explore"
+    frames, labels = generate_frames(SceneConfig(layout=layout, num_frames=args.frames))
     frames = list(frames)
     truth = true_centroids(frames)
+    within = args.within_cm / 100.0
     tmp = tempfile.TemporaryDirectory(prefix="bench_node_world_")
-    bag = Path(tmp.name) / "explore.mcap"
+    bag = Path(tmp.name) / f"{layout}.mcap"
     bag_frames = frames if not args.no_depth else [dataclasses.replace(f, depth=None) for f in frames]
     write_scene_bag(bag, iter(bag_frames), labels, rate_hz=10.0, progress=False)
     overrides = [Parameter("depth_topic", value="")] if args.no_depth else []
@@ -103,10 +120,9 @@ def run_explore(args) -> dict:
     if player.returncode != 0:
         raise SystemExit(f"opennerf play failed ({player.returncode}): {err[-2000:]}")
     t_end = time.monotonic()
-    print(f"bag played in {t_end - t0:.1f} s; {node.status()['keyframes']} keyframes so far", flush=True)
-    desk = [(g, n) for g, n in sorted(labels.objects.items()) if n in DESK_OBJECTS]
-    table = [(g, n) for g, n in sorted(labels.objects.items())
-             if n not in DESK_OBJECTS and n not in ("desk", "table", "floor", "wall", "ceiling")]
+    print(f"{layout} bag ({'no depth' if args.no_depth else 'with depth'}) played in {t_end - t0:.1f} s; "
+          f"{node.status()['keyframes']} keyframes so far", flush=True)
+    groups = object_groups(layout, labels)
     rows = []
     deadline = t_end + 60.0 * args.minutes
     while time.monotonic() < deadline:
@@ -115,26 +131,27 @@ def run_explore(args) -> dict:
             time.sleep(wait)
         when = time.monotonic() - t_end
         answers = {}
-        for gid, name in desk + table:
-            r = node.engine.query(name, render_image=False)
-            err_m = float(np.linalg.norm(r.centroid - truth[gid])) if r.found and gid in truth else float("nan")
-            answers[name] = {"found": bool(r.found), "error_m": err_m, "desk": name in DESK_OBJECTS}
-        ok = sum(a["found"] and a["error_m"] <= 0.10 for a in answers.values() if a["desk"])
-        ok_t = sum(a["found"] and a["error_m"] <= 0.10 for a in answers.values() if not a["desk"])
+        for group, objects in groups.items():
+            for gid, name in objects:
+                r = node.engine.query(name, render_image=False)
+                err_m = float(np.linalg.norm(r.centroid - truth[gid])) if r.found and gid in truth else float("nan")
+                answers[name] = {"found": bool(r.found), "error_m": err_m, "group": group}
+        counts = {g: sum(a["found"] and a["error_m"] <= within for a in answers.values() if a["group"] == g)
+                  for g in groups}
         st = node.status()
-        rows.append({"after_s": when, "desk_within_10cm": ok, "table_within_10cm": ok_t, "answers": answers,
+        rows.append({"after_s": when, "within_m": within, "right": counts, "answers": answers,
                      "steps": st["training_steps"], "keyframes": st["keyframes"]})
-        print(f"+{when:5.0f} s after the bag: desk {ok}/{len(desk)} within 10 cm, first table {ok_t}/{len(table)}; "
+        right = ", ".join(f"{g} {counts[g]}/{len(groups[g])}" for g in groups)
+        print(f"+{when:5.0f} s after the bag: {right} within {args.within_cm:g} cm; "
               f"{st['training_steps']} steps, {st['keyframes']} keyframes, map "
               f"{node.engine.map.memory_bytes() / 2**20:.0f} MB", flush=True)
     last = rows[-1]["answers"] if rows else {}
     for name, a in last.items():
-        print(f"   {'desk ' if a['desk'] else 'table'} {name:14s} found={a['found']!s:5s} error "
-              f"{100 * a['error_m']:.1f} cm")
+        print(f"   {a['group']:12s} {name:14s} found={a['found']!s:5s} error {100 * a['error_m']:.1f} cm")
     spinner.shutdown()
     node.shutdown()
     tmp.cleanup()
-    return {"depth": not args.no_depth, "rows": rows}
+    return {"layout": layout, "depth": not args.no_depth, "rows": rows}
 
 
 def run_memory(args) -> dict:
@@ -215,20 +232,25 @@ def run_memory(args) -> dict:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", choices=("explore", "memory"))
-    p.add_argument("--no-depth", action="store_true", help="explore: the bag without its depth topic")
-    p.add_argument("--frames", type=int, default=120, help="frames of the bag (explore: 120; memory: 480)")
-    p.add_argument("--minutes", type=float, default=2.0, help="explore: ask for this long after the bag ends")
-    p.add_argument("--every", type=float, default=20.0, help="explore: seconds between two rounds of questions")
+    p.add_argument("what", choices=("explore", "table", "memory"))
+    p.add_argument("--no-depth", action="store_true", help="explore, table: the bag without its depth topic")
+    p.add_argument("--frames", type=int, default=0, help="frames of the bag (0: explore 120, table 72, memory 480)")
+    p.add_argument("--minutes", type=float, default=0.0,
+                   help="explore, table: ask for this long after the bag ends (0: explore 2, table 3)")
+    p.add_argument("--every", type=float, default=20.0, help="explore, table: seconds between two rounds")
+    p.add_argument("--within-cm", type=float, default=0.0,
+                   help="an answer is right when its centroid is this near the object's (0: explore 10, table 4)")
     p.add_argument("--repeat", type=int, default=4, help="memory: copies of the explore layout (9 m apart)")
     p.add_argument("--cap-mb", type=float, default=1024.0, help="memory: the node's max_map_memory_mb")
     p.add_argument("--out", default=None)
     args = p.parse_args()
-    if args.what == "memory" and args.frames == 120:
-        args.frames = 120 * args.repeat
+    defaults = {"explore": (120, 2.0, 10.0), "table": (72, 3.0, 4.0), "memory": (120 * args.repeat, 0.0, 0.0)}
+    frames, minutes, within = defaults[args.what]
+    args.frames, args.minutes = args.frames or frames, args.minutes or minutes
+    args.within_cm = args.within_cm or within
     rclpy.init()
     try:
-        result = run_explore(args) if args.what == "explore" else run_memory(args)
+        result = run_memory(args) if args.what == "memory" else run_world(args)
     finally:
         rclpy.try_shutdown()
     if args.out:

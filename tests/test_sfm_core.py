@@ -254,3 +254,14 @@ def test_image_folder_sorted_with_depth_and_3dmatch_layout(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(SourceError, match="no images"):
         open_folder(tmp_path / "empty")
+
+
+def test_min_triangulation_angle_reaches_colmap_and_is_validated():
+    from opennerf_core.sfm.options import SfmOptions
+
+    pipeline = SfmOptions(min_triangulation_angle_deg=4.0).colmap_pipeline(2.0)
+    assert pipeline.triangulation.min_angle == 4.0 and pipeline.mapper.filter_min_tri_angle == 4.0
+    assert SfmOptions().colmap_pipeline(2.0).triangulation.min_angle == 1.5  # COLMAP's default
+    for bad in (0.0, float("nan"), 90.0):
+        with pytest.raises(ValueError, match="min_triangulation_angle_deg"):
+            SfmOptions(min_triangulation_angle_deg=bad).validate()

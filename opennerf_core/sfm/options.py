@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 
 @dataclass
 class SfmOptions:
@@ -43,6 +45,9 @@ class SfmOptions:
     """RANSAC and reprojection-error thresholds (pixels at the matching resolution): two-view verification, the
     first pair, registration (x3) and point filtering. 0 = automatic: COLMAP's 4 px for 1000-pixel images, scaled
     with the image size and clamped to [1, 4] (4 px on a 200x150 image lets wrong matches on repeated texture in)."""
+    min_triangulation_angle_deg: float = 1.5
+    """Smallest angle between the rays of a point's observations for it to be triangulated and kept (COLMAP's
+    ``min_angle`` and ``filter_min_tri_angle``; its default 1.5). A larger one keeps fewer, more exact points."""
     min_registered: int = 3
     """Fewer registered frames than this is an error (:class:`TooFewRegisteredError`)."""
     num_threads: int = -1
@@ -71,6 +76,8 @@ class SfmOptions:
         pipeline.mapper.filter_max_reproj_error = max_error
         pipeline.triangulation.merge_max_reproj_error = max_error
         pipeline.triangulation.complete_max_reproj_error = max_error
+        pipeline.triangulation.min_angle = self.min_triangulation_angle_deg
+        pipeline.mapper.filter_min_tri_angle = self.min_triangulation_angle_deg
         return pipeline
 
     def validate(self) -> None:
@@ -83,6 +90,9 @@ class SfmOptions:
             raise ValueError(f"camera_model {self.camera_model!r}: expected SIMPLE_PINHOLE or PINHOLE")
         if self.num_threads == 0 or self.num_threads < -1:
             raise ValueError(f"num_threads must be -1 (all cores) or at least 1, got {self.num_threads}")
+        if not (np.isfinite(self.min_triangulation_angle_deg) and 0 < self.min_triangulation_angle_deg < 90):
+            raise ValueError(f"min_triangulation_angle_deg must be in (0, 90) degrees, got "
+                             f"{self.min_triangulation_angle_deg}")
         if self.min_registered < 2:
             raise ValueError(f"min_registered must be at least 2, got {self.min_registered}")
         if self.matching not in ("auto", "sequential", "exhaustive"):

@@ -3,7 +3,7 @@
     python bench/bench_node_world.py explore               # explore bag (table, 4.5 m walk, desk), with depth
     python bench/bench_node_world.py explore --no-depth    # the same bag without its depth topic
     python bench/bench_node_world.py table [--no-depth]    # the demo's table-top bag, 72 frames
-    python bench/bench_node_world.py memory                # the explore layout 4 times along a 31 m corridor
+    python bench/bench_node_world.py memory [--no-depth]    # the explore layout 4 times along a 31 m corridor
 
 ``explore``: after the bag ends, every ``--every`` seconds for ``--minutes``, the node is asked for each desk object
 (which the camera sees only in the second half of the bag) and for each first-table object; printed: found and the
@@ -162,11 +162,13 @@ def run_memory(args) -> dict:
     frames = list(frames)
     tmp = tempfile.TemporaryDirectory(prefix="bench_node_memory_")
     bag = Path(tmp.name) / "corridor.mcap"
-    write_scene_bag(bag, iter(frames), labels, rate_hz=10.0, progress=False)
+    bag_frames = frames if not args.no_depth else [dataclasses.replace(f, depth=None) for f in frames]
+    write_scene_bag(bag, iter(bag_frames), labels, rate_hz=10.0, progress=False)
     centres = np.stack([f.pose_c2w[:3, 3] for f in frames])
     travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centres, axis=0), axis=1))])
     spinner, node = start_node([Parameter("max_map_memory_mb", value=float(args.cap_mb)),
-                                Parameter("keyframe_queue_size", value=len(frames))])
+                                Parameter("keyframe_queue_size", value=len(frames)),
+                                *([Parameter("depth_topic", value="")] if args.no_depth else [])])
     samples, query_s, stop = [], [], threading.Event()
 
     def sample() -> None:
@@ -211,7 +213,8 @@ def run_memory(args) -> dict:
     time.sleep(5.0)
     stop.set()
     th.join()
-    print(f"\nmemory against distance travelled (corridor {travelled[-1]:.1f} m of path, cap "
+    print(f"\nmemory against distance travelled ({'no depth, ' if args.no_depth else ''}corridor "
+          f"{travelled[-1]:.1f} m of path, cap "
           f"{args.cap_mb:.0f} MB, {node.engine.map.evicted_blocks} blocks evicted)")
     print(f"{'distance m':>10s} {'RSS MiB':>9s} {'map MB':>8s} {'cloud pts':>10s}")
     step = max(1, len(samples) // 25)
@@ -233,7 +236,7 @@ def run_memory(args) -> dict:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("what", choices=("explore", "table", "memory"))
-    p.add_argument("--no-depth", action="store_true", help="explore, table: the bag without its depth topic")
+    p.add_argument("--no-depth", action="store_true", help="the bag without its depth topic")
     p.add_argument("--frames", type=int, default=0, help="frames of the bag (0: explore 120, table 72, memory 480)")
     p.add_argument("--minutes", type=float, default=0.0,
                    help="explore, table: ask for this long after the bag ends (0: explore 2, table 3)")

@@ -31,18 +31,12 @@ from opennerf_core.engine_config import EngineConfig as EngineConfig
 from opennerf_core.engine_config import dataclass_from_dict as dataclass_from_dict
 from opennerf_core.engine_config import resolve_device
 from opennerf_core.field import EmbeddingField
-from opennerf_core.geometry import (
-    backproject_depth,
-    image_rays,
-    optical_axes_focus,
-    pixel_rays,
-    scene_box_from_points,
-)
+from opennerf_core.geometry import backproject_depth, image_rays, pixel_rays
 from opennerf_core.imaging import resize_frame as resize_frame  # moved there; evaluation and tests import it here
 from opennerf_core.knowledge import KeyframeKnowledge, KnowledgeBase, prepare_keyframe
 from opennerf_core.query import choose_level
 from opennerf_core.rendering import estimate_surface, render_rays
-from opennerf_core.scene_map import SceneMap
+from opennerf_core.scene_map import SceneMap, first_bound
 from opennerf_core.snapshots import FeatureBuffers, take_snapshot
 from opennerf_core.surface import SurfaceCloud
 from opennerf_core.text_embeddings import TextEmbeddings
@@ -72,6 +66,7 @@ class Engine:
         self._snapshot: Snapshot | None = None
         self._feature_buffers = FeatureBuffers()
         self._triangulated: set[int] = set()  # frame indices of keyframes that got sparse depth
+        self._deferred: set[int] = set()  # frame indices of keyframes without depth whose blocks wait for it
         self.triangulated_points = 0
         self._splats = SplatCache()
         self._latest_view: tuple | None = None
@@ -121,7 +116,12 @@ class Engine:
                                             self.config.train_max_width)
         with self.locked():
             self.store.add(Keyframe(frame, knowledge))
-            self.map.observe(frame, frame.depth, self.config.cloud_stride)
+            # Without depth, the keyframe's blocks wait for its triangulated and stereo targets (a frustum would
+            # allocate all the empty space it looks through); one that gets none then allocates its frustum.
+            defer = frame.depth is None and self.config.triangulate and self.model is not None
+            self.map.observe(frame, frame.depth, self.config.cloud_stride, defer_frustum=defer)
+            if defer:
+                self._deferred.add(frame.index)
             if self.trainer is not None:
                 self.trainer.seed_keyframe(len(self.store) - 1)
             if frame.depth is None:
@@ -132,7 +132,7 @@ class Engine:
 
     def remove_keyframe(self, position: int) -> None:
         with self.locked():
-            self.store.remove(position)
+            self._deferred.discard(self.store.remove(position).frame.index)
 
     def cloud_voxel(self) -> float:
         return self.map.voxel
@@ -141,32 +141,9 @@ class Engine:
     def scene_box(self) -> np.ndarray:
         if self.config.scene_box is not None:
             return np.asarray(self.config.scene_box, dtype=np.float32).reshape(2, 3)
-        pts = []
-        limit = self.config.map.max_depth or self.config.map.max_depth_limit
         depth_slots = self.store.stacked()["depth"].cpu().numpy() if len(self.store) else None
-        for i, kf in enumerate(self.store.keyframes):
-            f = kf.frame
-            if f.depth is not None:
-                d = np.where(f.depth < limit, f.depth, 0.0)
-                pts.append(backproject_depth(d, f.K, f.pose_c2w, stride=4)[0])
-            elif np.isfinite(depth_slots[i]).any():  # triangulated points
-                d = np.nan_to_num(np.where(depth_slots[i] < limit, depth_slots[i], 0.0), nan=0.0)
-                pts.append(backproject_depth(d, f.K, f.pose_c2w, stride=1)[0])
-        poses = np.stack([kf.frame.pose_c2w for kf in self.store.keyframes])
-        if pts and sum(len(p) for p in pts) >= 4:
-            pts = np.concatenate(pts)
-            focus = optical_axes_focus(poses)
-            if focus is not None and self.config.focus_radius > 0:
-                # Cameras that look at a common point: bound what lies around it, not the far floor and walls.
-                radius = self.config.focus_radius * float(np.median(np.linalg.norm(poses[:, :3, 3] - focus, axis=1)))
-                near = pts[np.linalg.norm(pts - focus, axis=1) <= radius]
-                if len(near) >= 0.05 * len(pts):
-                    pts = near
-            return scene_box_from_points(pts, margin=0.05)
-        # No depth: bound the cameras and what lies in front of them (they look into the scene).
-        centres = poses[:, :3, 3]
-        ahead = centres + poses[:, :3, 2]
-        return scene_box_from_points(np.concatenate([centres, ahead]), margin=0.1, trim=0.0)
+        return first_bound([kf.frame for kf in self.store.keyframes], depth_slots,
+                           self.config.map.max_depth or self.config.map.max_depth_limit, self.config.focus_radius)
 
     def ensure_field(self) -> EmbeddingField:
         with self.locked():
@@ -295,7 +272,15 @@ class Engine:
                     continue
                 self.store.set_sparse_depth(pos, depth, weight)
                 self._triangulated.add(index)
+                if index in self._deferred:
+                    self._deferred.discard(index)
+                    self.map.allocate_sparse(self._sparse_points(pos))
                 done += 1
+            for index in indices:  # deferred, and triangulation found no depth for it: its frustum after all
+                pos = positions.get(index)
+                if index in self._deferred and pos is not None:
+                    self._deferred.discard(index)
+                    self.map.observe(self.store.keyframes[pos].frame, None)
             if len(tri.points):
                 colors = tri.colors if tri.colors is not None else np.full((len(tri), 3), 128, np.uint8)
                 self.map.add_surface(tri.points, colors, sparse=True)

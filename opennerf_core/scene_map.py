@@ -4,10 +4,11 @@ observe new places and bounded in memory.
 Design (docs/ARCHITECTURE.md, "The map"): the field's grids are block-sparse (:mod:`opennerf_core.blocks`). Blocks
 are allocated where a keyframe gives surface evidence - sensor depth, triangulated or rendered depth - in a band
 around the surface; a keyframe without any depth allocates the blocks of its view frustum up to ``frustum_range``
-(the space it saw, which training then carves). The first keyframes' bound is allocated whole, as the dense grid
-of earlier versions was. Every observation stamps its blocks; when the map's memory passes ``max_map_memory_mb`` the
-least recently observed blocks are freed (their fused objects stay in the knowledge table) and the surface points in
-them are dropped, with a log line.
+(the space it saw, which training then carves), unless triangulation will give it depth targets: then it waits for
+them (``observe(defer_frustum=True)``, :meth:`SceneMap.allocate_sparse`). The first keyframes' bound is allocated
+whole, as the dense grid of earlier versions was. Every observation stamps its blocks; when the map's memory passes
+``max_map_memory_mb`` the least recently observed blocks are freed (their fused objects stay in the knowledge
+table) and the surface points in them are dropped, with a log line.
 """
 
 from __future__ import annotations
@@ -19,11 +20,42 @@ import numpy as np
 import torch
 
 from opennerf_core.field import EmbeddingField
-from opennerf_core.geometry import backproject_depth
+from opennerf_core.geometry import backproject_depth, optical_axes_focus, scene_box_from_points
 from opennerf_core.surface import SurfaceCloud
 from opennerf_core.types import Frame
 
 log = logging.getLogger("opennerf_core.map")
+
+
+def first_bound(frames: list[Frame], depth_targets: np.ndarray | None, max_depth: float,
+                focus_radius: float) -> np.ndarray:
+    """[2, 3] bound of the first keyframes ``frames``: their surface points within ``max_depth`` (sensor depth,
+    else the triangulated and stereo targets ``depth_targets`` [N, H, W], NaN where none), around the point their
+    optical axes meet (``focus_radius`` times the cameras' median distance to it, 0: all points) when they look at
+    one; without any depth, the cameras and what lies 1 m in front of them."""
+    pts = []
+    for i, f in enumerate(frames):
+        if f.depth is not None:
+            d = np.where(f.depth < max_depth, f.depth, 0.0)
+            pts.append(backproject_depth(d, f.K, f.pose_c2w, stride=4)[0])
+        elif depth_targets is not None and np.isfinite(depth_targets[i]).any():
+            d = np.nan_to_num(np.where(depth_targets[i] < max_depth, depth_targets[i], 0.0), nan=0.0)
+            pts.append(backproject_depth(d, f.K, f.pose_c2w, stride=1)[0])
+    poses = np.stack([f.pose_c2w for f in frames])
+    if pts and sum(len(p) for p in pts) >= 4:
+        pts = np.concatenate(pts)
+        focus = optical_axes_focus(poses)
+        if focus is not None and focus_radius > 0:
+            # Cameras that look at a common point: bound what lies around it, not the far floor and walls.
+            radius = focus_radius * float(np.median(np.linalg.norm(poses[:, :3, 3] - focus, axis=1)))
+            near = pts[np.linalg.norm(pts - focus, axis=1) <= radius]
+            if len(near) >= 0.05 * len(pts):
+                pts = near
+        return scene_box_from_points(pts, margin=0.05)
+    # No depth: bound the cameras and what lies in front of them (they look into the scene).
+    centres = poses[:, :3, 3]
+    ahead = centres + poses[:, :3, 2]
+    return scene_box_from_points(np.concatenate([centres, ahead]), margin=0.1, trim=0.0)
 
 
 @dataclass
@@ -102,10 +134,12 @@ class SceneMap:
 
     # --- observing keyframes ---
     def observe(self, frame: Frame, depth: np.ndarray | None, cloud_stride: int = 2, add_to_cloud: bool = True,
-                sparse_points: np.ndarray | None = None) -> int:
+                sparse_points: np.ndarray | None = None, defer_frustum: bool = False) -> int:
         """Grow the map for one keyframe: allocate around its depth, else around its ``sparse_points`` [N, 3]
         (triangulated), else its view frustum; stamp what it saw, add its depth to the surface cloud, and evict at
-        the cap. Returns how many blocks were new."""
+        the cap. ``defer_frustum``: a keyframe with neither only stamps the blocks its frustum holds (its depth
+        targets will come from triangulation, :meth:`allocate_sparse`, or :meth:`observe` again without it). Returns
+        how many blocks were new."""
         field = self.field
         self._apply_cap()
         pts = cols = None
@@ -121,6 +155,8 @@ class SceneMap:
                 new = field.allocate_points(pts, margin=self.config.surface_margin_voxels * field.voxel_size)
             elif sparse_points is not None and len(sparse_points):
                 new = self._allocate_sparse(sparse_points)
+            elif defer_frustum:
+                field.blocks.touch(field.blocks.block_coords_of(self._frustum_points(frame)))
             else:
                 new = field.allocate_points(self._frustum_points(frame), margin=0.0)
         if add_to_cloud and pts is not None and len(pts):
@@ -146,6 +182,17 @@ class SceneMap:
 
     def _clock(self) -> int:
         return 0 if self.field is None else int(self.field.blocks.clock)
+
+    def allocate_sparse(self, points: np.ndarray) -> int:
+        """Allocate the blocks around sparse surface points [N, 3] (a keyframe's triangulated and stereo depth
+        targets, found after it was observed) ``sparse_margin_blocks`` out, evicting at the cap. Returns how many
+        blocks were new."""
+        if self.field is None or len(points) == 0:
+            return 0
+        self._apply_cap()
+        new = self._allocate_sparse(points)
+        self.evict_to_cap()
+        return new
 
     def _allocate_sparse(self, points: np.ndarray) -> int:
         bs = self.field.blocks.block_size

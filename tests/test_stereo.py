@@ -168,3 +168,51 @@ def test_real_frames_without_two_partners_get_no_stereo_depth():
     depth = pair_depth(frames[i].rgb, frames[i].K, frames[i].pose_c2w, frames[j].rgb, frames[j].K,
                        frames[j].pose_c2w, near_far, StereoOptions())
     assert depth_error(depth, truth)[1] > 0.5
+
+
+@pytest.mark.parametrize("triangulate", [True, False])
+def test_keyframes_without_depth_allocate_around_their_targets_not_their_frustum(triangulate):
+    """A keyframe without depth that arrives after the field exists only stamps the blocks in its view; its own
+    blocks come with its triangulated and stereo targets, so the space it looked through stays unallocated. Without
+    triangulation it allocates its view frustum on arrival, as before."""
+    import dataclasses
+
+    from opennerf_core.engine import Engine
+    from opennerf_core.scenes import SceneConfig, generate_frames
+    from tests.conftest import make_fast_backend
+    from tests.test_engine import engine_config
+
+    frames, labels = generate_frames(SceneConfig(num_frames=48, width=200, height=150))
+    frames = list(frames)[:8]  # 7.5 degrees apart around the table
+
+    def far(f, i):  # the same views 6 m along x: a region the first bound does not hold
+        pose = f.pose_c2w.copy()
+        pose[0, 3] += 6.0
+        return dataclasses.replace(f, pose_c2w=pose, index=100 + i, depth=None)
+
+    def engine_with_field(tri: bool) -> Engine:
+        engine = Engine(engine_config(triangulate=tri), backend=make_fast_backend(labels))
+        engine.set_labels(labels)
+        for f in frames[:3]:
+            engine.add_keyframe(f)
+        engine.train(1)
+        return engine
+
+    engine = engine_with_field(triangulate)
+    blocks = engine.model.blocks.num_blocks
+    for i, f in enumerate(frames):
+        engine.add_keyframe(far(f, i))
+    arrived = engine.model.blocks.num_blocks - blocks
+    if not triangulate:
+        assert arrived > 0 and engine.triangulate_keyframes(window=0) == 0
+        return
+    assert arrived == 0
+    assert engine.triangulate_keyframes(window=0) == len(frames) and not engine._deferred
+    grown = engine.model.blocks.num_blocks - blocks
+    targets = np.concatenate([engine._sparse_points(i) for i in range(3, len(engine.store))])
+    slots = engine.model.blocks.lookup(engine.model.blocks.block_coords_of(targets))
+    assert bool((slots >= 0).all())  # every target of the far keyframes lies in an allocated block
+    frustum = engine_with_field(False)
+    for i, f in enumerate(frames):
+        frustum.add_keyframe(far(f, i))
+    assert 0 < grown < 0.5 * (frustum.model.blocks.num_blocks - blocks)

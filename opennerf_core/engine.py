@@ -259,6 +259,8 @@ class Engine:
             tri = triangulate_with_poses(images, Ks, poses, progress=progress)
         except SfmError as exc:
             log.warning("triangulation of %d keyframes without depth failed: %s", len(todo), exc)
+            with self.locked():
+                self._allocate_deferred_frusta(indices)
             return 0
         maps = sparse_depth_maps(tri, Ks, poses, [(im.shape[1], im.shape[0]) for im in images])
         if self.config.stereo_depth:
@@ -276,11 +278,7 @@ class Engine:
                     self._deferred.discard(index)
                     self.map.allocate_sparse(self._sparse_points(pos))
                 done += 1
-            for index in indices:  # deferred, and triangulation found no depth for it: its frustum after all
-                pos = positions.get(index)
-                if index in self._deferred and pos is not None:
-                    self._deferred.discard(index)
-                    self.map.observe(self.store.keyframes[pos].frame, None)
+            self._allocate_deferred_frusta(indices)  # those triangulation found no depth for
             if len(tri.points):
                 colors = tri.colors if tri.colors is not None else np.full((len(tri), 3), 128, np.uint8)
                 self.map.add_surface(tri.points, colors, sparse=True)
@@ -290,6 +288,14 @@ class Engine:
                         self.config.trainer.init_density_value)
         self.triangulated_points = len(tri.points)
         return done
+
+    def _allocate_deferred_frusta(self, indices: list[int]) -> None:
+        """Keyframes (frame ``indices``) whose blocks waited for depth targets that did not come: their frusta."""
+        positions = {kf.frame.index: i for i, kf in enumerate(self.store.keyframes)}
+        for index in indices:
+            if index in self._deferred and index in positions:
+                self._deferred.discard(index)
+                self.map.observe(self.store.keyframes[positions[index]].frame, None)
 
     def finish_cloud(self) -> None:
         """Add every keyframe still waiting for rendered depth to the surface cloud (end of an offline replay)."""

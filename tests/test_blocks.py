@@ -275,4 +275,3 @@ def test_a_cloud_that_thickens_is_kept_to_its_share_of_the_cap(small_scene):
     have = {tuple(k) for k in np.floor(pts / voxel).astype(np.int64)}
     hit = np.mean([tuple(k) in have for k in np.floor(latest / voxel).astype(np.int64)])
     assert hit > 0.9, hit
-

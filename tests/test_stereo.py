@@ -170,11 +170,12 @@ def test_real_frames_without_two_partners_get_no_stereo_depth():
     assert depth_error(depth, truth)[1] > 0.5
 
 
-@pytest.mark.parametrize("triangulate", [True, False])
-def test_keyframes_without_depth_allocate_around_their_targets_not_their_frustum(triangulate):
+@pytest.mark.parametrize("mode", ["triangulate", "no triangulation", "nothing to triangulate"])
+def test_keyframes_without_depth_allocate_around_their_targets_not_their_frustum(mode):
     """A keyframe without depth that arrives after the field exists only stamps the blocks in its view; its own
     blocks come with its triangulated and stereo targets, so the space it looked through stays unallocated. Without
-    triangulation it allocates its view frustum on arrival, as before."""
+    triangulation it allocates its view frustum on arrival, as before, and so does one whose triangulation gives it
+    nothing (flat images), once it has run."""
     import dataclasses
 
     from opennerf_core.engine import Engine
@@ -188,7 +189,8 @@ def test_keyframes_without_depth_allocate_around_their_targets_not_their_frustum
     def far(f, i):  # the same views 6 m along x: a region the first bound does not hold
         pose = f.pose_c2w.copy()
         pose[0, 3] += 6.0
-        return dataclasses.replace(f, pose_c2w=pose, index=100 + i, depth=None)
+        rgb = np.full_like(f.rgb, 128) if mode == "nothing to triangulate" else f.rgb
+        return dataclasses.replace(f, pose_c2w=pose, index=100 + i, depth=None, rgb=rgb)
 
     def engine_with_field(tri: bool) -> Engine:
         engine = Engine(engine_config(triangulate=tri), backend=make_fast_backend(labels))
@@ -198,21 +200,26 @@ def test_keyframes_without_depth_allocate_around_their_targets_not_their_frustum
         engine.train(1)
         return engine
 
-    engine = engine_with_field(triangulate)
+    engine = engine_with_field(mode != "no triangulation")
     blocks = engine.model.blocks.num_blocks
     for i, f in enumerate(frames):
         engine.add_keyframe(far(f, i))
     arrived = engine.model.blocks.num_blocks - blocks
-    if not triangulate:
+    if mode == "no triangulation":
         assert arrived > 0 and engine.triangulate_keyframes(window=0) == 0
         return
     assert arrived == 0
-    assert engine.triangulate_keyframes(window=0) == len(frames) and not engine._deferred
+    got = engine.triangulate_keyframes(window=0)
+    assert not engine._deferred
     grown = engine.model.blocks.num_blocks - blocks
-    targets = np.concatenate([engine._sparse_points(i) for i in range(3, len(engine.store))])
-    slots = engine.model.blocks.lookup(engine.model.blocks.block_coords_of(targets))
-    assert bool((slots >= 0).all())  # every target of the far keyframes lies in an allocated block
     frustum = engine_with_field(False)
     for i, f in enumerate(frames):
         frustum.add_keyframe(far(f, i))
+    if mode == "nothing to triangulate":
+        assert got == 0 and grown == frustum.model.blocks.num_blocks - blocks
+        return
+    assert got == len(frames)
+    targets = np.concatenate([engine._sparse_points(i) for i in range(3, len(engine.store))])
+    slots = engine.model.blocks.lookup(engine.model.blocks.block_coords_of(targets))
+    assert bool((slots >= 0).all())  # every target of the far keyframes lies in an allocated block
     assert 0 < grown < 0.5 * (frustum.model.blocks.num_blocks - blocks)

@@ -67,11 +67,12 @@ def main() -> int:
 
 def off_at_best_neighbour(depth: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """[N, H, W] relative error of each depth against the nearest of the true depths in its 3x3 pixels."""
-    true = np.where(truth > 0, truth, np.nan)
+    true = np.pad(np.where(truth > 0, truth, np.nan), ((0, 0), (1, 1), (1, 1)), constant_values=np.nan)
+    H, W = depth.shape[1:]
     best = np.full(depth.shape, np.inf, np.float32)
-    for dy in (-1, 0, 1):
-        for dx in (-1, 0, 1):
-            shifted = np.roll(true, (dy, dx), axis=(1, 2))
+    for dy in (0, 1, 2):
+        for dx in (0, 1, 2):  # no wrap-around: beyond the image border there is no true depth
+            shifted = true[:, dy : dy + H, dx : dx + W]
             with np.errstate(invalid="ignore"):
                 best = np.fmin(best, np.abs(depth - shifted) / shifted)
     return best

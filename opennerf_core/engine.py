@@ -278,7 +278,7 @@ class Engine:
                     self._deferred.discard(index)
                     self.map.allocate_sparse(self._sparse_points(pos))
                 done += 1
-            self._allocate_deferred_frusta(indices)  # those triangulation found no depth for
+            self._allocate_deferred_frusta(indices, positions)  # those triangulation found no depth for
             if len(tri.points):
                 colors = tri.colors if tri.colors is not None else np.full((len(tri), 3), 128, np.uint8)
                 self.map.add_surface(tri.points, colors, sparse=True)
@@ -289,9 +289,11 @@ class Engine:
         self.triangulated_points = len(tri.points)
         return done
 
-    def _allocate_deferred_frusta(self, indices: list[int]) -> None:
-        """Keyframes (frame ``indices``) whose blocks waited for depth targets that did not come: their frusta."""
-        positions = {kf.frame.index: i for i, kf in enumerate(self.store.keyframes)}
+    def _allocate_deferred_frusta(self, indices: list[int], positions: dict[int, int] | None = None) -> None:
+        """Keyframes (frame ``indices``; ``positions``: frame index -> store position, if known) whose blocks waited
+        for depth targets that did not come: their frusta."""
+        if positions is None:
+            positions = {kf.frame.index: i for i, kf in enumerate(self.store.keyframes)}
         for index in indices:
             if index in self._deferred and index in positions:
                 self._deferred.discard(index)

@@ -183,11 +183,11 @@ class SceneMap:
     def _clock(self) -> int:
         return 0 if self.field is None else int(self.field.blocks.clock)
 
-    def allocate_sparse(self, points: np.ndarray) -> int:
+    def allocate_sparse(self, points: np.ndarray | None) -> int:
         """Allocate the blocks around sparse surface points [N, 3] (a keyframe's triangulated and stereo depth
         targets, found after it was observed) ``sparse_margin_blocks`` out, evicting at the cap. Returns how many
         blocks were new."""
-        if self.field is None or len(points) == 0:
+        if self.field is None or points is None or len(points) == 0:
             return 0
         self._apply_cap()
         new = self._allocate_sparse(points)

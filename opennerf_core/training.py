@@ -447,23 +447,22 @@ class Trainer:
         loss = loss_rgb
         result = {"rgb": float(loss_rgb.detach())}
         in_box = has_depth & (surface_t <= out.t_far)
-        if cfg.depth_loss_weight > 0 and in_box.any():
-            w = data["depth_weight"][f, v, u][in_box]
-            loss_depth = (w * (out.depth[in_box] - surface_t[in_box]).abs()).sum() / w.sum().clamp_min(1e-6)
-            loss = loss + cfg.depth_loss_weight * loss_depth
-            result["depth"] = float(loss_depth.detach())
-        free = (cfg.free_space_loss_weight_without_depth if self.model.config.without_depth
-                else cfg.free_space_loss_weight)
-        if free > 0 and in_box.any():
-            band = self.sampling.surface_width_voxels * self.model.voxel_size
-            limit = surface_t[in_box] * (1.0 - cfg.free_space_margin) - band
-            w = data["depth_weight"][f, v, u][in_box]
-            loss_free = free_space_loss(out.weights[in_box], out.ts[in_box], limit)
-            loss_free = (w * loss_free).sum() / w.sum().clamp_min(1e-6)
-            loss = loss + free * loss_free
-            result["free_space"] = float(loss_free.detach())
-        distortion = (cfg.distortion_loss_weight_without_depth if self.model.config.without_depth
-                      else cfg.distortion_loss_weight)
+        without_depth = self.model.config.without_depth
+        free = cfg.free_space_loss_weight_without_depth if without_depth else cfg.free_space_loss_weight
+        if in_box.any() and (cfg.depth_loss_weight > 0 or free > 0):
+            w = data["depth_weight"][f, v, u][in_box]  # the targets' weights, for both losses on them
+            w_sum = w.sum().clamp_min(1e-6)
+            if cfg.depth_loss_weight > 0:
+                loss_depth = (w * (out.depth[in_box] - surface_t[in_box]).abs()).sum() / w_sum
+                loss = loss + cfg.depth_loss_weight * loss_depth
+                result["depth"] = float(loss_depth.detach())
+            if free > 0:
+                band = self.sampling.surface_width_voxels * self.model.voxel_size
+                limit = surface_t[in_box] * (1.0 - cfg.free_space_margin) - band
+                loss_free = (w * free_space_loss(out.weights[in_box], out.ts[in_box], limit)).sum() / w_sum
+                loss = loss + free * loss_free
+                result["free_space"] = float(loss_free.detach())
+        distortion = cfg.distortion_loss_weight_without_depth if without_depth else cfg.distortion_loss_weight
         if distortion > 0:
             loss_dist = distortion_loss(out.weights, out.path).mean()
             loss = loss + distortion * loss_dist

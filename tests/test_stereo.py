@@ -140,7 +140,7 @@ def test_keyframes_without_depth_get_stereo_targets_between_their_triangulated_p
         assert np.median(rel) < 0.02 and (rel > 0.05).mean() < 0.1
         assert on_background(np.where(stereo_pixels, depth, np.nan), truth) < 0.01
     engine.train(2)  # a field without depth: its rays with targets get the free-space loss
-    assert engine.trainer.last_losses["free_space"] >= 0.0
+    assert engine.trainer.last_losses["free_space"] > 0.0  # a new field has density in front of the targets
 
 
 def test_real_frames_without_two_partners_get_no_stereo_depth():

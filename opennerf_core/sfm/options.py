@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-
-import numpy as np
 
 
 @dataclass
@@ -90,7 +89,7 @@ class SfmOptions:
             raise ValueError(f"camera_model {self.camera_model!r}: expected SIMPLE_PINHOLE or PINHOLE")
         if self.num_threads == 0 or self.num_threads < -1:
             raise ValueError(f"num_threads must be -1 (all cores) or at least 1, got {self.num_threads}")
-        if not (np.isfinite(self.min_triangulation_angle_deg) and 0 < self.min_triangulation_angle_deg < 90):
+        if not (math.isfinite(self.min_triangulation_angle_deg) and 0 < self.min_triangulation_angle_deg < 90):
             raise ValueError(f"min_triangulation_angle_deg must be in (0, 90) degrees, got "
                              f"{self.min_triangulation_angle_deg}")
         if self.min_registered < 2:

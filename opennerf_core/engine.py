@@ -165,21 +165,28 @@ class Engine:
                                     [kf.frame.depth for kf in self.store.keyframes if kf.frame.depth is not None])
                     # The keyframes so far grow the map beyond the first bound (their depth is in the cloud already).
                     for i, kf in enumerate(self.store.keyframes):
+                        sparse, dense = self._target_points(i)
                         self.map.observe(kf.frame, kf.frame.depth, self.config.cloud_stride, add_to_cloud=False,
-                                         sparse_points=self._sparse_points(i))
+                                         sparse_points=sparse, dense_points=dense)
                     self.model = model.to(self.device)
                 self.trainer = Trainer(self.model, self.kb, self.store, self.config.trainer, seed=self.config.seed)
             return self.model
 
-    def _sparse_points(self, position: int) -> np.ndarray | None:
-        """World points of a keyframe's sparse (triangulated) depth targets, None when it has none."""
+    def _target_points(self, position: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """World points of a keyframe's depth targets without sensor depth: (triangulated, stereo), each None when
+        it has none (both for a keyframe with sensor depth, whose blocks come from that depth)."""
         kf = self.store.keyframes[position]
         if kf.frame.depth is not None:
-            return None
-        d = self.store.stacked()["depth"][position].cpu().numpy()
-        if not np.isfinite(d).any():
-            return None
-        return backproject_depth(np.nan_to_num(d, nan=0.0), kf.frame.K, kf.frame.pose_c2w, stride=1)[0]
+            return None, None
+        data = self.store.stacked()
+        d = data["depth"][position].cpu().numpy()
+        dense = data["depth_dense"][position].cpu().numpy()
+        out = []
+        for part in (~dense, dense):
+            sel = np.where(part & np.isfinite(d), d, 0.0)
+            pts = backproject_depth(sel, kf.frame.K, kf.frame.pose_c2w, stride=1)[0] if sel.any() else None
+            out.append(pts if pts is not None and len(pts) else None)
+        return out[0], out[1]
 
     @contextmanager
     def locked(self):
@@ -262,21 +269,21 @@ class Engine:
             with self.locked():
                 self._allocate_deferred_frusta(indices)
             return 0
-        maps = sparse_depth_maps(tri, Ks, poses, [(im.shape[1], im.shape[0]) for im in images])
-        if self.config.stereo_depth:
-            maps = with_stereo_depth(maps, images, Ks, poses)
+        sparse = sparse_depth_maps(tri, Ks, poses, [(im.shape[1], im.shape[0]) for im in images])
+        maps = with_stereo_depth(sparse, images, Ks, poses) if self.config.stereo_depth else sparse
+        dense = [np.isfinite(d) & ~np.isfinite(s) for (d, _), (s, _) in zip(maps, sparse)]
         done = 0
         with self.locked():
             positions = {kf.frame.index: i for i, kf in enumerate(self.store.keyframes)}
-            for index, (depth, weight) in zip(indices, maps):
+            for index, (depth, weight), stereo in zip(indices, maps, dense):
                 pos = positions.get(index)
                 if pos is None or not np.isfinite(depth).any():
                     continue
-                self.store.set_sparse_depth(pos, depth, weight)
+                self.store.set_sparse_depth(pos, depth, weight, dense=stereo)
                 self._triangulated.add(index)
                 if index in self._deferred:
                     self._deferred.discard(index)
-                    self.map.allocate_sparse(self._sparse_points(pos))
+                    self.map.allocate_sparse(*self._target_points(pos))
                 done += 1
             self._allocate_deferred_frusta(indices, positions)  # those triangulation found no depth for
             if len(tri.points):

@@ -134,12 +134,14 @@ class SceneMap:
 
     # --- observing keyframes ---
     def observe(self, frame: Frame, depth: np.ndarray | None, cloud_stride: int = 2, add_to_cloud: bool = True,
-                sparse_points: np.ndarray | None = None, defer_frustum: bool = False) -> int:
-        """Grow the map for one keyframe: allocate around its depth, else around its ``sparse_points`` [N, 3]
-        (triangulated), else its view frustum; stamp what it saw, add its depth to the surface cloud, and evict at
-        the cap. ``defer_frustum``: a keyframe with neither only stamps the blocks its frustum holds (its depth
-        targets will come from triangulation, :meth:`allocate_sparse`, or :meth:`observe` again without it). Returns
-        how many blocks were new."""
+                sparse_points: np.ndarray | None = None, defer_frustum: bool = False,
+                dense_points: np.ndarray | None = None) -> int:
+        """Grow the map for one keyframe: allocate around its depth, else around its depth targets without it
+        (``sparse_points`` [N, 3], triangulated, and ``dense_points`` [M, 3], stereo: :meth:`allocate_sparse`), else
+        its view frustum; stamp what it saw, add its depth to the surface cloud, and evict at the cap.
+        ``defer_frustum``: a keyframe with none of these only stamps the blocks its frustum holds (its depth targets
+        will come from triangulation, :meth:`allocate_sparse`, or :meth:`observe` again without it). Returns how many
+        blocks were new."""
         field = self.field
         self._apply_cap()
         pts = cols = None
@@ -153,8 +155,8 @@ class SceneMap:
             field.blocks.clock += 1
             if pts is not None and len(pts):
                 new = field.allocate_points(pts, margin=self.config.surface_margin_voxels * field.voxel_size)
-            elif sparse_points is not None and len(sparse_points):
-                new = self._allocate_sparse(sparse_points)
+            elif _some(sparse_points) or _some(dense_points):
+                new = self._allocate_targets(sparse_points, dense_points)
             elif defer_frustum:
                 field.blocks.touch(field.blocks.block_coords_of(self._frustum_points(frame)))
             else:
@@ -183,15 +185,24 @@ class SceneMap:
     def _clock(self) -> int:
         return 0 if self.field is None else int(self.field.blocks.clock)
 
-    def allocate_sparse(self, points: np.ndarray | None) -> int:
-        """Allocate the blocks around sparse surface points [N, 3] (a keyframe's triangulated and stereo depth
-        targets, found after it was observed) ``sparse_margin_blocks`` out, evicting at the cap. Returns how many
-        blocks were new."""
-        if self.field is None or points is None or len(points) == 0:
+    def allocate_sparse(self, points: np.ndarray | None, dense_points: np.ndarray | None = None) -> int:
+        """Allocate the blocks around a keyframe's depth targets found after it was observed, evicting at the cap:
+        ``sparse_margin_blocks`` out around triangulated ``points`` [N, 3] (few, and often centimetres off), the
+        surface band of sensor depth (``surface_margin_voxels``) around ``dense_points`` [M, 3] (stereo: dense, and
+        as close to the surface as sensor depth; a block out around each would allocate 27 blocks per surface
+        block). Returns how many blocks were new."""
+        if self.field is None or not (_some(points) or _some(dense_points)):
             return 0
         self._apply_cap()
-        new = self._allocate_sparse(points)
+        new = self._allocate_targets(points, dense_points)
         self.evict_to_cap()
+        return new
+
+    def _allocate_targets(self, points: np.ndarray | None, dense_points: np.ndarray | None) -> int:
+        new = self._allocate_sparse(points) if _some(points) else 0
+        if _some(dense_points):
+            new += self.field.allocate_points(dense_points,
+                                              margin=self.config.surface_margin_voxels * self.field.voxel_size)
         return new
 
     def _allocate_sparse(self, points: np.ndarray) -> int:
@@ -313,3 +324,7 @@ class SceneMap:
 
 
 __all__ = ["MapConfig", "SceneMap"]
+
+
+def _some(points: np.ndarray | None) -> bool:
+    return points is not None and len(points) > 0

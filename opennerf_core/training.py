@@ -150,6 +150,9 @@ class RayStore:
             # Sensor depth counts fully; sparse depth (triangulated) comes with its own per-pixel weights later.
             "depth_weight": np.isfinite(np.asarray(f.depth, np.float32)).astype(np.float32) if f.depth is not None
             else np.zeros(f.rgb.shape[:2], np.float32),
+            # Where the target is a dense surface measurement (sensor or stereo), not a triangulated point.
+            "depth_dense": np.isfinite(np.asarray(f.depth, np.float32)) if f.depth is not None
+            else np.zeros(f.rgb.shape[:2], bool),
         }
         for level, rows in kn.rows.items():
             out[f"rows_{level}"] = rows
@@ -227,11 +230,15 @@ class RayStore:
     def __len__(self) -> int:
         return len(self.keyframes)
 
-    def set_sparse_depth(self, position: int, depth: np.ndarray, weight: np.ndarray) -> None:
+    def set_sparse_depth(self, position: int, depth: np.ndarray, weight: np.ndarray,
+                         dense: np.ndarray | None = None) -> None:
         """Give a keyframe without sensor depth sparse depth targets (NaN where unknown) with per-pixel weights
-        in [0, 1] (triangulated points, DS-NeRF style); the frame itself keeps ``depth`` None."""
+        in [0, 1] (triangulated points, DS-NeRF style); ``dense`` (bool, default none) marks the pixels whose target
+        is a dense measurement (stereo) rather than a triangulated point. The frame itself keeps ``depth`` None."""
         self._slots["depth"][position].copy_(torch.from_numpy(np.ascontiguousarray(depth, np.float32)))
         self._slots["depth_weight"][position].copy_(torch.from_numpy(np.ascontiguousarray(weight, np.float32)))
+        mask = np.zeros(np.shape(depth), bool) if dense is None else np.asarray(dense, bool) & np.isfinite(depth)
+        self._slots["depth_dense"][position].copy_(torch.from_numpy(np.ascontiguousarray(mask)))
         self.depth_version += 1
 
     def stacked(self) -> dict[str, Tensor]:

@@ -210,6 +210,25 @@ def test_the_map_grows_past_the_first_keyframes_bound(small_scene):
     assert engine.model.map_bytes() < 0.5 * per_block * float(np.prod(span))
 
 
+def test_dense_targets_allocate_the_surface_band_and_sparse_ones_a_block_out(small_scene):
+    """Stereo targets are dense and on the surface: they allocate sensor depth's band, not the block-out margin of
+    the few triangulated points (27 blocks around each), so a keyframe's stereo does not allocate the space around
+    its surface."""
+    engine = small_engine(small_scene)
+    blocks, bs = engine.model.blocks, engine.model.blocks.block_size
+    # A plane 5 m away, 20 x 20 blocks, sampled at 1 cm, at a block's middle depth (no face within the band).
+    g = np.arange(0.0, 20 * bs, 0.01)
+    u, v = np.meshgrid(g, g, indexing="ij")
+    plane = np.stack([u.ravel() + 5.0, v.ravel() + 5.0, np.full(u.size, 5.0 + 0.5 * bs)], 1)
+    before = blocks.num_blocks
+    dense = engine.map.allocate_sparse(None, dense_points=plane)
+    assert dense == blocks.num_blocks - before
+    assert 400 <= dense <= 2 * 22 * 22  # one layer of blocks (two where the plane's edge meets a face)
+    assert bool((blocks.lookup(blocks.block_coords_of(plane)) >= 0).all())
+    sparse = engine.map.allocate_sparse(plane[::97] + [0.0, 0.0, 1.0])  # the same points as triangulated ones
+    assert sparse >= 3 * 400  # three layers: a block out on either side of the plane
+
+
 def test_eviction_at_the_cap_drops_the_least_recently_observed_and_keeps_the_fused_table(small_scene):
     frames, _ = small_scene
     engine = small_engine(small_scene)

@@ -219,7 +219,11 @@ def test_keyframes_without_depth_allocate_around_their_targets_not_their_frustum
         assert got == 0 and grown == frustum.model.blocks.num_blocks - blocks
         return
     assert got == len(frames)
-    targets = np.concatenate([engine._sparse_points(i) for i in range(3, len(engine.store))])
-    slots = engine.model.blocks.lookup(engine.model.blocks.block_coords_of(targets))
-    assert bool((slots >= 0).all())  # every target of the far keyframes lies in an allocated block
+    parts = [engine._target_points(i) for i in range(3, len(engine.store))]
+    tri = np.concatenate([p[0] for p in parts if p[0] is not None])
+    stereo = np.concatenate([p[1] for p in parts if p[1] is not None])
+    assert len(stereo) > len(tri) > 0  # stereo fills in where triangulation has no point
+    block_map = engine.model.blocks
+    for targets in (tri, stereo):  # every target of the far keyframes lies in an allocated block
+        assert bool((block_map.lookup(block_map.block_coords_of(targets)) >= 0).all())
     assert 0 < grown < 0.5 * (frustum.model.blocks.num_blocks - blocks)

@@ -60,6 +60,7 @@ def test_replay_command_with_onnx_models(models_and_bag, tmp_path, capsys):
     assert "onnx models 2D backend" in text and "trained 5 steps" in text
     summary = json.loads(text.strip().splitlines()[-1])["summary"]
     assert summary["steps"] == 5 and summary["train_frames"] == 4 and summary["held_out"] == 2
+    assert summary["map_blocks"] > 0 and summary["map_mb"] > 0 and summary["evicted_blocks"] == 0
     assert (out / "checkpoint.safetensors").stat().st_size > 0
     clouds = sorted(p.name for p in (out / "clouds").iterdir())
     assert {"mug.ply", "table.ply"} <= set(clouds)

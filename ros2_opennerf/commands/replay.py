@@ -199,7 +199,9 @@ def run(args: argparse.Namespace) -> int:
     write_json(out / "answers.json", {"answers": answers})
     summary = {"bag": str(args.bag), "integration": not args.no_integration,
                "centred_embeddings": not args.no_centering, "steps": engine.step_count,
-               "train_seconds": round(t_train, 1), "train_frames": len(train_frames), "held_out": len(held_out)}
+               "train_seconds": round(t_train, 1), "train_frames": len(train_frames), "held_out": len(held_out),
+               "map_blocks": engine.model.blocks.num_blocks, "map_mb": round(engine.map.memory_bytes() / 2**20, 1),
+               "evicted_blocks": engine.map.evicted_blocks}
     if held_out:
         evaluation = evaluate(engine, held_out, queries, labels, out_dir=out, progress=not args.quiet)
         if args.eval:

@@ -52,6 +52,8 @@ class BlockMap:
         self.make_room = None
         """callable(new, keep [M, 3]): frees used slots, never those of the blocks ``keep``, so that ``new`` more
         blocks fit within ``limit`` (the map's eviction); called before growth would pass ``limit``."""
+        self.dropped = 0
+        """Blocks not allocated because the slots were at ``limit`` (see :meth:`allocate`)."""
         self._grow_hooks: list = []  # callables(capacity)
         self._free_hooks: list = []  # callables(slots Tensor)
         self.version = 0
@@ -122,18 +124,27 @@ class BlockMap:
     # --- allocation ---
     def allocate(self, blocks: Tensor) -> Tensor:
         """Allocate the given block coordinates [M, 3] (duplicates and existing ones are fine); stamp them as observed
-        now. Returns the slots of the newly allocated blocks."""
-        blocks = torch.unique(torch.as_tensor(blocks, dtype=torch.int64).cpu().reshape(-1, 3), dim=0)
+        now. Returns the slots of the newly allocated blocks.
+
+        With a ``limit``, the slots never pass it: after ``make_room``, new blocks that still do not fit are not
+        allocated, the last given first (callers list the nearest blocks first), and counted in ``dropped``."""
+        blocks = torch.from_numpy(unique_in_order(torch.as_tensor(blocks, dtype=torch.int64).cpu().reshape(-1, 3)
+                                                  .numpy()))
         if blocks.numel() == 0:
             return torch.zeros(0, dtype=torch.int64)
-        self._cover(blocks)
-        slots = self.lookup(blocks)
-        new = blocks[slots < 0]
+        new = blocks[self.lookup(blocks) < 0]
         if len(new):
             need = len(new) - len(self._free)
             if need > 0 and self.limit > 0 and self.make_room is not None and self.capacity + need > self.limit:
                 self.make_room(len(new), blocks)  # evict first, then grow no further
                 need = len(new) - len(self._free)
+            if need > 0 and self.limit > 0 and self.capacity + need > self.limit:
+                room = len(self._free) + max(0, self.limit - self.capacity)
+                self.dropped += len(new) - room
+                new = new[:room]
+                need = len(new) - len(self._free)
+        if len(new):
+            self._cover(new)
             if need > 0:
                 self._grow_capacity(self.capacity + need)
             taken = torch.tensor([self._free.pop() for _ in range(len(new))], dtype=torch.int64)
@@ -452,3 +463,11 @@ class _TrilinearRead(torch.autograd.Function):
 
 
 __all__ = ["BlockMap", "SparseBlockGrid"]
+
+
+def unique_in_order(rows: np.ndarray) -> np.ndarray:
+    """The distinct rows of ``rows`` [M, 3] in the order of their first occurrence."""
+    if len(rows) == 0:
+        return rows
+    _, first = np.unique(rows, axis=0, return_index=True)
+    return rows[np.sort(first)]

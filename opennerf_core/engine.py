@@ -241,7 +241,7 @@ class Engine:
                              occupancy_bins=sampling_for(model, self.config.trainer).occupancy_bins).cpu()
         ok = torch.isfinite(t)
         pts = (o[ok] + d[ok] * t[ok, None]).numpy()
-        self.map.add_surface(pts, frame.rgb[v[ok].numpy(), u[ok].numpy()])
+        self.map.add_surface(pts, frame.rgb[v[ok].numpy(), u[ok].numpy()], origin=frame.pose_c2w[:3, 3])
 
     def triangulate_keyframes(self, progress: bool = False, window: int | None = None) -> int:
         """Sparse geometry for keyframes without sensor depth that have none yet, over the latest ``window`` of them
@@ -283,7 +283,8 @@ class Engine:
                 self._triangulated.add(index)
                 if index in self._deferred:
                     self._deferred.discard(index)
-                    self.map.allocate_sparse(*self._target_points(pos))
+                    self.map.allocate_sparse(*self._target_points(pos),
+                                             origin=self.store.keyframes[pos].frame.pose_c2w[:3, 3])
                 done += 1
             self._allocate_deferred_frusta(indices, positions)  # those triangulation found no depth for
             if len(tri.points):

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from opennerf_core.blocks import BlockMap, SparseBlockGrid
+from opennerf_core.blocks import BlockMap, SparseBlockGrid, unique_in_order
 
 EMBED_LEVELS = ("object", "part", "background")
 """Embedding heads of the field: the paper's hierarchical levels (object and part distil the fused mask embeddings,
@@ -185,13 +185,16 @@ class EmbeddingField(nn.Module):
         """Bytes the grids hold: every slot of the capacity, allocated or free (at most about the cap)."""
         return self.blocks.capacity * self.block_bytes()
 
-    def allocate_points(self, points: np.ndarray, margin: float = 0.0) -> int:
+    def allocate_points(self, points: np.ndarray, margin: float = 0.0, origin: np.ndarray | None = None) -> int:
         """Allocate the blocks that hold ``points`` [N, 3] (and those within ``margin`` metres); mark them observed.
-        Returns how many blocks were new."""
+        Returns how many blocks were new. At the block map's limit the points nearest ``origin`` (the camera; default
+        the given order) get their blocks first."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         pts = pts[np.isfinite(pts).all(axis=1)]
         if len(pts) == 0:
             return 0
+        if origin is not None:
+            pts = pts[np.argsort(np.linalg.norm(pts - np.asarray(origin, np.float64).reshape(1, 3), axis=1))]
         bs = self.blocks.block_size
         keys = np.floor(pts / bs).astype(np.int64)
         if margin > 0:
@@ -206,9 +209,8 @@ class EmbeddingField(nn.Module):
                         k = keys[sel].copy()
                         k[:, axis] += step
                         extra.append(k)
-            keys = np.concatenate(extra)
-        keys = np.unique(keys, axis=0)
-        return int(self.blocks.allocate(torch.from_numpy(keys)).numel())
+            keys = np.concatenate(extra)  # the points' own blocks first, then their neighbours in the band
+        return int(self.blocks.allocate(torch.from_numpy(unique_in_order(keys))).numel())
 
     def allocate_box(self, box: np.ndarray) -> int:
         """Allocate every block that intersects ``box`` [2, 3]."""
@@ -217,6 +219,7 @@ class EmbeddingField(nn.Module):
         hi = np.floor(np.asarray(box[1], np.float64) / bs).astype(np.int64)
         axes = [np.arange(a, b + 1) for a, b in zip(lo, hi)]
         keys = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        keys = keys[np.argsort(np.abs(keys - 0.5 * (lo + hi)).sum(axis=1), kind="stable")]  # the middle first
         return int(self.blocks.allocate(torch.from_numpy(keys)).numel())
 
     # --- parameter groups: the embedding branch is kept apart from density and colour ---

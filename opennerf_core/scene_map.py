@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from opennerf_core.blocks import unique_in_order
 from opennerf_core.field import EmbeddingField
 from opennerf_core.geometry import backproject_depth, optical_axes_focus, scene_box_from_points
 from opennerf_core.surface import SurfaceCloud
@@ -144,6 +145,8 @@ class SceneMap:
         blocks were new."""
         field = self.field
         self._apply_cap()
+        dropped = 0 if field is None else field.blocks.dropped
+        origin = np.asarray(frame.pose_c2w, np.float64)[:3, 3]
         pts = cols = None
         if depth is not None:
             limit = self.max_depth if self.max_depth > 0 else self.config.max_depth_limit
@@ -154,63 +157,86 @@ class SceneMap:
         if field is not None:
             field.blocks.clock += 1
             if pts is not None and len(pts):
-                new = field.allocate_points(pts, margin=self.config.surface_margin_voxels * field.voxel_size)
+                new = field.allocate_points(pts, margin=self.config.surface_margin_voxels * field.voxel_size,
+                                            origin=origin)
             elif _some(sparse_points) or _some(dense_points):
-                new = self._allocate_targets(sparse_points, dense_points)
+                new = self._allocate_targets(sparse_points, dense_points, origin)
             elif defer_frustum:
                 field.blocks.touch(field.blocks.block_coords_of(self._frustum_points(frame)))
             else:
-                new = field.allocate_points(self._frustum_points(frame), margin=0.0)
+                new = field.allocate_points(self._frustum_points(frame), margin=0.0, origin=origin)
         if add_to_cloud and pts is not None and len(pts):
             self.cloud.add(pts, cols, self.voxel, stamp=self._clock())
         if field is not None:
             self.evict_to_cap()
+            self._log_dropped(dropped, f"keyframe {frame.index}")
         return new
 
-    def add_surface(self, points: np.ndarray, colors: np.ndarray, sparse: bool = False) -> None:
-        """Surface points found later (rendered depth of keyframes without sensor depth, or ``sparse`` triangulated
-        points): allocate around them and add them to the cloud."""
+    def add_surface(self, points: np.ndarray, colors: np.ndarray, sparse: bool = False,
+                    origin: np.ndarray | None = None) -> None:
+        """Surface points found later (rendered depth of keyframes without sensor depth, seen from ``origin``, or
+        ``sparse`` triangulated points): allocate around them and add them to the cloud."""
         if len(points) == 0:
             return
         if self.field is not None:
             self._apply_cap()
+            dropped = self.field.blocks.dropped
             if sparse:
-                self._allocate_sparse(points)
+                self._allocate_sparse(points, origin)
             else:
-                self.field.allocate_points(points, margin=self.config.surface_margin_voxels * self.field.voxel_size)
+                self.field.allocate_points(points, margin=self.config.surface_margin_voxels * self.field.voxel_size,
+                                           origin=origin)
         self.cloud.add(points, colors, self.voxel, stamp=self._clock())
         if self.field is not None:
             self.evict_to_cap()  # after the points joined: the cloud's share counts them
+            self._log_dropped(dropped, f"{len(points)} surface points")
 
     def _clock(self) -> int:
         return 0 if self.field is None else int(self.field.blocks.clock)
 
-    def allocate_sparse(self, points: np.ndarray | None, dense_points: np.ndarray | None = None) -> int:
+    def allocate_sparse(self, points: np.ndarray | None, dense_points: np.ndarray | None = None,
+                        origin: np.ndarray | None = None) -> int:
         """Allocate the blocks around a keyframe's depth targets found after it was observed, evicting at the cap:
         ``sparse_margin_blocks`` out around triangulated ``points`` [N, 3] (few, and often centimetres off), the
         surface band of sensor depth (``surface_margin_voxels``) around ``dense_points`` [M, 3] (stereo: dense, and
         as close to the surface as sensor depth; a block out around each would allocate 27 blocks per surface
-        block). Returns how many blocks were new."""
+        block). At the cap, the blocks nearest ``origin`` (the keyframe's camera) come first. Returns how many blocks
+        were new."""
         if self.field is None or not (_some(points) or _some(dense_points)):
             return 0
         self._apply_cap()
-        new = self._allocate_targets(points, dense_points)
+        dropped = self.field.blocks.dropped
+        new = self._allocate_targets(points, dense_points, origin)
         self.evict_to_cap()
+        self._log_dropped(dropped, "a keyframe's depth targets")
         return new
 
-    def _allocate_targets(self, points: np.ndarray | None, dense_points: np.ndarray | None) -> int:
-        new = self._allocate_sparse(points) if _some(points) else 0
+    def _allocate_targets(self, points: np.ndarray | None, dense_points: np.ndarray | None,
+                          origin: np.ndarray | None) -> int:
+        new = self._allocate_sparse(points, origin) if _some(points) else 0
         if _some(dense_points):
-            new += self.field.allocate_points(dense_points,
+            new += self.field.allocate_points(dense_points, origin=origin,
                                               margin=self.config.surface_margin_voxels * self.field.voxel_size)
         return new
 
-    def _allocate_sparse(self, points: np.ndarray) -> int:
+    def _log_dropped(self, before: int, what: str) -> None:
+        """A warning when an allocation found the map's slots full (more than the cap holds, even after eviction)."""
+        dropped = self.field.blocks.dropped - before
+        if dropped > 0:
+            log.warning("map at its cap (%.0f MB): %s needed %d more blocks than it holds even after eviction; the "
+                        "farthest were not allocated (raise max_map_memory_mb to keep them)",
+                        self.config.max_map_memory_mb, what, dropped)
+
+    def _allocate_sparse(self, points: np.ndarray, origin: np.ndarray | None = None) -> int:
         bs = self.field.blocks.block_size
         m = int(np.ceil(self.config.sparse_margin_blocks))
-        keys = np.unique(np.floor(np.asarray(points, np.float64) / bs).astype(np.int64), axis=0)
+        pts = np.asarray(points, np.float64).reshape(-1, 3)
+        if origin is not None:  # the nearest first, for the cap
+            pts = pts[np.argsort(np.linalg.norm(pts - np.asarray(origin, np.float64).reshape(1, 3), axis=1))]
+        keys = unique_in_order(np.floor(pts / bs).astype(np.int64))
         offsets = np.stack(np.meshgrid(*[np.arange(-m, m + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
-        keys = np.unique((keys[:, None, :] + offsets[None]).reshape(-1, 3), axis=0)
+        offsets = offsets[np.argsort(np.abs(offsets).sum(axis=1), kind="stable")]  # each point's own block first
+        keys = unique_in_order((keys[None, :, :] + offsets[:, None, :]).reshape(-1, 3))
         return int(self.field.blocks.allocate(torch.from_numpy(keys)).numel())
 
     def _frustum_points(self, frame: Frame) -> np.ndarray:
@@ -328,3 +354,4 @@ __all__ = ["MapConfig", "SceneMap"]
 
 def _some(points: np.ndarray | None) -> bool:
     return points is not None and len(points) > 0
+

@@ -175,7 +175,8 @@ def shifted(frame, dx: float, index: int):
 
 def test_capacity_grows_in_small_steps_up_to_the_limit():
     """A map that gains a few blocks late in a long run takes a small step in memory (not a doubling), and growth
-    never reserves past the limit the map sets from its memory cap unless one allocation needs more."""
+    never reserves past the limit the map sets from its memory cap: an allocation that needs more keeps the blocks
+    it lists first."""
     blocks = BlockMap(0.05, block_voxels=8)
     grid = SparseBlockGrid(blocks, 1, 1)
     blocks.allocate(torch.tensor([[x, 0, 0] for x in range(1000)]))
@@ -186,9 +187,12 @@ def test_capacity_grows_in_small_steps_up_to_the_limit():
     blocks.limit = blocks.capacity + 10
     blocks.allocate(torch.tensor([[x, 2, 0] for x in range(blocks.capacity - blocks.num_blocks + 1)]))
     assert blocks.capacity == blocks.limit  # the growth step, cut at the limit
-    more = blocks.capacity - blocks.num_blocks + 20  # past the limit: exactly what is needed
-    blocks.allocate(torch.tensor([[x, 3, 0] for x in range(more)]))
-    assert blocks.capacity == blocks.num_blocks == blocks.limit + 20
+    more = blocks.capacity - blocks.num_blocks + 20  # 20 past the limit
+    wanted = torch.tensor([[x, 3, 0] for x in range(more)]).flip(0)  # listed from the far end
+    blocks.allocate(wanted)
+    assert blocks.capacity == blocks.num_blocks == blocks.limit and blocks.dropped == 20
+    assert bool((blocks.lookup(wanted[:-20]) >= 0).all()) and bool((blocks.lookup(wanted[-20:]) < 0).all())
+    assert grid.weight.shape[0] == blocks.limit * grid.n**3 + 1
 
 
 def test_the_map_grows_past_the_first_keyframes_bound(small_scene):
@@ -227,6 +231,29 @@ def test_dense_targets_allocate_the_surface_band_and_sparse_ones_a_block_out(sma
     assert bool((blocks.lookup(blocks.block_coords_of(plane)) >= 0).all())
     sparse = engine.map.allocate_sparse(plane[::97] + [0.0, 0.0, 1.0])  # the same points as triangulated ones
     assert sparse >= 3 * 400  # three layers: a block out on either side of the plane
+
+
+def test_a_keyframe_larger_than_the_cap_keeps_its_nearest_blocks_and_the_grids_stay_within_it(small_scene, caplog):
+    """A view whose surface alone needs more blocks than the cap holds (a small cap, a wall of stereo depth) fills the
+    map with the blocks nearest its camera, drops the rest with a warning, and the grids reserve no more than the
+    cap: memory stays bounded however large one allocation is."""
+    frames, _ = small_scene
+    engine = small_engine(small_scene, max_map_memory_mb=40.0)
+    blocks, bs = engine.model.blocks, engine.model.blocks.block_size
+    limit = blocks.limit
+    g = np.arange(0.0, 60 * bs, 0.5 * bs)  # a 60 x 60 block wall 4 m in front of the camera, 3600 blocks
+    u, v = np.meshgrid(g - 30 * bs, g - 30 * bs, indexing="ij")
+    camera = frames[1].pose_c2w[:3, 3]
+    wall = np.stack([u.ravel(), v.ravel(), np.full(u.size, 4.0 + 0.5 * bs)], 1) + camera
+    assert len(np.unique(np.floor(wall / bs), axis=0)) > limit
+    with caplog.at_level("WARNING", logger="opennerf_core.map"):
+        engine.map.allocate_sparse(None, dense_points=wall, origin=camera + [0.0, 0.0, 4.0])
+    assert blocks.capacity <= limit and blocks.dropped > 0
+    assert "were not allocated" in caplog.text
+    held = blocks.lookup(blocks.block_coords_of(wall)) >= 0
+    dist = np.linalg.norm(wall - (camera + [0.0, 0.0, 4.0]), axis=1)
+    assert held.any() and dist[held.numpy()].max() < dist[~held.numpy()].min() + 2 * bs  # the nearest were kept
+    engine.train_step()  # and the field trains on
 
 
 def test_eviction_at_the_cap_drops_the_least_recently_observed_and_keeps_the_fused_table(small_scene):

@@ -123,11 +123,17 @@ def _torch_dtype(a: np.ndarray) -> torch.dtype:
 
 class RayStore:
     """All keyframes as stacked tensors with room to grow: a new keyframe is written into its slot (the capacity
-    doubles when full), so adding one costs that keyframe's copy, not a re-stack of the whole training set.
+    grows by a quarter when full, ``GROWTH``), so adding one costs that keyframe's copy, not a re-stack of the whole
+    training set.
 
     On the CPU the stored keyframes' arrays become views of their slots (one copy of each array in memory);
     on a GPU the stored keyframes keep their own host arrays.
     """
+
+    GROWTH = 0.25
+    """Fraction of the capacity added when the slots run out (at least 8). Doubling reserved up to twice what the
+    training set holds: a node at its 300 keyframes (2 MB each without depth at 200x150) held 512 slots, 0.4 GB
+    never used, and took them in one step of 1 GB."""
 
     def __init__(self, levels: tuple[str, ...], device: torch.device) -> None:
         self.levels = levels
@@ -177,9 +183,9 @@ class RayStore:
             if set(arrays) != set(self._slots):
                 raise ValueError(f"keyframe {keyframe.frame.index}: levels {sorted(keyframe.knowledge.rows)} differ "
                                  "from the training set's")
-        capacity = next(iter(self._slots.values())).shape[0] if self._slots else 0
+        capacity = self.capacity
         if n == capacity:
-            self._grow(max(8, 2 * capacity), arrays)
+            self._grow(capacity + max(8, int(np.ceil(self.GROWTH * capacity))), arrays)
         for key, a in arrays.items():
             slot = self._slots[key][n]
             if slot.device.type == "cpu":
@@ -229,6 +235,11 @@ class RayStore:
 
     def __len__(self) -> int:
         return len(self.keyframes)
+
+    @property
+    def capacity(self) -> int:
+        """Slots reserved (filled or not)."""
+        return next(iter(self._slots.values())).shape[0] if self._slots else 0
 
     def set_sparse_depth(self, position: int, depth: np.ndarray, weight: np.ndarray,
                          dense: np.ndarray | None = None) -> None:

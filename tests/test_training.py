@@ -190,6 +190,20 @@ def test_ray_store_grows_in_place_and_removes_by_shifting(keyframes):
     check()
 
 
+def test_ray_store_capacity_grows_by_a_quarter(keyframes):
+    """Slots are reserved a quarter at a time (at least 8), not doubled: a training set of n keyframes reserves
+    at most n + max(8, n / 4) + 1 slots."""
+    kfs, _ = keyframes
+    store = RayStore(("object", "part", "background"), torch.device("cpu"))
+    seen = []
+    for i in range(70):
+        store.add(kfs[i % len(kfs)])
+        if not seen or store.capacity != seen[-1]:
+            seen.append(store.capacity)
+        assert store.capacity <= len(store) + max(8, np.ceil(0.25 * len(store))) + 1
+    assert seen == [8, 16, 24, 32, 40, 50, 63, 79]
+
+
 def make_trainer(keyframes, **cfg):
     kfs, kb = keyframes
     model = tiny_field_config().setup(scene_box([kf.frame for kf in kfs]), HASH_DIM)

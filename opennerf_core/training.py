@@ -226,8 +226,9 @@ class RayStore:
                             depth=kf.frame.depth.copy() if kf.frame.depth is not None else None)
             kf = Keyframe(frame, replace(kf.knowledge, rows={lv: r.copy() for lv, r in kf.knowledge.rows.items()},
                                          background=kf.knowledge.background.copy()))
-        for t in self._slots.values():
-            t[position : n - 1] = t[position + 1 : n].clone()
+        for t in self._slots.values():  # one slot at a time: a clone of the tail would take the whole store again
+            for i in range(position, n - 1):
+                t[i].copy_(t[i + 1])
         self.depth_version += 1
         self.keyframes.pop(position)
         self._repoint(position)

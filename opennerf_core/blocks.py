@@ -462,8 +462,6 @@ class _TrilinearRead(torch.autograd.Function):
         return grad_weight, None, grad_w, None
 
 
-__all__ = ["BlockMap", "SparseBlockGrid"]
-
 
 def unique_in_order(rows: np.ndarray) -> np.ndarray:
     """The distinct rows of ``rows`` [M, 3] in the order of their first occurrence."""
@@ -471,3 +469,6 @@ def unique_in_order(rows: np.ndarray) -> np.ndarray:
         return rows
     _, first = np.unique(rows, axis=0, return_index=True)
     return rows[np.sort(first)]
+
+
+__all__ = ["BlockMap", "SparseBlockGrid", "unique_in_order"]

@@ -349,9 +349,9 @@ class SceneMap:
         return (blocks.lookup(blocks.block_coords_of(points)) >= 0).numpy()
 
 
-__all__ = ["MapConfig", "SceneMap"]
-
 
 def _some(points: np.ndarray | None) -> bool:
     return points is not None and len(points) > 0
 
+
+__all__ = ["MapConfig", "SceneMap"]

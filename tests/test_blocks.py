@@ -241,7 +241,7 @@ def test_a_keyframe_larger_than_the_cap_keeps_its_nearest_blocks_and_the_grids_s
     engine = small_engine(small_scene, max_map_memory_mb=40.0)
     blocks, bs = engine.model.blocks, engine.model.blocks.block_size
     limit = blocks.limit
-    g = np.arange(0.0, 60 * bs, 0.5 * bs)  # a 60 x 60 block wall 4 m in front of the camera, 3600 blocks
+    g = np.arange(0.0, 60 * bs, 0.5 * bs)  # a 60 x 60 block wall 4 m from the camera, 3600 blocks
     u, v = np.meshgrid(g - 30 * bs, g - 30 * bs, indexing="ij")
     camera = frames[1].pose_c2w[:3, 3]
     wall = np.stack([u.ravel(), v.ravel(), np.full(u.size, 4.0 + 0.5 * bs)], 1) + camera

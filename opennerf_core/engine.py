@@ -181,12 +181,9 @@ class Engine:
         data = self.store.stacked()
         d = data["depth"][position].cpu().numpy()
         dense = data["depth_dense"][position].cpu().numpy()
-        out = []
-        for part in (~dense, dense):
-            sel = np.where(part & np.isfinite(d), d, 0.0)
-            pts = backproject_depth(sel, kf.frame.K, kf.frame.pose_c2w, stride=1)[0] if sel.any() else None
-            out.append(pts if pts is not None and len(pts) else None)
-        return out[0], out[1]
+        parts = [np.where(part & np.isfinite(d), d, 0.0) for part in (~dense, dense)]
+        pts = [backproject_depth(p, kf.frame.K, kf.frame.pose_c2w, stride=1)[0] if p.any() else None for p in parts]
+        return pts[0], pts[1]
 
     @contextmanager
     def locked(self):

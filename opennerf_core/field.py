@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from opennerf_core.blocks import BlockMap, SparseBlockGrid, unique_in_order
+from opennerf_core.blocks import BlockMap, SparseBlockGrid
 
 EMBED_LEVELS = ("object", "part", "background")
 """Embedding heads of the field: the paper's hierarchical levels (object and part distil the fused mask embeddings,
@@ -210,7 +210,7 @@ class EmbeddingField(nn.Module):
                         k[:, axis] += step
                         extra.append(k)
             keys = np.concatenate(extra)  # the points' own blocks first, then their neighbours in the band
-        return int(self.blocks.allocate(torch.from_numpy(unique_in_order(keys))).numel())
+        return int(self.blocks.allocate(torch.from_numpy(keys)).numel())  # it drops duplicates, keeping the order
 
     def allocate_box(self, box: np.ndarray) -> int:
         """Allocate every block that intersects ``box`` [2, 3]."""

@@ -236,7 +236,7 @@ class SceneMap:
         keys = unique_in_order(np.floor(pts / bs).astype(np.int64))
         offsets = np.stack(np.meshgrid(*[np.arange(-m, m + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
         offsets = offsets[np.argsort(np.abs(offsets).sum(axis=1), kind="stable")]  # each point's own block first
-        keys = unique_in_order((keys[None, :, :] + offsets[:, None, :]).reshape(-1, 3))
+        keys = (keys[None, :, :] + offsets[:, None, :]).reshape(-1, 3)  # allocate drops duplicates, keeping the order
         return int(self.field.blocks.allocate(torch.from_numpy(keys)).numel())
 
     def _frustum_points(self, frame: Frame) -> np.ndarray:

@@ -35,6 +35,7 @@ from opennerf_core.geometry import backproject_depth, image_rays, pixel_rays
 from opennerf_core.imaging import resize_frame as resize_frame  # moved there; evaluation and tests import it here
 from opennerf_core.knowledge import KeyframeKnowledge, KnowledgeBase, prepare_keyframe
 from opennerf_core.query import choose_level
+from opennerf_core.rendered_cloud import RenderedCloud
 from opennerf_core.rendering import estimate_surface, render_rays
 from opennerf_core.scene_map import SceneMap, first_bound
 from opennerf_core.snapshots import FeatureBuffers, take_snapshot
@@ -70,7 +71,8 @@ class Engine:
         self.triangulated_points = 0
         self._splats = SplatCache()
         self._latest_view: tuple | None = None
-        self._without_depth: list[Frame] = []
+        self.rendered = RenderedCloud(self.config.rendered_cloud_after_steps, self.config.rendered_cloud_refresh_steps)
+        """When keyframes without sensor depth join the surface cloud with rendered depth (and are rendered again)."""
         self.frames_added = 0
         self.extra_views: list[dict] = []
         """Views saved with the checkpoint (key "views") when not empty, e.g. replay's held-out views: dicts of
@@ -125,14 +127,16 @@ class Engine:
             if self.trainer is not None:
                 self.trainer.seed_keyframe(len(self.store) - 1)
             if frame.depth is None:
-                self._without_depth.append(frame)
+                self.rendered.join(frame.index, self.step_count)
             self._latest_view = (frame.K, frame.pose_c2w, frame.width, frame.height, frame.rgb)
             self.frames_added += 1
         return knowledge
 
     def remove_keyframe(self, position: int) -> None:
         with self.locked():
-            self._deferred.discard(self.store.remove(position).frame.index)
+            index = self.store.remove(position).frame.index
+            self._deferred.discard(index)
+            self.rendered.forget(index)
 
     def cloud_voxel(self) -> float:
         return self.map.voxel
@@ -215,8 +219,8 @@ class Engine:
         snap = None
         with self.lock:
             losses = self.trainer.step()
-            if self._without_depth and self.trainer.step_count >= self.config.rendered_cloud_after_steps:
-                self._add_rendered_depth(self._without_depth.pop(0))
+            self.rendered.step(self.trainer.step_count, self._render_surface, self.map.add_surface,
+                               self.map.cloud.remove)
             if self.config.snapshot_every > 0 and self.trainer.step_count % self.config.snapshot_every == 0:
                 snap = self._take_snapshot()
         if snap is not None:  # outside the lock: what the first queries on it would compute
@@ -224,9 +228,13 @@ class Engine:
         return losses
 
     @torch.no_grad()
-    def _add_rendered_depth(self, frame: Frame) -> None:
-        """Keyframes without sensor depth join the surface cloud with depth rendered from the field (once it has
-        trained a while), so queries find points in RGB-only scenes too."""
+    def _render_surface(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The surface points, their colours and the camera centre of the stored keyframe of frame ``index`` rendered from the field, every
+        ``cloud_stride`` pixels (:class:`RenderedCloud` adds them to the cloud, so queries find points in RGB-only
+        scenes too); None when it is no longer stored."""
+        frame = next((kf.frame for kf in self.store.keyframes if kf.frame.index == index), None)
+        if frame is None:
+            return None
         model = self.ensure_field()
         stride = self.config.cloud_stride
         v, u = torch.meshgrid(torch.arange(0, frame.height, stride), torch.arange(0, frame.width, stride),
@@ -238,7 +246,7 @@ class Engine:
                              occupancy_bins=sampling_for(model, self.config.trainer).occupancy_bins).cpu()
         ok = torch.isfinite(t)
         pts = (o[ok] + d[ok] * t[ok, None]).numpy()
-        self.map.add_surface(pts, frame.rgb[v[ok].numpy(), u[ok].numpy()], origin=frame.pose_c2w[:3, 3])
+        return pts, frame.rgb[v[ok].numpy(), u[ok].numpy()].copy(), frame.pose_c2w[:3, 3]
 
     def triangulate_keyframes(self, progress: bool = False, window: int | None = None) -> int:
         """Sparse geometry for keyframes without sensor depth that have none yet, over the latest ``window`` of them
@@ -305,10 +313,12 @@ class Engine:
                 self.map.observe(self.store.keyframes[positions[index]].frame, None)
 
     def finish_cloud(self) -> None:
-        """Add every keyframe still waiting for rendered depth to the surface cloud (end of an offline replay)."""
+        """Render every keyframe still waiting for rendered depth into the surface cloud, as its last render (end
+        of an offline replay)."""
         with self.lock:
-            while self._without_depth:
-                self._add_rendered_depth(self._without_depth.pop(0))
+            if len(self.rendered):
+                self.ensure_field()
+                self.rendered.finish(self._render_surface, self.map.add_surface, self.map.cloud.remove)
 
     @property
     def step_count(self) -> int:

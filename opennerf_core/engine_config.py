@@ -58,8 +58,12 @@ class EngineConfig:
     triangulate_window: int = 32
     """Triangulate over at most this many of the latest keyframes without depth at a time (the node runs it
     incrementally, off the callback threads)."""
-    rendered_cloud_after_steps: int = 200
-    """Keyframes without sensor depth join the surface cloud with rendered depth after this many training steps."""
+    rendered_cloud_after_steps: int = 60
+    """A keyframe without sensor depth joins the surface cloud with depth rendered from the field this many training
+    steps after it joined the training set (``rendered_cloud.py``)."""
+    rendered_cloud_refresh_steps: int = 240
+    """... and is rendered again this many steps after it joined, its new surface replacing the first in the cloud
+    (at most ``rendered_cloud_after_steps``: rendered once)."""
     tracker_rendered_depth: bool = False
     """Give trackers that warp masks between views (the onnx backend's) depth rendered from the field for frames
     without sensor depth. A whole-view render: seconds per keyframe on a CPU, so off by default; turn on with CUDA."""

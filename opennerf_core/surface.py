@@ -94,6 +94,44 @@ class SurfaceCloud:
                 self._counts = np.insert(self._counts, ins, n[new].astype(np.int64))
                 self._stamps = np.insert(self._stamps, ins, stamp)
 
+    def remove(self, points: np.ndarray, colors: np.ndarray) -> int:
+        """Take out points that an earlier :meth:`add` merged (the same arrays): each voxel they fall in loses their
+        share of its mean colour and position and their count, and a voxel left without samples goes. Voxels dropped
+        since (eviction, a crop) are skipped; one that has fewer samples left than are taken out goes. Returns how
+        many points of the cloud went."""
+        if points.shape[0] == 0 or self._voxel is None:
+            return 0
+        with self._lock:
+            if self._keys is None and len(self._points):
+                self._regroup(np.zeros((0, 3)), np.zeros((0, 3)), 0)
+            pts = np.asarray(points, np.float64)
+            keys = _packed(np.floor(pts / self._voxel).astype(np.int64))
+            if keys is None or self._keys is None or not len(self._keys):
+                return 0
+            uk, inverse = np.unique(keys, return_inverse=True)
+            inverse = inverse.reshape(-1)
+            n = np.bincount(inverse, minlength=uk.size)
+            sp = np.stack([np.bincount(inverse, weights=pts[:, i], minlength=uk.size) for i in range(3)], 1)
+            sc = np.stack([np.bincount(inverse, weights=colors[:, i].astype(np.float64), minlength=uk.size)
+                           for i in range(3)], 1)
+            pos = np.minimum(np.searchsorted(self._keys, uk), len(self._keys) - 1)
+            hit = self._keys[pos] == uk
+            if not hit.any():
+                return 0
+            self.version += 1
+            at, n, sp, sc = pos[hit], n[hit], sp[hit], sc[hit]
+            left = self._counts[at] - n
+            stay = left > 0
+            a = at[stay]
+            c0, c1 = self._counts[a].astype(np.float64)[:, None], left[stay].astype(np.float64)[:, None]
+            self._points[a] = (self._points[a] * c0 - sp[stay]) / c1
+            self._colors[a] = np.clip((self._colors[a] * c0 - sc[stay]) / c1, 0.0, 255.0)
+            self._counts[a] = left[stay]
+            keep = np.ones(len(self._points), bool)
+            keep[at[~stay]] = False
+            self._subset(keep)
+            return int((~stay).sum())
+
     def _regroup(self, points: np.ndarray, colors: np.ndarray, stamp: int) -> None:
         """Group the whole cloud with new points (float64) by voxel: the path for a cloud without keys."""
         pts = np.concatenate([self._points, points])

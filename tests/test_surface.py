@@ -255,3 +255,35 @@ def test_project_to_pixels_agrees_with_the_float64_projection():
     assert clear.sum() > 3000
     np.testing.assert_array_equal(u[clear], np.floor(uv[clear, 0] + 0.5))
     np.testing.assert_array_equal(v[clear], np.floor(uv[clear, 1] + 0.5))
+
+
+def test_remove_takes_out_exactly_what_an_add_merged():
+    # Two batches share voxels; taking the second out leaves the direct average of the first, and the voxels only
+    # the second had go. A voxel dropped in between is skipped.
+    rng = np.random.default_rng(2)
+    voxel = 0.1
+    a = (rng.random((400, 3)) * 0.5, rng.integers(0, 256, (400, 3)).astype(np.uint8))
+    b = (rng.random((300, 3)) * 0.7, rng.integers(0, 256, (300, 3)).astype(np.uint8))
+    cloud = SurfaceCloud()
+    cloud.add(*a, voxel)
+    cloud.add(*b, voxel)
+    version = cloud.version
+    gone = cloud.remove(*b)
+    assert cloud.version == version + 1
+    ref = direct_voxel_average(*a, voxel)
+    assert gone == len(direct_voxel_average(*b, voxel).keys() - ref.keys())
+    got = as_dict(cloud._points, cloud._colors, voxel)
+    assert set(got) == set(ref) and np.all(np.diff(cloud._keys) > 0)
+    for key, (p, c) in ref.items():
+        np.testing.assert_allclose(got[key][0], p, atol=1e-9)
+        np.testing.assert_allclose(got[key][1], c, atol=1e-7)
+    cloud.add(*b, voxel)
+    cloud.drop_blocks(np.array([[0, 0, 0]]), 0.2)
+    cloud.remove(*b)
+    kept = {k: v for k, v in ref.items() if tuple(np.floor(np.array(k) * voxel / 0.2 + 1e-9).astype(int)) != (0, 0, 0)}
+    got = as_dict(cloud._points, cloud._colors, voxel)
+    assert set(got) == set(kept)
+    for key, (p, _) in kept.items():
+        np.testing.assert_allclose(got[key][0], p, atol=1e-9)
+    assert cloud.remove(np.zeros((0, 3)), np.zeros((0, 3), np.uint8)) == 0
+    assert SurfaceCloud().remove(*a) == 0  # nothing added yet

@@ -1,0 +1,98 @@
+"""Keyframes without sensor depth in the surface cloud: depth rendered from the field once it has trained on a
+keyframe a while, and rendered again later, replacing the first, rougher surface.
+
+Queries read the surface cloud, so without a depth camera a keyframe's surface enters it only through the field. A
+keyframe is rendered ``after_steps`` training steps after it joined (not after a fixed number of steps since the
+start: a keyframe a robot records late is untrained at that point), and once more ``refresh_steps`` after it joined,
+when its points of the first render leave the cloud (:meth:`SurfaceCloud.remove`) and the new ones take their place.
+At most one keyframe is rendered per training step, first renders before refreshes.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class _Due:
+    step: int
+    index: int  # frame index
+    joined: int  # step count when the keyframe joined
+    final: bool
+
+
+class RenderedCloud:
+    """Which keyframe without depth to render into the cloud when, and what its last render put there.
+
+    ``render(index) -> (points [N, 3], colours [N, 3] uint8, camera centre [3]) | None`` renders a keyframe (None: it
+    is no longer stored); ``add(points, colours, origin=)`` and ``remove(points, colours)`` put points into the
+    surface cloud and take them out."""
+
+    def __init__(self, after_steps: int, refresh_steps: int) -> None:
+        self.after_steps = max(0, int(after_steps))
+        self.refresh_steps = int(refresh_steps)
+        self._first: deque[_Due] = deque()
+        self._again: deque[_Due] = deque()
+        self._in_cloud: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        """Frame index -> the points and colours of a render that a later one replaces (dropped after the last)."""
+        self.renders = 0
+
+    def join(self, index: int, step: int) -> None:
+        """A keyframe without sensor depth (frame ``index``) joined the training set at training step ``step``."""
+        final = self.refresh_steps <= self.after_steps
+        self._first.append(_Due(step + self.after_steps, index, step, final))
+
+    def __len__(self) -> int:
+        """Renders still to come."""
+        return len(self._first) + len(self._again)
+
+    def ready(self, step: int) -> bool:
+        return any(q and q[0].step <= step for q in (self._first, self._again))
+
+    def step(self, step: int, render: Callable, add: Callable, remove: Callable) -> bool:
+        """Render the next keyframe due at training step ``step``, if any (one that is no longer stored is
+        skipped); returns whether one was rendered."""
+        queue = next((q for q in (self._first, self._again) if q and q[0].step <= step), None)
+        if queue is None:
+            return False
+        return self._render(queue.popleft(), render, add, remove)
+
+    def finish(self, render: Callable, add: Callable, remove: Callable) -> int:
+        """Render every keyframe still waiting for a render, as its last (the end of an offline run); returns how
+        many."""
+        pending = list(self._first) + list(self._again)
+        self._first.clear()
+        self._again.clear()
+        for due in pending:
+            due.final = True
+            self._render(due, render, add, remove)
+        return len(pending)
+
+    def _render(self, due: _Due, render: Callable, add: Callable, remove: Callable) -> bool:
+        out = render(due.index)
+        old = self._in_cloud.pop(due.index, None)
+        if out is None:  # the keyframe left the training set: its last render's points stay
+            return False
+        self.renders += 1
+        if old is not None:
+            remove(*old)
+        points, colors, origin = out
+        add(points, colors, origin=origin)
+        if not due.final:
+            self._in_cloud[due.index] = (np.asarray(points, np.float32), np.asarray(colors, np.uint8))
+            self._again.append(_Due(due.joined + self.refresh_steps, due.index, due.joined, True))
+        return True
+
+    def forget(self, index: int) -> None:
+        """A keyframe left the training set: its points stay in the cloud, and it is not rendered again."""
+        self._in_cloud.pop(index, None)
+        for q in (self._first, self._again):
+            for due in [d for d in q if d.index == index]:
+                q.remove(due)
+
+    def held_bytes(self) -> int:
+        return sum(p.nbytes + c.nbytes for p, c in self._in_cloud.values())

@@ -31,11 +31,11 @@ from opennerf_core.engine_config import EngineConfig as EngineConfig
 from opennerf_core.engine_config import dataclass_from_dict as dataclass_from_dict
 from opennerf_core.engine_config import resolve_device
 from opennerf_core.field import EmbeddingField
-from opennerf_core.geometry import backproject_depth, image_rays, pixel_rays
+from opennerf_core.geometry import backproject_depth, image_rays
 from opennerf_core.imaging import resize_frame as resize_frame  # moved there; evaluation and tests import it here
 from opennerf_core.knowledge import KeyframeKnowledge, KnowledgeBase, prepare_keyframe
 from opennerf_core.query import choose_level
-from opennerf_core.rendered_cloud import RenderedCloud
+from opennerf_core.rendered_cloud import RenderedCloud, render_surface
 from opennerf_core.rendering import estimate_surface, render_rays
 from opennerf_core.scene_map import SceneMap, first_bound
 from opennerf_core.snapshots import FeatureBuffers, take_snapshot
@@ -227,26 +227,15 @@ class Engine:
             snap.prepare(self.text_embedding, auto_levels(self.config.field.levels), self.cloud_voxel(), self._splats)
         return losses
 
-    @torch.no_grad()
     def _render_surface(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """The surface points, their colours and the camera centre of the stored keyframe of frame ``index`` rendered from the field, every
-        ``cloud_stride`` pixels (:class:`RenderedCloud` adds them to the cloud, so queries find points in RGB-only
-        scenes too); None when it is no longer stored."""
+        """The rendered surface of the stored keyframe of frame ``index`` (:func:`render_surface`), None when it is
+        no longer stored."""
         frame = next((kf.frame for kf in self.store.keyframes if kf.frame.index == index), None)
         if frame is None:
             return None
         model = self.ensure_field()
-        stride = self.config.cloud_stride
-        v, u = torch.meshgrid(torch.arange(0, frame.height, stride), torch.arange(0, frame.width, stride),
-                              indexing="ij")
-        v, u = v.reshape(-1), u.reshape(-1)
-        o, d, _ = pixel_rays(torch.as_tensor(frame.K, dtype=torch.float32),
-                             torch.as_tensor(frame.pose_c2w, dtype=torch.float32), u, v)
-        t = estimate_surface(model, o.to(self.device), d.to(self.device), self.config.eval_coarse_samples,
-                             occupancy_bins=sampling_for(model, self.config.trainer).occupancy_bins).cpu()
-        ok = torch.isfinite(t)
-        pts = (o[ok] + d[ok] * t[ok, None]).numpy()
-        return pts, frame.rgb[v[ok].numpy(), u[ok].numpy()].copy(), frame.pose_c2w[:3, 3]
+        return render_surface(model, frame, self.config.cloud_stride, self.config.eval_coarse_samples,
+                              sampling_for(model, self.config.trainer).occupancy_bins, self.device)
 
     def triangulate_keyframes(self, progress: bool = False, window: int | None = None) -> int:
         """Sparse geometry for keyframes without sensor depth that have none yet, over the latest ``window`` of them

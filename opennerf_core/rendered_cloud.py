@@ -15,6 +15,27 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+import torch
+
+from opennerf_core.field import EmbeddingField
+from opennerf_core.geometry import pixel_rays
+from opennerf_core.rendering import estimate_surface
+from opennerf_core.types import Frame
+
+
+@torch.no_grad()
+def render_surface(model: EmbeddingField, frame: Frame, stride: int, num_samples: int, occupancy_bins: int,
+                   device: torch.device | str = "cpu") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A keyframe's surface as the field renders it: (points [N, 3], their colours [N, 3] uint8, the camera centre
+    [3]) every ``stride`` pixels, where a ray finds a surface (``num_samples`` density samples each)."""
+    v, u = torch.meshgrid(torch.arange(0, frame.height, stride), torch.arange(0, frame.width, stride), indexing="ij")
+    v, u = v.reshape(-1), u.reshape(-1)
+    o, d, _ = pixel_rays(torch.as_tensor(frame.K, dtype=torch.float32),
+                         torch.as_tensor(frame.pose_c2w, dtype=torch.float32), u, v)
+    t = estimate_surface(model, o.to(device), d.to(device), num_samples, occupancy_bins=occupancy_bins).cpu()
+    ok = torch.isfinite(t)
+    pts = (o[ok] + d[ok] * t[ok, None]).numpy()
+    return pts, frame.rgb[v[ok].numpy(), u[ok].numpy()].copy(), np.asarray(frame.pose_c2w)[:3, 3]
 
 
 @dataclass

@@ -53,3 +53,40 @@ def test_trim_every_waits_for_its_period_and_zero_never_trims():
 def test_arena_limit_is_applied_and_zero_keeps_the_default():
     assert Heap().limit_arenas(4)
     assert not Heap().limit_arenas(0)
+
+
+MMAP_PROBE = """
+import ctypes, sys
+from ros2_opennerf.node.heap import Heap
+def rss_anon_mb():
+    for line in open("/proc/self/status"):
+        if line.startswith("RssAnon:"):
+            return int(line.split()[1]) / 1024
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc.restype = ctypes.c_void_p
+libc.free.argtypes = [ctypes.c_void_p]
+if sys.argv[1] == "fixed":
+    assert Heap().mmap_above(1 << 20)
+libc.free(libc.malloc(4 << 20))  # glibc's dynamic threshold rises to 4 MiB on this free
+blocks = [libc.malloc(3 << 20) for _ in range(40)]  # 120 MiB of 3 MiB blocks, the last kept
+for b in blocks:
+    ctypes.memset(b, 1, 3 << 20)
+before = rss_anon_mb()
+for b in blocks[:-1]:
+    libc.free(b)
+print(before - rss_anon_mb())
+"""
+
+
+@needs_glibc
+def test_a_fixed_mmap_threshold_hands_freed_blocks_back_and_the_default_keeps_them():
+    import subprocess
+    import sys
+
+    def returned_mb(mode: str) -> float:  # a process of its own: the threshold is the whole process's
+        out = subprocess.run([sys.executable, "-c", MMAP_PROBE, mode], capture_output=True, text=True, check=True)
+        return float(out.stdout.strip())
+
+    assert returned_mb("fixed") > 100  # 117 MiB freed, all of it mmapped
+    assert returned_mb("dynamic") < 20  # from the heap, under the kept last block
+    assert not Heap().mmap_above(0)

@@ -7,7 +7,10 @@ of its heap. The resident set then follows the history of allocations rather tha
 both node parameters: fewer arenas (``mallopt(M_ARENA_MAX)``, for arenas created after the node starts) and a
 periodic ``malloc_trim(0)``, which returns the free pages of every arena to the system. The trim is off by default:
 in the soak bench the pages it returned were faulted back in within seconds, so the resident set swung by hundreds
-of MB instead of holding its level.
+of MB instead of holding its level. A third lever is the mmap threshold (``mallopt(M_MMAP_THRESHOLD)``): glibc
+serves blocks above it with mmap, which hands them back to the system on free. Its default starts at 128 KiB and rises
+to the size of each mmapped block freed, up to 32 MiB, so that a node's tensors of a few MB soon come from the heaps,
+where they strand memory. A fixed threshold keeps them mmapped, at the cost of fresh pages on every allocation.
 
 Elsewhere (musl, macOS) there is nothing to tune: :class:`Heap` reports itself unavailable and does nothing.
 """
@@ -21,6 +24,10 @@ import time
 
 M_ARENA_MAX = -8
 """glibc's mallopt parameter number for the arena limit (malloc.h)."""
+M_MMAP_THRESHOLD = -3
+M_TRIM_THRESHOLD = -1
+MMAP_THRESHOLD_MAX = 32 * 1024 * 1024
+"""glibc's largest mmap threshold on 64-bit systems (DEFAULT_MMAP_THRESHOLD_MAX)."""
 
 
 class Heap:
@@ -48,6 +55,15 @@ class Heap:
         if count <= 0 or self._libc is None:
             return False
         return bool(self._libc.mallopt(M_ARENA_MAX, int(count)))
+
+    def mmap_above(self, size: int) -> bool:
+        """Serve every block of at least ``size`` bytes (0 < size <= 32 MiB) with mmap from now on, and trim a heap's
+        top when that much of it is free (a fixed ``M_MMAP_THRESHOLD`` and ``M_TRIM_THRESHOLD``, which also stops
+        glibc's dynamic threshold); 0 keeps glibc's default. True if applied."""
+        if size <= 0 or self._libc is None:
+            return False
+        size = int(min(size, MMAP_THRESHOLD_MAX))
+        return bool(self._libc.mallopt(M_MMAP_THRESHOLD, size)) and bool(self._libc.mallopt(M_TRIM_THRESHOLD, size))
 
     def trim(self) -> bool:
         """Return free heap pages of every arena to the system; True if some were."""

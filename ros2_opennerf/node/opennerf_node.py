@@ -54,6 +54,7 @@ class OpenNerfNode(GuardMixin, ParametersMixin, IngestMixin, WorkersMixin, Servi
         self._core_log = forward_core_logs(self.get_logger())  # the map's evictions, in the node's log
         self.heap = Heap()
         self.heap.limit_arenas(p["malloc_arena_max"])
+        self.heap.mmap_above(int(p["malloc_mmap_threshold_mb"] * 1024 * 1024))
         if p["torch_threads"]:
             import torch
 

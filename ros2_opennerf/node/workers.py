@@ -15,6 +15,9 @@ from ros2_opennerf.keyframes import keyframe_nbytes
 
 TRIANGULATE_EVERY = 8
 """Keyframes without depth between two triangulations over the latest ones (Engine.triangulate_window)."""
+TRIANGULATE_IDLE_S = 2.0
+"""Keyframes without depth still waiting for a triangulation get it once no keyframe came for this long (the end of a
+bag, a robot that stopped): else the last few of a bag would train without depth targets or blocks of their own."""
 ERROR_PAUSE_S = 1.0
 """A worker waits this long after an error, so a persistent fault is reported, not spun on."""
 
@@ -24,6 +27,7 @@ class WorkersMixin:
 
     def _start_workers(self) -> None:
         self._without_depth_since = 0
+        self._last_keyframe_t = time.monotonic()
         self._workers = [
             threading.Thread(target=self._keyframe_worker, name="opennerf-2d", daemon=True),
             threading.Thread(target=self._training_worker, name="opennerf-train", daemon=True),
@@ -56,11 +60,16 @@ class WorkersMixin:
             try:
                 frame = self._keyframes.get(timeout=0.1)
             except queue.Empty:
-                continue
+                frame = None
             try:
-                self._process_keyframe(frame)
+                if frame is None:
+                    self._triangulate_when_idle()
+                else:
+                    self._process_keyframe(frame)
+                    self._last_keyframe_t = time.monotonic()
             except (ValueError, RuntimeError) as exc:
-                self.reject("2d stage", f"keyframe at {frame.stamp_ns} ns: {exc}")
+                what = "triangulation" if frame is None else f"keyframe at {frame.stamp_ns} ns"
+                self.reject("2d stage", f"{what}: {exc}")
             except Exception as exc:  # noqa: BLE001 - reported with its traceback; the worker goes on
                 self.internal_error("2D-stage worker", exc)
                 self._stop.wait(ERROR_PAUSE_S)
@@ -90,6 +99,13 @@ class WorkersMixin:
             if self._without_depth_since >= TRIANGULATE_EVERY:
                 self._without_depth_since = 0
                 self.engine.triangulate_keyframes()
+
+    def _triangulate_when_idle(self) -> None:
+        """Triangulate the keyframes without depth that came since the last triangulation once none came for
+        TRIANGULATE_IDLE_S."""
+        if self._without_depth_since and time.monotonic() - self._last_keyframe_t >= TRIANGULATE_IDLE_S:
+            self._without_depth_since = 0
+            self.engine.triangulate_keyframes()
 
     def can_train(self) -> bool:
         p = self._params

@@ -145,6 +145,9 @@ def run_world(args) -> dict:
         print(f"+{when:5.0f} s after the bag: {right} within {args.within_cm:g} cm; "
               f"{st['training_steps']} steps, {st['keyframes']} keyframes, map "
               f"{node.engine.map.memory_bytes() / 2**20:.0f} MB", flush=True)
+    if args.checkpoint:
+        node.engine.save_checkpoint(args.checkpoint)
+        print(f"the node's checkpoint: {args.checkpoint}")
     last = rows[-1]["answers"] if rows else {}
     for name, a in last.items():
         print(f"   {a['group']:12s} {name:14s} found={a['found']!s:5s} error {100 * a['error_m']:.1f} cm")
@@ -168,6 +171,7 @@ def run_memory(args) -> dict:
     travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centres, axis=0), axis=1))])
     spinner, node = start_node([Parameter("max_map_memory_mb", value=float(args.cap_mb)),
                                 Parameter("keyframe_queue_size", value=len(frames)),
+                                Parameter("malloc_mmap_threshold_mb", value=float(args.mmap_threshold_mb)),
                                 *([Parameter("depth_topic", value="")] if args.no_depth else [])])
     samples, query_s, stop = [], [], threading.Event()
 
@@ -199,6 +203,7 @@ def run_memory(args) -> dict:
 
     th = threading.Thread(target=sample, daemon=True)
     th.start()
+    started = time.monotonic()
     player = play(bag, 1.0)
     _, err = player.communicate()
     if player.returncode != 0:
@@ -213,20 +218,25 @@ def run_memory(args) -> dict:
     time.sleep(5.0)
     stop.set()
     th.join()
+    mmap = f", mmap threshold {args.mmap_threshold_mb:g} MiB" if args.mmap_threshold_mb else ""
     print(f"\nmemory against distance travelled ({'no depth, ' if args.no_depth else ''}corridor "
           f"{travelled[-1]:.1f} m of path, cap "
-          f"{args.cap_mb:.0f} MB, {node.engine.map.evicted_blocks} blocks evicted)")
+          f"{args.cap_mb:.0f} MB{mmap}, {node.engine.map.evicted_blocks} blocks evicted)")
     print(f"{'distance m':>10s} {'RSS MiB':>9s} {'map MB':>8s} {'cloud pts':>10s}")
     step = max(1, len(samples) // 25)
     for dist, rss, mb, pts in samples[::step] + samples[-1:]:
         print(f"{dist:10.1f} {rss:9.0f} {mb:8.0f} {pts:10d}")
+    elapsed = time.monotonic() - started
+    print(f"{node.engine.step_count} training steps and {len(node.engine.store)} keyframes kept in {elapsed:.0f} s "
+          f"from the bag's start to the 2D stage's end")
     q = np.asarray(query_s) * 1e3
     if q.size:
         print(f"query service callback (latest view, 256x192 image + cloud) while driving: "
               f"p50 {np.percentile(q, 50):.1f} ms, "
               f"p99 {np.percentile(q, 99):.1f} ms over {q.size} queries (target p99 <= 100 ms)")
     result = {"samples": samples, "query_ms": q.tolist(), "cap_mb": args.cap_mb,
-              "evictions": node.engine.map.evictions[-5:], "path_m": float(travelled[-1])}
+              "evictions": node.engine.map.evictions[-5:], "path_m": float(travelled[-1]),
+              "steps": node.engine.step_count, "seconds": elapsed, "mmap_threshold_mb": args.mmap_threshold_mb}
     spinner.shutdown()
     node.shutdown()
     tmp.cleanup()
@@ -245,6 +255,9 @@ def main() -> int:
                    help="an answer is right when its centroid is this near the object's (0: explore 10, table 4)")
     p.add_argument("--repeat", type=int, default=4, help="memory: copies of the explore layout (9 m apart)")
     p.add_argument("--cap-mb", type=float, default=1024.0, help="memory: the node's max_map_memory_mb")
+    p.add_argument("--mmap-threshold-mb", type=float, default=0.0,
+                   help="memory: the node's malloc_mmap_threshold_mb (0: glibc's dynamic default)")
+    p.add_argument("--checkpoint", default=None, help="explore, table: save the node's engine here at the end")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     defaults = {"explore": (120, 2.0, 10.0), "table": (72, 3.0, 4.0), "memory": (120 * args.repeat, 0.0, 0.0)}

@@ -35,7 +35,7 @@ from opennerf_core.geometry import backproject_depth, image_rays
 from opennerf_core.imaging import resize_frame as resize_frame  # moved there; evaluation and tests import it here
 from opennerf_core.knowledge import KeyframeKnowledge, KnowledgeBase, prepare_keyframe
 from opennerf_core.query import choose_level
-from opennerf_core.rendered_cloud import RenderedCloud, render_surface
+from opennerf_core.rendered_cloud import RenderedCloud, neighbour_views, render_surface, seen_through
 from opennerf_core.rendering import estimate_surface, render_rays
 from opennerf_core.scene_map import SceneMap, first_bound
 from opennerf_core.snapshots import FeatureBuffers, take_snapshot
@@ -230,12 +230,16 @@ class Engine:
     def _render_surface(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """The rendered surface of the stored keyframe of frame ``index`` (:func:`render_surface`), None when it is
         no longer stored."""
-        frame = next((kf.frame for kf in self.store.keyframes if kf.frame.index == index), None)
-        if frame is None:
+        position = next((i for i, kf in enumerate(self.store.keyframes) if kf.frame.index == index), None)
+        if position is None:
             return None
+        frame = self.store.keyframes[position].frame
         model = self.ensure_field()
-        return render_surface(model, frame, self.config.cloud_stride, self.config.eval_coarse_samples,
-                              sampling_for(model, self.config.trainer).occupancy_bins, self.device)
+        pts, colors, origin = render_surface(model, frame, self.config.cloud_stride, self.config.eval_coarse_samples,
+                                             sampling_for(model, self.config.trainer).occupancy_bins, self.device)
+        frames = [kf.frame for kf in self.store.keyframes]
+        keep = ~seen_through(pts, neighbour_views(frames, self.store.stacked()["depth"], position))
+        return pts[keep], colors[keep], origin
 
     def triangulate_keyframes(self, progress: bool = False, window: int | None = None) -> int:
         """Sparse geometry for keyframes without sensor depth that have none yet, over the latest ``window`` of them

@@ -20,7 +20,14 @@ import torch
 from opennerf_core.field import EmbeddingField
 from opennerf_core.geometry import pixel_rays
 from opennerf_core.rendering import estimate_surface
+from opennerf_core.surface import project_to_pixels
 from opennerf_core.types import Frame
+
+FREE_SPACE_RATIO = 0.9
+"""A rendered point lies in another view's free space when its depth there is below this fraction of that view's depth
+target at its pixel, and agrees with it within the rest of it (see :func:`seen_through`)."""
+NEIGHBOUR_VIEWS = 12
+"""Keyframes nearest to a rendered one (by camera centre) whose depth targets vote on its points."""
 
 
 @torch.no_grad()
@@ -44,6 +51,40 @@ class _Due:
     index: int  # frame index
     joined: int  # step count when the keyframe joined
     final: bool
+
+
+def seen_through(points: np.ndarray, views: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                 ratio: float = FREE_SPACE_RATIO) -> np.ndarray:
+    """[N] bool: the rendered ``points`` [N, 3] that more ``views`` see through than see, i.e. floaters.
+
+    ``views`` are (K, camera-to-world, depth targets [H, W], NaN where unknown: sensor depth, or triangulated and
+    stereo targets) of other keyframes. A view sees through a point when the point projects in front of the target at
+    its pixel (depth below ``ratio`` times the target's: the view measured free space there), and sees it when the two
+    agree within ``1 - ratio`` of the target; a point behind the target (occluded) or where there is none gets no
+    vote. This is the consistency check of depth-map fusion in multi-view stereo, with the targets the field trains on
+    (a field without depth paints floaters in front of the views it trains on, where the other views see through)."""
+    against = np.zeros(len(points), np.int32)
+    support = np.zeros(len(points), np.int32)
+    for K, c2w, depth in views:
+        h, w = depth.shape
+        u, v, z, front = project_to_pixels(points, K, c2w)
+        inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        t = np.full(len(points), np.nan, np.float32)
+        t[inside] = depth[v[inside], u[inside]]
+        known = np.isfinite(t)
+        against += known & (z < ratio * t)
+        support += known & (np.abs(z - t) <= (1.0 - ratio) * t)
+    return against > support
+
+
+def neighbour_views(frames: list[Frame], depth: torch.Tensor, position: int,
+                    count: int = NEIGHBOUR_VIEWS) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(K, camera-to-world, depth targets [H, W]) of the ``count`` keyframes (``frames``, their targets ``depth``
+    [N, H, W]) whose cameras are nearest to the one at ``position``, not itself: :func:`seen_through`'s views."""
+    centres = np.stack([f.pose_c2w[:3, 3] for f in frames])
+    order = np.argsort(np.linalg.norm(centres - centres[position], axis=1), kind="stable")
+    near = [int(i) for i in order if i != position][:count]
+    return [(frames[i].K, frames[i].pose_c2w, depth[i].cpu().numpy()) for i in near]
 
 
 class RenderedCloud:

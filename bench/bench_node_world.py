@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tests.helpers_ros import Spinner, isolate_ros, wait_for  # noqa: E402
@@ -145,6 +146,14 @@ def run_world(args) -> dict:
         print(f"+{when:5.0f} s after the bag: {right} within {args.within_cm:g} cm; "
               f"{st['training_steps']} steps, {st['keyframes']} keyframes, map "
               f"{node.engine.map.memory_bytes() / 2**20:.0f} MB", flush=True)
+    by_stamp = {f.stamp_ns: f.pose_c2w for f in frames}
+    kept = [(kf.frame.pose_c2w, by_stamp.get(kf.frame.stamp_ns)) for kf in node.engine.store.keyframes]
+    errors = [(np.linalg.norm(p[:3, 3] - q[:3, 3]),
+               np.degrees(Rotation.from_matrix(p[:3, :3].T @ q[:3, :3]).magnitude())) for p, q in kept if q is not None]
+    if errors:
+        t_err, r_err = np.max(errors, axis=0)
+        print(f"keyframe poses against the bag's: {len(errors)} of {len(kept)} matched by stamp, at most "
+              f"{100 * t_err:.2f} cm and {r_err:.3f} deg off")
     if args.checkpoint:
         node.engine.save_checkpoint(args.checkpoint)
         print(f"the node's checkpoint: {args.checkpoint}")

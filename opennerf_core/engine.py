@@ -235,11 +235,13 @@ class Engine:
             return None
         frame = self.store.keyframes[position].frame
         model = self.ensure_field()
-        pts, colors, origin = render_surface(model, frame, self.config.cloud_stride, self.config.eval_coarse_samples,
-                                             sampling_for(model, self.config.trainer).occupancy_bins, self.device)
+        r = render_surface(model, frame, self.config.cloud_stride, self.config.eval_coarse_samples,
+                           sampling_for(model, self.config.trainer).occupancy_bins, self.device)
         frames = [kf.frame for kf in self.store.keyframes]
-        keep = ~seen_through(pts, neighbour_views(frames, self.store.stacked()["depth"], position))
-        return pts[keep], colors[keep], origin
+        keep = ~seen_through(r.points, neighbour_views(frames, self.store.stacked()["depth"], position,
+                                                       self.rendered.views))
+        self.rendered.views[index] = r.view
+        return r.points[keep], r.colors[keep], r.origin
 
     def triangulate_keyframes(self, progress: bool = False, window: int | None = None) -> int:
         """Sparse geometry for keyframes without sensor depth that have none yet, over the latest ``window`` of them

@@ -27,22 +27,44 @@ FREE_SPACE_RATIO = 0.9
 """A rendered point lies in another view's free space when its depth there is below this fraction of that view's depth
 target at its pixel, and agrees with it within the rest of it (see :func:`seen_through`)."""
 NEIGHBOUR_VIEWS = 12
-"""Keyframes nearest to a rendered one (by camera centre) whose depth targets vote on its points."""
+"""Keyframes nearest to a rendered one (by camera centre) whose depth targets and rendered depth vote on its points."""
+
+View = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""(K [3, 3], camera-to-world [4, 4], z-depth [H, W] at that K, NaN where unknown): a view that votes on points."""
+
+
+@dataclass
+class SurfaceRender:
+    points: np.ndarray
+    """[N, 3] where the rays of every ``stride``-th pixel found a surface"""
+    colors: np.ndarray
+    """[N, 3] uint8, the keyframe's colours at those pixels"""
+    origin: np.ndarray
+    """[3] the camera centre"""
+    view: View
+    """the rendered z-depth as a view (intrinsics of the strided pixel grid; float16)"""
 
 
 @torch.no_grad()
 def render_surface(model: EmbeddingField, frame: Frame, stride: int, num_samples: int, occupancy_bins: int,
-                   device: torch.device | str = "cpu") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A keyframe's surface as the field renders it: (points [N, 3], their colours [N, 3] uint8, the camera centre
-    [3]) every ``stride`` pixels, where a ray finds a surface (``num_samples`` density samples each)."""
-    v, u = torch.meshgrid(torch.arange(0, frame.height, stride), torch.arange(0, frame.width, stride), indexing="ij")
+                   device: torch.device | str = "cpu") -> SurfaceRender:
+    """A keyframe's surface as the field renders it, every ``stride`` pixels (``num_samples`` density samples a
+    ray)."""
+    rows, cols = torch.arange(0, frame.height, stride), torch.arange(0, frame.width, stride)
+    v, u = torch.meshgrid(rows, cols, indexing="ij")
     v, u = v.reshape(-1), u.reshape(-1)
-    o, d, _ = pixel_rays(torch.as_tensor(frame.K, dtype=torch.float32),
-                         torch.as_tensor(frame.pose_c2w, dtype=torch.float32), u, v)
+    c2w = np.asarray(frame.pose_c2w, np.float64)
+    o, d, _ = pixel_rays(torch.as_tensor(frame.K, dtype=torch.float32), torch.as_tensor(c2w, dtype=torch.float32),
+                         u, v)
     t = estimate_surface(model, o.to(device), d.to(device), num_samples, occupancy_bins=occupancy_bins).cpu()
     ok = torch.isfinite(t)
     pts = (o[ok] + d[ok] * t[ok, None]).numpy()
-    return pts, frame.rgb[v[ok].numpy(), u[ok].numpy()].copy(), np.asarray(frame.pose_c2w)[:3, 3]
+    z = np.full(len(t), np.nan, np.float32)
+    z[ok.numpy()] = (pts - c2w[:3, 3]) @ c2w[:3, 2]  # along the optical axis
+    K = np.asarray(frame.K, np.float64).copy()
+    K[:2] /= stride  # pixel centres at integer coordinates: pixel (stride i, stride j) is (i, j) of the grid
+    view = (K, c2w, z.reshape(len(rows), len(cols)).astype(np.float16))
+    return SurfaceRender(pts, frame.rgb[v[ok].numpy(), u[ok].numpy()].copy(), c2w[:3, 3].copy(), view)
 
 
 @dataclass
@@ -71,20 +93,24 @@ def seen_through(points: np.ndarray, views: list[tuple[np.ndarray, np.ndarray, n
         inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
         t = np.full(len(points), np.nan, np.float32)
         t[inside] = depth[v[inside], u[inside]]
+        t = t.astype(np.float32)
         known = np.isfinite(t)
         against += known & (z < ratio * t)
         support += known & (np.abs(z - t) <= (1.0 - ratio) * t)
     return against > support
 
 
-def neighbour_views(frames: list[Frame], depth: torch.Tensor, position: int,
-                    count: int = NEIGHBOUR_VIEWS) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """(K, camera-to-world, depth targets [H, W]) of the ``count`` keyframes (``frames``, their targets ``depth``
-    [N, H, W]) whose cameras are nearest to the one at ``position``, not itself: :func:`seen_through`'s views."""
+def neighbour_views(frames: list[Frame], depth: torch.Tensor, position: int, rendered: dict[int, View] | None = None,
+                    count: int = NEIGHBOUR_VIEWS) -> list[View]:
+    """:func:`seen_through`'s views for the keyframe at ``position``: the depth targets (``depth`` [N, H, W]) of the
+    ``count`` keyframes (``frames``) whose cameras are nearest to its own, not itself, and their last rendered depth
+    where ``rendered`` (frame index -> view) has one."""
     centres = np.stack([f.pose_c2w[:3, 3] for f in frames])
     order = np.argsort(np.linalg.norm(centres - centres[position], axis=1), kind="stable")
     near = [int(i) for i in order if i != position][:count]
-    return [(frames[i].K, frames[i].pose_c2w, depth[i].cpu().numpy()) for i in near]
+    views = [(frames[i].K, frames[i].pose_c2w, depth[i].cpu().numpy()) for i in near]
+    rendered = rendered or {}
+    return views + [rendered[frames[i].index] for i in near if frames[i].index in rendered]
 
 
 class RenderedCloud:
@@ -101,6 +127,8 @@ class RenderedCloud:
         self._again: deque[_Due] = deque()
         self._in_cloud: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         """Frame index -> the points and colours of a render that a later one replaces (dropped after the last)."""
+        self.views: dict[int, View] = {}
+        """Frame index -> its last render's depth, which votes on its neighbours' points (:func:`seen_through`)."""
         self.renders = 0
 
     def join(self, index: int, step: int) -> None:
@@ -152,9 +180,11 @@ class RenderedCloud:
     def forget(self, index: int) -> None:
         """A keyframe left the training set: its points stay in the cloud, and it is not rendered again."""
         self._in_cloud.pop(index, None)
+        self.views.pop(index, None)
         for q in (self._first, self._again):
             for due in [d for d in q if d.index == index]:
                 q.remove(due)
 
     def held_bytes(self) -> int:
-        return sum(p.nbytes + c.nbytes for p, c in self._in_cloud.values())
+        return (sum(p.nbytes + c.nbytes for p, c in self._in_cloud.values())
+                + sum(v[2].nbytes for v in self.views.values()))

@@ -106,6 +106,53 @@ def test_the_engine_renders_keyframes_without_depth_into_the_cloud_and_replaces_
     engine.remove_keyframe(1)  # the second keyframe leaves: not rendered again, its points stay
     assert frames[2].index not in engine.rendered._in_cloud
     engine.train(20)  # step 61: the new keyframe's refresh
-    assert engine.rendered.renders == 5 and len(engine.rendered) == 0 and engine.rendered.held_bytes() == 0
+    assert engine.rendered.renders == 5 and len(engine.rendered) == 0 and not engine.rendered._in_cloud
+    # Each stored keyframe's last rendered depth is kept (it votes on its neighbours' points), the one that left not.
+    assert set(engine.rendered.views) == {frames[1].index, frames[3].index}
+    assert engine.rendered.held_bytes() == sum(v[2].nbytes for v in engine.rendered.views.values()) > 0
+    K, c2w, z = engine.rendered.views[frames[3].index]
+    assert z.dtype == np.float16 and z.shape == (-(-engine.store.keyframes[1].frame.height // 2),
+                                                 -(-engine.store.keyframes[1].frame.width // 2))
     engine.finish_cloud()
     assert engine.rendered.renders == 5 and len(engine.cloud) > 0
+    # A render's depth view holds its points: each projects at its grid pixel with its depth.
+    from opennerf_core.rendered_cloud import render_surface
+    from opennerf_core.surface import project_to_pixels
+
+    r = render_surface(engine.model, engine.store.keyframes[1].frame, 2, 64, 0)
+    u, v, z, _ = project_to_pixels(r.points, *r.view[:2])
+    np.testing.assert_allclose(r.view[2][v, u], z, rtol=2e-3)
+    assert np.isfinite(r.view[2]).sum() == len(r.points)
+
+
+def test_points_that_other_views_see_through_are_floaters_and_occluded_ones_are_kept():
+    from opennerf_core.rendered_cloud import neighbour_views, seen_through
+    from opennerf_core.types import Frame
+
+    K = np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
+
+    def camera(x):  # looking along +z from (x, 0, 0)
+        c2w = np.eye(4)
+        c2w[0, 3] = x
+        return c2w
+
+    wall = np.full((101, 101), 2.0, np.float32)  # every view measured a wall at z = 2
+    wall[:, :10] = np.nan  # some pixels without a target
+    views = [(K, camera(x), wall) for x in (-0.3, 0.3)]
+    on_wall = np.array([[0.0, 0.0, 2.0], [0.1, -0.2, 2.05]])
+    floater = np.array([[0.0, 0.0, 1.0]])  # both views see the wall behind it
+    hidden = np.array([[0.0, 0.0, 3.0]])  # behind the wall: no view can tell
+    got = seen_through(np.concatenate([on_wall, floater, hidden]), views)
+    np.testing.assert_array_equal(got, [False, False, True, False])
+    unknown = [(K, camera(-0.3), np.full_like(wall, np.nan)), (K, camera(0.3), wall)]  # the first has no target
+    assert seen_through(floater, unknown)[0]  # the second alone decides
+    one_each = [(K, camera(-0.3), wall), (K, camera(0.3), np.full_like(wall, 1.0))]  # one sees it, one through it
+    assert not seen_through(floater, one_each)[0]
+
+    frames = [Frame(rgb=np.zeros((101, 101, 3), np.uint8), depth=None, K=K, pose_c2w=camera(x), stamp_ns=0,
+                    index=i) for i, x in enumerate((0.0, 5.0, 0.2, -0.1))]
+    import torch
+
+    depth = torch.arange(4, dtype=torch.float32)[:, None, None].expand(4, 101, 101)
+    near = neighbour_views(frames, depth, 0, count=2)
+    assert [float(d[0, 0]) for _, _, d in near] == [3.0, 2.0]  # nearest first, not itself, not the far one

@@ -61,9 +61,11 @@ class EngineConfig:
     rendered_cloud_after_steps: int = 60
     """A keyframe without sensor depth joins the surface cloud with depth rendered from the field this many training
     steps after it joined the training set (``rendered_cloud.py``)."""
-    rendered_cloud_refresh_steps: int = 240
-    """... and is rendered again this many steps after it joined, its new surface replacing the first in the cloud
-    (at most ``rendered_cloud_after_steps``: rendered once)."""
+    rendered_cloud_refresh_steps: int = 0
+    """Render it again this many steps after it joined, the new surface replacing the first in the cloud (at most
+    ``rendered_cloud_after_steps``, the default: rendered once). Off by default: in the node on the table bag without
+    depth a second render at 240 steps took 2-3 of 9 answers 0.4-1.5 m off the table (the field grows floaters above
+    it with training, which the second render found and its neighbours' depth did not contradict)."""
     tracker_rendered_depth: bool = False
     """Give trackers that warp masks between views (the onnx backend's) depth rendered from the field for frames
     without sensor depth. A whole-view render: seconds per keyframe on a CPU, so off by default; turn on with CUDA."""

@@ -3,9 +3,11 @@ keyframe a while, and rendered again later, replacing the first, rougher surface
 
 Queries read the surface cloud, so without a depth camera a keyframe's surface enters it only through the field. A
 keyframe is rendered ``after_steps`` training steps after it joined (not after a fixed number of steps since the
-start: a keyframe a robot records late is untrained at that point), and once more ``refresh_steps`` after it joined,
-when its points of the first render leave the cloud (:meth:`SurfaceCloud.remove`) and the new ones take their place.
-At most one keyframe is rendered per training step, first renders before refreshes.
+start: a keyframe a robot records late is untrained at that point), and, if ``refresh_steps`` > ``after_steps``, once
+more ``refresh_steps`` after it joined, when its points of the first render leave the cloud
+(:meth:`SurfaceCloud.remove`) and the new ones take their place (off by default, see
+``EngineConfig.rendered_cloud_refresh_steps``). At most one keyframe is rendered per training step, first renders
+before refreshes. A render leaves out the points that its neighbours see through (:func:`seen_through`).
 """
 
 from __future__ import annotations

@@ -180,7 +180,8 @@ def run_memory(args) -> dict:
     travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centres, axis=0), axis=1))])
     spinner, node = start_node([Parameter("max_map_memory_mb", value=float(args.cap_mb)),
                                 Parameter("keyframe_queue_size", value=len(frames)),
-                                Parameter("malloc_mmap_threshold_mb", value=float(args.mmap_threshold_mb)),
+                                *([] if args.mmap_threshold_mb is None else
+                                  [Parameter("malloc_mmap_threshold_mb", value=float(args.mmap_threshold_mb))]),
                                 *([Parameter("depth_topic", value="")] if args.no_depth else [])])
     samples, query_s, stop = [], [], threading.Event()
 
@@ -227,7 +228,7 @@ def run_memory(args) -> dict:
     time.sleep(5.0)
     stop.set()
     th.join()
-    mmap = f", mmap threshold {args.mmap_threshold_mb:g} MiB" if args.mmap_threshold_mb else ""
+    mmap = f", mmap threshold {node._params['malloc_mmap_threshold_mb']:g} MiB"
     print(f"\nmemory against distance travelled ({'no depth, ' if args.no_depth else ''}corridor "
           f"{travelled[-1]:.1f} m of path, cap "
           f"{args.cap_mb:.0f} MB{mmap}, {node.engine.map.evicted_blocks} blocks evicted)")
@@ -245,7 +246,8 @@ def run_memory(args) -> dict:
               f"p99 {np.percentile(q, 99):.1f} ms over {q.size} queries (target p99 <= 100 ms)")
     result = {"samples": samples, "query_ms": q.tolist(), "cap_mb": args.cap_mb,
               "evictions": node.engine.map.evictions[-5:], "path_m": float(travelled[-1]),
-              "steps": node.engine.step_count, "seconds": elapsed, "mmap_threshold_mb": args.mmap_threshold_mb}
+              "steps": node.engine.step_count, "seconds": elapsed,
+              "mmap_threshold_mb": node._params["malloc_mmap_threshold_mb"]}
     spinner.shutdown()
     node.shutdown()
     tmp.cleanup()
@@ -264,8 +266,8 @@ def main() -> int:
                    help="an answer is right when its centroid is this near the object's (0: explore 10, table 4)")
     p.add_argument("--repeat", type=int, default=4, help="memory: copies of the explore layout (9 m apart)")
     p.add_argument("--cap-mb", type=float, default=1024.0, help="memory: the node's max_map_memory_mb")
-    p.add_argument("--mmap-threshold-mb", type=float, default=0.0,
-                   help="memory: the node's malloc_mmap_threshold_mb (0: glibc's dynamic default)")
+    p.add_argument("--mmap-threshold-mb", type=float, default=None,
+                   help="memory: the node's malloc_mmap_threshold_mb (default: the node's; 0: glibc's dynamic one)")
     p.add_argument("--checkpoint", default=None, help="explore, table: save the node's engine here at the end")
     p.add_argument("--out", default=None)
     args = p.parse_args()

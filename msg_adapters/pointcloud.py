@@ -152,6 +152,10 @@ def pointcloud2_to_arrays(msg: Any) -> dict[str, np.ndarray | None]:
     missing = [n for n in ("x", "y", "z") if n not in names]
     if missing:
         raise ValueError(f"PointCloud2 fields: missing {', '.join(missing)} (have {', '.join(names) or 'none'})")
+    for n in ("x", "y", "z", "relevancy"):
+        if n in names and points.dtype[n].shape != ():
+            count = int(np.prod(points.dtype[n].shape))
+            raise ValueError(f"PointCloud2 field {n!r}: count {count}, expected 1 (one value per point)")
     xyz = np.stack([_field_as(points, n, "f4") for n in ("x", "y", "z")], axis=-1)
     rgb = None
     colour = "rgb" if "rgb" in names else "rgba" if "rgba" in names else None

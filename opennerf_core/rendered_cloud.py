@@ -142,9 +142,6 @@ class RenderedCloud:
         """Renders still to come."""
         return len(self._first) + len(self._again)
 
-    def ready(self, step: int) -> bool:
-        return any(q and q[0].step <= step for q in (self._first, self._again))
-
     def step(self, step: int, render: Callable, add: Callable, remove: Callable) -> bool:
         """Render the next keyframe due at training step ``step``, if any (one that is no longer stored is
         skipped); returns whether one was rendered."""

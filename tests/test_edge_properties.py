@@ -230,6 +230,15 @@ def test_pointcloud2_adapter(msg):
         assert arrays["xyz"].shape == (msg.width * msg.height, 3)
 
 
+def test_pointcloud2_coordinates_with_several_values_per_point_are_a_named_error():
+    # Found by the fuzz test above: a y field of count 2 made the coordinates' stack fail inside numpy.
+    fields = [NS(name=n, offset=0, datatype=1, count=c) for n, c in (("x", 0), ("y", 2), ("z", 0))]
+    msg = NS(header=NS(stamp=NS(sec=0, nanosec=0), frame_id=""), height=1, width=1, fields=fields,
+             is_bigendian=False, point_step=2, row_step=2, data=b"\x00\x00", is_dense=True)
+    with pytest.raises(ValueError, match="field 'y': count 2, expected 1"):
+        msg_adapters.pointcloud2_to_arrays(msg)
+
+
 def test_pointcloud2_round_trip_is_exact():
     rng = np.random.default_rng(1)
     xyz = rng.normal(size=(50, 3)).astype(np.float32)

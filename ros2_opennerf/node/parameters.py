@@ -188,7 +188,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("malloc_mmap_threshold_mb", 8.0, "glibc serves blocks of at least this many MiB with mmap, which "
               "returns them to the system when freed (0: glibc's default, a threshold that rises to 32 MiB as blocks "
               "are freed, so the node's tensors of a few MB come from heaps where freed memory stays; see heap.py). "
-              "8 kept the resident set of the corridor bench without depth at 5.0 GiB where it rose to 7.6.",
+              "8 kept the resident set of the corridor bench without depth at 4.9 GiB where it rose to 7.6.",
               check=lambda v: 0 <= v <= 32, expected="MiB in [0, 32]"),
     ParamSpec("heap_trim_period_s", 0.0, "Every this many seconds the training worker hands the heap's free pages "
               "back to the system (glibc malloc_trim; 0: never, the default): resident memory then follows what the "

@@ -1,5 +1,5 @@
 """Keyframes without sensor depth in the surface cloud: depth rendered from the field once it has trained on a
-keyframe a while, and rendered again later, replacing the first, rougher surface.
+keyframe a while (optionally rendered again later, replacing the first surface).
 
 Queries read the surface cloud, so without a depth camera a keyframe's surface enters it only through the field. A
 keyframe is rendered ``after_steps`` training steps after it joined (not after a fixed number of steps since the

@@ -235,9 +235,10 @@ def answer_query(
     for inst in instances:
         emb = A @ snap.features[inst.indices].mean(axis=0) + b
         inst.score = vocabulary_rank_score(emb, t, vocab, same)
-    # Found pieces that touch are one object (a fused object split by the tracker); other instances stay apart.
+    # Found pieces that touch and score alike are one object (a fused object split by the tracker); other instances
+    # stay apart. The answer is the found instance the query names best against the vocabulary (then by relevancy).
     found_list = merge_touching(snap.points, [inst for inst in instances if inst.score >= qc.found_threshold], rel,
-                                qc.instance_cell_voxels * cloud_voxel)
+                                qc.instance_cell_voxels * cloud_voxel, thr, qc.merge_alike)
     found = bool(found_list)
     best = found_list[0] if found else (max(instances, key=lambda i: i.score) if instances else None)
     score = best.score if best is not None else 0.0

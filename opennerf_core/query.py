@@ -47,6 +47,10 @@ class QueryConfig:
     hole in the selection does not split one mug into two answers; points of different objects never join)."""
     min_instance_points: int = 10
     """Instances with fewer points are noise, never an answer."""
+    merge_alike: float = 0.5
+    """Found instances that touch join into one answer when the smaller one's relevancy above the threshold is
+    at least this fraction of the better one's (:func:`merge_touching`): two tracks of one mug score alike, while a
+    neighbour that the query only partly describes (the laptop beside the alarm clock) stays a candidate."""
 
 
 def normalize(v: np.ndarray, axis: int = -1) -> np.ndarray:
@@ -213,7 +217,9 @@ class Instance:
     indices: np.ndarray
     """[M] indices into the scene's points"""
     relevancy: float
-    """median relevancy of its points (instances are ranked by it)"""
+    """its points' relevancy: the lower 95 % confidence bound of their median (:func:`median_lower_bound`), so that a
+    cluster of a few dozen points (a floater in front of a camera) needs a clearer margin than an object of hundreds
+    to rank above it. Which instances are scored goes by it; answers by :func:`by_score`."""
     centroid: np.ndarray
     """[3]"""
     score: float = float("nan")
@@ -222,9 +228,9 @@ class Instance:
 
 def rank_instances(points: np.ndarray, selected: np.ndarray, relevancy: np.ndarray, cell: float,
                    min_points: int, groups: np.ndarray | None = None) -> list[Instance]:
-    """Group the selected points ([S] indices) into instances, best median ``relevancy`` [P] first; with ``groups``
-    [S] (e.g. the fused object of each point) only points of one group join. Instances with fewer than
-    ``min_points`` points are noise and dropped."""
+    """Group the selected points ([S] indices) into instances, best first by their points' ``relevancy`` [P]
+    (:attr:`Instance.relevancy`); with ``groups`` [S] (e.g. the fused object of each point) only points of one group
+    join. Instances with fewer than ``min_points`` points are noise and dropped."""
     if selected.size == 0:
         return []
     pts = np.asarray(points[selected], np.float64)
@@ -239,41 +245,69 @@ def rank_instances(points: np.ndarray, selected: np.ndarray, relevancy: np.ndarr
         if group.size < min_points:
             continue
         idx = selected[group]
-        out.append(Instance(idx, float(np.median(relevancy[idx])), points[idx].mean(axis=0)))
+        out.append(Instance(idx, median_lower_bound(relevancy[idx]), points[idx].mean(axis=0)))
     out.sort(key=lambda inst: -inst.relevancy)
     return out
 
 
-def merge_touching(points: np.ndarray, instances: list[Instance], relevancy: np.ndarray,
-                   cell: float) -> list[Instance]:
-    """Join instances whose points touch (3D connected at ``cell``): the pieces of one object that the tracker
-    split into two fused objects (two tracks of one mug) are one answer. Instances apart stay apart (two mugs on a
-    table are two). A joined instance keeps the best member's score; the list is ranked again by median
-    relevancy."""
+def median_lower_bound(values: np.ndarray, confidence: float = 0.95) -> float:
+    """A distribution-free lower confidence bound of the median of ``values``: the largest order statistic that lies
+    at or below the median with probability ``confidence`` (k + 1 of n values at or below the median is Binomial(n,
+    1/2)). A few points need a larger margin than many to rank alike."""
+    from scipy.stats import binom
+
+    v = np.sort(np.asarray(values, np.float64))
+    n = len(v)
+    if n == 0:
+        return float("nan")
+    k = int(binom.ppf(1.0 - confidence, n, 0.5))
+    if binom.cdf(k, n, 0.5) > 1.0 - confidence:
+        k -= 1
+    return float(v[min(max(k, 0), n - 1)])
+
+
+def by_score(instances: list[Instance]) -> list[Instance]:
+    """Instances best first: by vocabulary rank score (how much better the query names it than the found vocabulary
+    does), then by relevancy (:attr:`Instance.relevancy`). The score, not the raw relevancy, decides between objects:
+    an object whose embedding lies near many names (a teddy bear for "toy car") can have the higher cosine with a
+    query that names another object (the toy car) better than anything else does."""
+    return sorted(instances, key=lambda inst: (-inst.score, -inst.relevancy))
+
+
+def _touch(points: np.ndarray, a: np.ndarray, b: np.ndarray, cell: float) -> bool:
+    """Whether the point sets ``a`` and ``b`` (indices into ``points``) are 3D connected at ``cell``."""
+    labels = group_instances(points[np.concatenate([a, b])], cell)
+    return bool(np.intersect1d(labels[: len(a)], labels[len(a):]).size)
+
+
+def merge_touching(points: np.ndarray, instances: list[Instance], relevancy: np.ndarray, cell: float,
+                   threshold: float = 0.0, alike: float = 0.5) -> list[Instance]:
+    """Join instances whose points touch (3D connected at ``cell``) and score alike: the pieces of one object that
+    the tracker split into two fused objects (two tracks of one mug) are one answer. Best first (:func:`by_score`),
+    each instance joins the first answer it touches whose first piece's relevancy above ``threshold`` it
+    reaches to the fraction ``alike``; else it is an answer of its own. So a neighbour that the query describes much
+    less (the laptop beside the alarm clock) stays apart, as do instances apart (two mugs on a table are two). A
+    joined instance keeps the best member's score; the list comes back best first."""
     if len(instances) < 2:
         return list(instances)
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    member = np.concatenate([np.full(len(inst.indices), k) for k, inst in enumerate(instances)])
-    region = group_instances(points[np.concatenate([inst.indices for inst in instances])], cell)
-    # Instances that share a connected region are one: components of the instance-region graph.
-    k = len(instances)
-    graph = coo_matrix((np.ones(len(member), np.int8), (member, k + region)), shape=(k + region.max() + 1,) * 2)
-    root = connected_components(graph, directed=False)[1][:k]
-    joined: dict[int, list[Instance]] = {}
-    for r, inst in zip(root.tolist(), instances, strict=True):
-        joined.setdefault(r, []).append(inst)
+    groups: list[list[Instance]] = []
+    for inst in by_score(instances):
+        for group in groups:
+            if (inst.relevancy - threshold >= alike * (group[0].relevancy - threshold)
+                    and any(_touch(points, member.indices, inst.indices, cell) for member in group)):
+                group.append(inst)
+                break
+        else:
+            groups.append([inst])
     out = []
-    for parts in joined.values():
+    for parts in groups:
         if len(parts) == 1:
             out.append(parts[0])
             continue
         idx = np.concatenate([inst.indices for inst in parts])
-        out.append(Instance(idx, float(np.median(relevancy[idx])), points[idx].mean(axis=0),
+        out.append(Instance(idx, median_lower_bound(relevancy[idx]), points[idx].mean(axis=0),
                             score=max(inst.score for inst in parts)))
-    out.sort(key=lambda inst: -inst.relevancy)
-    return out
+    return by_score(out)
 
 
 def vocabulary_rank_score(embedding: np.ndarray, text: np.ndarray, vocabulary: np.ndarray,

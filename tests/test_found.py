@@ -101,3 +101,54 @@ def test_touching_pieces_of_one_object_are_one_answer_and_objects_apart_stay_apa
     np.testing.assert_allclose(mug.centroid, points[:200].mean(0))
     assert sorted(merged[1].indices.tolist()) == list(range(200, 300))
     assert merge_touching(points, pieces[:1], rel, 0.03) == pieces[:1] and merge_touching(points, [], rel, 0.03) == []
+
+
+def test_median_lower_bound_lies_below_the_median_in_95_percent_of_samples():
+    from opennerf_core.query import median_lower_bound
+
+    rng = np.random.default_rng(0)
+    for n in (12, 40, 400):
+        below = np.mean([median_lower_bound(sample) <= 0.0 for sample in rng.normal(0.0, 1.0, (10_000, n))])
+        assert 0.94 <= below <= 0.99, (n, below)
+    v = rng.normal(0.0, 1.0, 10_000)
+    assert np.median(v) - 0.05 < median_lower_bound(v) <= np.median(v)
+
+
+def test_a_few_points_with_a_higher_median_rank_below_an_object_of_hundreds():
+    from opennerf_core.query import rank_instances
+
+    # A floater of 30 points in front of a camera, a little more relevant on median than the object of 600 points.
+    obj, floater = blob([0, 0, 0], n=600), blob([0, 0.6, 0.4], n=30, seed=4)
+    points = np.concatenate([obj, floater])
+    from scipy.stats import norm
+
+    def spread(median, n):  # n values spread as a normal of sd 0.08 around ``median``
+        return median + 0.08 * norm.ppf((np.arange(n) + 0.5) / n)
+
+    rel = np.concatenate([spread(0.80, 600), spread(0.815, 30)])
+    assert np.median(rel[600:]) > np.median(rel[:600])
+    ranked = rank_instances(points, np.arange(len(points)), rel, cell=0.03, min_points=10)
+    assert [len(inst.indices) for inst in ranked] == [600, 30]
+
+
+def test_the_answer_is_the_instance_the_query_names_best_and_a_less_relevant_neighbour_stays_apart():
+    from opennerf_core.query import Instance, by_score, merge_touching
+
+    # "toy car": the teddy bear's instance has the higher cosine, the toy car's the better vocabulary rank.
+    bear, car = blob([0, 0, 0], n=200), blob([2.0, 0, 0], n=100, seed=1)
+    points = np.concatenate([bear, car])
+    pieces = [Instance(np.arange(200), 0.34, bear.mean(0), score=0.989),
+              Instance(np.arange(200, 300), 0.31, car.mean(0), score=0.994)]
+    assert by_score(pieces)[0] is pieces[1]
+    # An alarm clock beside a laptop that the query describes far less (margins 0.35 and 0.10 above 0.55): two answers.
+    clock, laptop = blob([0, 0, 0], n=150), blob([0.05, 0, 0], n=400, seed=2)
+    points = np.concatenate([clock, laptop])
+    rel = np.concatenate([np.full(150, 0.90), np.full(400, 0.65)])
+    pieces = [Instance(np.arange(150), 0.90, clock.mean(0), score=1.0),
+              Instance(np.arange(150, 550), 0.65, laptop.mean(0), score=1.0)]
+    merged = merge_touching(points, pieces, rel, cell=0.03, threshold=0.55)
+    assert len(merged) == 2 and merged[0] is pieces[0]
+    # The same neighbour scoring alike (0.85) is a piece of the same object.
+    rel[150:] = 0.85
+    pieces[1].relevancy = 0.85
+    assert len(merge_touching(points, pieces, rel, cell=0.03, threshold=0.55)) == 1

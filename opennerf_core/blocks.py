@@ -14,14 +14,12 @@ unallocated block reads the layer's initial value and gets no gradient.
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-_CORNERS = torch.tensor([[dx, dy, dz] for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)])  # [8, 3]
+from opennerf_core.grid_kernels import fast_corner_rows_weights
 
 
 class BlockMap:
@@ -103,24 +101,6 @@ class BlockMap:
         slots = self.index.view(-1).to(blocks.device)[flat].long()
         return torch.where(ok, slots, torch.full_like(slots, -1))
 
-    def corner_slots(self, blocks: Tensor, pattern: Tensor) -> Tensor:
-        """Slots of the blocks that hold the 8 corners of a voxel: ``blocks`` [N, 3] is the block of the lower
-        corner and ``pattern`` [N] (:func:`_edge_pattern`) says along which axes the upper corner is in the next
-        block. Returns [N, 8] slots (corner order x fastest), -1 where not allocated. One bounds check and one
-        gather per corner."""
-        n = blocks.shape[0]
-        if self.index.numel() == 0:
-            return torch.full((n, 8), -1, dtype=torch.int64, device=blocks.device)
-        dims = self.index.shape
-        strides = torch.tensor([dims[1] * dims[2], dims[2], 1], device=blocks.device)
-        rel = blocks - self.lo.to(blocks.device)
-        ok = ((rel >= 0) & (rel < torch.tensor(dims, device=blocks.device) - 1)).all(dim=-1)  # +1 stays inside
-        flat = (torch.where(ok[:, None], rel, torch.zeros_like(rel)) * strides).sum(dim=1)  # [N]
-        # The 8 possible edge patterns: each corner's offset into the index, looked up once per point.
-        flat8 = flat[:, None] + _corner_table(tuple(strides.tolist()), 0, blocks.device)[pattern]  # [N, 8]
-        slots = self.index.view(-1).to(blocks.device)[flat8].long()
-        return torch.where(ok[:, None], slots, torch.full_like(slots, -1))
-
     # --- allocation ---
     def allocate(self, blocks: Tensor) -> Tensor:
         """Allocate the given block coordinates [M, 3] (duplicates and existing ones are fine); stamp them as observed
@@ -190,7 +170,7 @@ class BlockMap:
 
     def _cover(self, blocks: Tensor) -> None:
         """Grow the index so that it covers ``blocks`` (with a margin, so a moving robot does not re-pad each time)."""
-        # One free block on every side: a voxel's upper corners may reach the next block (see corner_slots).
+        # One free block on every side: a voxel's upper corners may reach the next block (see grid_kernels).
         lo, hi = blocks.min(0).values - 1, blocks.max(0).values + 2
         if self.index.numel():
             cur_lo, cur_hi = self.lo, self.lo + torch.tensor(self.index.shape)
@@ -335,25 +315,17 @@ class SparseBlockGrid(nn.Module):
 
     def corner_rows(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """[N, 3] world points -> (rows [N, 8], trilinear weights [N, 8] (zero at unallocated corners),
-        allocated weight [N] (sum of the weights that landed on allocated corners))."""
-        p = points / self.voxel
-        base = torch.floor(p)
-        frac = p - base
-        n = self.n
-        base = base.long()
-        bblk = torch.div(base, n, rounding_mode="floor")  # [N, 3] block of the lower corner
-        bloc = base - bblk * n  # [N, 3] its place in the block
-        pattern = _edge_pattern(bloc == n - 1)  # [N]: along which axes the upper corner lies in the next block
-        slots = self.blocks.corner_slots(bblk, pattern)  # [N, 8]
-        valid = slots >= 0
-        # A corner's place in its block: the lower corner's plus the corner's step, wrapped to 0 in the next block.
-        lower = bloc[:, 0] + n * (bloc[:, 1] + n * bloc[:, 2])
-        local = lower[:, None] + _corner_table((1, n, n * n), n, points.device)[pattern]  # [N, 8]
-        rows = torch.where(valid, slots * n**3 + local, torch.full_like(slots, self.weight.shape[0] - 1))
-        # Trilinear weights, corner order x fastest: w[dz, dy, dx] = wz[dz] wy[dy] wx[dx].
-        wx, wy, wz = (torch.stack([1.0 - frac[:, a], frac[:, a]], dim=1) for a in range(3))  # [N, 2] each
-        w = (wz[:, :, None, None] * wy[:, None, :, None] * wx[:, None, None, :]).reshape(-1, 8)
-        w = w * valid.to(w.dtype)
+        allocated weight [N] (sum of the weights that landed on allocated corners)); corner order x fastest
+        (:func:`opennerf_core.grid_kernels.corner_rows_weights`, compiled on the CPU)."""
+        index, null = self.blocks.index, self.weight.shape[0] - 1
+        if index.numel() == 0:
+            w = torch.zeros(points.shape[0], 8, dtype=points.dtype, device=points.device)
+            return torch.full((points.shape[0], 8), null, dtype=torch.int64, device=points.device), w, w.sum(dim=1)
+        device = points.device
+        rows, w = fast_corner_rows_weights(
+            points, index.view(-1).to(device), self.blocks.lo.to(device),
+            torch.tensor(index.shape, dtype=torch.int64, device=device),
+            torch.tensor(self.voxel, dtype=points.dtype, device=device), self.n, null)
         return rows, w, w.sum(dim=1)
 
     def forward(self, points: Tensor) -> tuple[Tensor, Tensor]:
@@ -417,25 +389,6 @@ class SparseBlockGrid(nn.Module):
 
     def bytes_per_block(self) -> int:
         return self.n**3 * self.channels * self.weight.element_size()
-
-
-def _edge_pattern(at_edge: Tensor) -> Tensor:
-    """[N, 3] bool (per axis: the voxel's upper corner is in the next block) -> [N] pattern 0..7 (x + 2 y + 4 z)."""
-    a = at_edge.long()
-    return a[:, 0] + 2 * a[:, 1] + 4 * a[:, 2]
-
-
-@functools.lru_cache(maxsize=64)
-def _corner_table(strides: tuple[int, int, int], wrap: int, device: torch.device) -> Tensor:
-    """[8 patterns, 8 corners] int64 offsets for each edge pattern (:func:`_edge_pattern`) and corner (x fastest):
-    without ``wrap`` (0), the corner's step in an index of ``strides`` (it moves only along the axes where the
-    corner lies in the next block); with ``wrap`` (a block's corners per edge), the step within the block, where an
-    axis at the block's edge goes back to the block's start (+1 - wrap) instead of on. Cached: a few shapes serve
-    every read."""
-    corners = _CORNERS[None]  # [1, 8, 3]
-    patterns = torch.stack([(torch.arange(8) >> a) & 1 for a in range(3)], dim=1)[:, None]  # [8, 1, 3]
-    factor = 1 - wrap * patterns if wrap else patterns
-    return (corners * torch.tensor(strides) * factor).sum(dim=-1).to(device)
 
 
 class _TrilinearRead(torch.autograd.Function):

@@ -235,7 +235,7 @@ class Engine:
             return None
         frame = self.store.keyframes[position].frame
         model = self.ensure_field()
-        r = render_surface(model, frame, self.config.cloud_stride, self.config.eval_coarse_samples,
+        r = render_surface(model, frame, self.config.cloud_stride, self.config.rendered_cloud_samples,
                            sampling_for(model, self.config.trainer).occupancy_bins, self.device)
         frames = [kf.frame for kf in self.store.keyframes]
         keep = ~seen_through(r.points, neighbour_views(frames, self.store.stacked()["depth"], position,

@@ -61,6 +61,10 @@ class EngineConfig:
     rendered_cloud_after_steps: int = 60
     """A keyframe without sensor depth joins the surface cloud with depth rendered from the field this many training
     steps after it joined the training set (``rendered_cloud.py``)."""
+    rendered_cloud_samples: int = 64
+    """Density samples per ray of that render (over the ray's occupied bins). Measured on node checkpoints without
+    depth: 64 samples put the surface where 128 do (median depth error 1.81 against 1.69 %, the same share within
+    10 %) in half the time (0.63 against 1.28 s a keyframe of 200x150 at stride 2 on this CPU); 32 lose accuracy."""
     rendered_cloud_refresh_steps: int = 0
     """Render it again this many steps after it joined, the new surface replacing the first in the cloud (at most
     ``rendered_cloud_after_steps``, the default: rendered once). Off by default: in the node on the table bag without

@@ -321,3 +321,41 @@ def test_a_cloud_that_thickens_is_kept_to_its_share_of_the_cap(small_scene):
     have = {tuple(k) for k in np.floor(pts / voxel).astype(np.int64)}
     hit = np.mean([tuple(k) in have for k in np.floor(latest / voxel).astype(np.int64)])
     assert hit > 0.9, hit
+
+
+def test_the_compiled_grid_read_equals_the_eager_one_and_falls_back_when_compiling_fails(monkeypatch, caplog):
+    """The corner rows and weights from the CPU's compiled kernel are those of the eager function, on points inside
+    allocated blocks, on block edges (upper corners in the next block), in unallocated blocks and outside the index;
+    where ``torch.compile`` fails the eager function answers, with one warning."""
+    from opennerf_core import grid_kernels
+
+    torch.manual_seed(5)
+    blocks = BlockMap(voxel=0.05, block_voxels=4)
+    blocks.allocate(torch.tensor([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 1], [3, 2, 1]]))
+    edge = torch.tensor([[0.199, 0.05, 0.05], [0.15, 0.199, 0.199], [0.399, 0.399, 0.399]])  # voxels at block edges
+    points = torch.cat([torch.rand(5000, 3) * 5 * blocks.block_size - 0.3, edge])
+    for factor in (1, 2, 4):
+        grid = SparseBlockGrid(blocks, factor=factor, channels=2)
+        rows, w, covered = grid.corner_rows(points)
+        args = (points, blocks.index.view(-1), blocks.lo, torch.tensor(blocks.index.shape), torch.tensor(grid.voxel),
+                grid.n, grid.weight.shape[0] - 1)
+        eager_rows, eager_w = grid_kernels.corner_rows_weights(*args)
+        assert torch.equal(rows, eager_rows)
+        torch.testing.assert_close(w, eager_w, rtol=0, atol=1e-6)
+        assert 0 < int((covered > 0).sum()) < len(points)  # some points read allocated corners, some none
+    assert grid_kernels.warm_up() in (True, False)
+
+    def broken(fn, **kwargs):  # noqa: ANN001, ANN202
+        def call(*a):  # noqa: ANN002, ANN202
+            raise RuntimeError("no C++ compiler")
+        return call
+
+    monkeypatch.setattr(grid_kernels, "_compiled", None)
+    monkeypatch.setattr(torch, "compile", broken)
+    with caplog.at_level("WARNING", logger="opennerf_core.grid_kernels"):
+        fallback = grid_kernels.fast_corner_rows_weights(*args)
+        grid_kernels.fast_corner_rows_weights(*args)
+    assert torch.equal(fallback[0], eager_rows)
+    ours = [r.getMessage() for r in caplog.records if r.name == "opennerf_core.grid_kernels"]
+    assert len(ours) == 1 and "eagerly" in ours[0]
+    assert grid_kernels._compiled is False

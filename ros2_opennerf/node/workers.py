@@ -11,6 +11,7 @@ import sys
 import threading
 import time
 
+from opennerf_core.grid_kernels import warm_up
 from ros2_opennerf.keyframes import keyframe_nbytes
 
 TRIANGULATE_EVERY = 8
@@ -115,6 +116,8 @@ class WorkersMixin:
 
     def _training_worker(self) -> None:
         self._lower_priority()
+        if self.engine.device.type == "cpu":
+            warm_up()  # compile the grid reads while the first keyframes arrive, not in the first step (~6-30 s)
         while not self._stop.is_set():
             if not self.can_train():
                 self._stop.wait(0.05)

@@ -8,7 +8,8 @@ table (as a keyframe's would). Compare it with `bench_seeds.py`'s rendered numbe
 embedding per place must agree with every view, which averages the views' disagreements once more), and where it
 does not, better numbers must come from the 2D stage rather than from training.
 
-    python bench/bench_knowledge.py [--seeds 0,1,2] [--no-integration] [--no-centering] [--backend-option KEY=JSON ...]
+    python bench/bench_knowledge.py [--seeds 0,1,2] [--layout explore] [--no-depth [--no-gt-depth]] [--no-integration]
+        [--no-centering] [--backend-option KEY=JSON ...]
 
 (~40 s per seed on 2 cores.) ``--backend-option`` sets a simulated-backend knob (docs/SIMULATOR.md), e.g.
 ``--backend-option modality_gap_cosine=0``; ``--part-level part`` scores part queries at the part level always (what the
@@ -33,12 +34,16 @@ from opennerf_core.imaging import resize_image  # noqa: E402
 from opennerf_core.knowledge import KeyframeKnowledge, prepare_keyframe  # noqa: E402
 from opennerf_core.metrics import segmentation_metrics  # noqa: E402
 from opennerf_core.query import choose_level  # noqa: E402
+from opennerf_core.scene.desk import DESK_OBJECTS  # noqa: E402
 from opennerf_core.scenes import SceneConfig, generate_frames  # noqa: E402
 from ros2_opennerf.cli import CliError  # noqa: E402
 from ros2_opennerf.commands.replay import _backend_options  # noqa: E402
 
 HOLDOUT_EVERY = 8
 KINDS = ("paraphrase", "label", "part")
+FRAMES = {"table": 72, "explore": 120}
+"""what `opennerf make-scene --layout LAYOUT` writes"""
+SECOND_TABLE = set(DESK_OBJECTS) | {"desk"}
 
 
 def knowledge_relevancy(knowledge: KeyframeKnowledge, tables: dict[str, np.ndarray], background_center,
@@ -58,9 +63,12 @@ def knowledge_relevancy(knowledge: KeyframeKnowledge, tables: dict[str, np.ndarr
 
 
 def run(seed: int, integration: bool, centering: bool, options: dict, part_level: str = "auto",
-        size: tuple[int, int] = (200, 150)) -> dict:
-    frames, labels = generate_frames(SceneConfig(seed=0, num_frames=72, width=size[0], height=size[1]))
-    frames = list(frames)
+        size: tuple[int, int] = (200, 150), layout: str = "table", depth: bool = True, gt_depth: bool = True) -> dict:
+    frames, labels = generate_frames(SceneConfig(layout=layout, seed=0, num_frames=FRAMES[layout], width=size[0],
+                                                 height=size[1]))
+    frames = [f if depth else dataclasses.replace(f, depth=None) for f in frames]
+    if not gt_depth:
+        frames = [dataclasses.replace(f, gt_depth=None) for f in frames]
     config = EngineConfig(seed=seed, backend_options=dict(options))
     config.knowledge = dataclasses.replace(config.knowledge, integration=integration, center_embeddings=centering)
     engine = Engine(config)
@@ -88,8 +96,16 @@ def run(seed: int, integration: bool, centering: bool, options: dict, part_level
                 truth.append(mask.ravel())
         y = np.concatenate(truth) if truth else np.zeros(0, bool)
         if y.any():
-            per_query[q.text] = {"kind": q.kind, **segmentation_metrics(np.concatenate(scores), y)}
+            gid = q.gt_ids[0]
+            owner = labels.objects.get(gid) or labels.objects.get(labels.parts.get(gid, ("", 0))[1], "")
+            per_query[q.text] = {"kind": q.kind, "desk": owner in SECOND_TABLE,
+                                 **segmentation_metrics(np.concatenate(scores), y)}
     means = {k: float(np.mean([v["auprc"] for v in per_query.values() if v["kind"] == k])) for k in KINDS}
+    if layout == "explore":  # the first table's objects and the desk's apart, as bench_robot_world.py reports them
+        for k in ("paraphrase", "label"):
+            for desk, name in ((False, "first table"), (True, "desk")):
+                means[f"{name} {k}"] = float(np.mean([v["auprc"] for v in per_query.values()
+                                                      if v["kind"] == k and v["desk"] == desk]))
     return {"seed": seed, "means": means, "queries": per_query}
 
 
@@ -103,6 +119,13 @@ def main() -> None:
                     help="part queries at the paper's automatic level (default) or always at the part level")
     ap.add_argument("--size", default="200x150", help="the demo scene rendered at WIDTHxHEIGHT (default 200x150, "
                     "the demo's; the 2D stage runs at up to knowledge_max_width 640)")
+    ap.add_argument("--layout", choices=tuple(FRAMES), default="table",
+                    help="the demo's table (default) or the explore scene (its first table and desk apart)")
+    ap.add_argument("--no-depth", action="store_true", help="the frames without their depth (visibility then "
+                    "counts only the image border)")
+    ap.add_argument("--no-gt-depth", action="store_true", help="with --no-depth: the simulator without the scene's "
+                    "3D too (no viewing-angle or occlusion effects), as bags without depth were simulated before "
+                    "/opennerf/gt/depth")
     ap.add_argument("--per-query", action="store_true", help="print every query's AUPRC")
     ap.add_argument("--out", default=None, help="also write the results as JSON here")
     args = ap.parse_args()
@@ -116,21 +139,23 @@ def main() -> None:
             raise ValueError
     except ValueError:
         raise SystemExit(f"--size {args.size}: expected WIDTHxHEIGHT, each at least 16") from None
-    results = [run(int(s), not args.no_integration, not args.no_centering, options, args.part_level, size)
-               for s in args.seeds.split(",")]
-    mode = (f"{'without' if args.no_integration else 'with'} integration, "
+    results = [run(int(s), not args.no_integration, not args.no_centering, options, args.part_level, size,
+                   args.layout, not args.no_depth, not args.no_gt_depth) for s in args.seeds.split(",")]
+    mode = (f"{args.layout} scene {'without' if args.no_depth else 'with'} depth, "
+            + ("the simulator without the scene's 3D, " if args.no_gt_depth else "")
+            + f"{'without' if args.no_integration else 'with'} integration, "
             f"{'raw' if args.no_centering else 'centred'} embeddings, part queries at the {args.part_level} level, "
             f"views {size[0]}x{size[1]}"
             + (f", {options}" if options else ""))
     print(f"\n2D knowledge on held-out views (no field), {mode}: AUPRC %, mean +- std over seeds {args.seeds}")
     print("| kind | AUPRC |\n|---|---|")
-    for kind in KINDS:
+    for kind in results[0]["means"]:
         values = [100 * r["means"][kind] for r in results]
         std = np.std(values, ddof=1) if len(values) > 1 else 0.0
         print(f"| {kind} | {np.mean(values):.1f} +- {std:.1f} |")
     if args.per_query:
         for text, entry in results[0]["queries"].items():
-            print(f"  {entry['kind']:10s} {100 * entry['auprc']:5.1f}  {text}")
+            print(f"  {'desk ' if entry['desk'] else 'table'} {entry['kind']:10s} {100 * entry['auprc']:5.1f}  {text}")
     if args.out:
         Path(args.out).write_text(json.dumps({"mode": mode, "results": results}, indent=1))
 

@@ -28,6 +28,9 @@ opennerf:
     gt_objects_topic: "/opennerf/gt/objects"
     # 16UC1 part-id images (simulated backend).
     gt_parts_topic: "/opennerf/gt/parts"
+    # Ground-truth depth images (32FC1 metres or 16UC1 mm) for the simulated backend's viewing-angle and occlusion
+    # effects where there is no depth camera; the field never reads them.
+    gt_depth_topic: "/opennerf/gt/depth"
     # History depth of the sensor-data QoS subscriptions.
     sensor_queue_depth: 10
     # Reliability of the image, depth, camera_info and annotation subscriptions: best_effort (sensor data),

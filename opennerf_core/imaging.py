@@ -81,6 +81,7 @@ def resize_frame(frame: Frame, max_width: int) -> Frame:
         frame, rgb=resize_image(frame.rgb, new_w, new_h, "area"),
         K=scale_intrinsics(frame.K, new_w / frame.width, new_h / frame.height),
         depth=nearest(frame.depth), gt_objects=nearest(frame.gt_objects), gt_parts=nearest(frame.gt_parts),
+        gt_depth=nearest(frame.gt_depth),
     )
 
 

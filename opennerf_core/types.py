@@ -40,6 +40,10 @@ class Frame:
     """[H, W] uint16 ground-truth object id per pixel (0 = none); None when the source has none."""
     gt_parts: np.ndarray | None = None
     """[H, W] uint16 ground-truth part id per pixel (0 = none); None when the source has none."""
+    gt_depth: np.ndarray | None = None
+    """[H, W] float32 ground-truth depth (z, metres; 0/NaN = none) from the annotations: the scene's 3D for the
+    simulated backend's viewing-angle and occlusion effects where the bag has no depth camera. Nothing else reads
+    it (the field never trains on it); None when the source has none."""
     frame_id: str = ""
     """The image's ROS frame_id, kept for messages built from results."""
 

@@ -41,7 +41,8 @@ class BagFrameSource:
 
     def _new_assembler(self) -> FrameAssembler:
         counts = {t.name: t.count for t in self.bag_topics}
-        streams = (("depth", self.topics.depth), ("objects", self.topics.objects), ("parts", self.topics.parts))
+        streams = (("depth", self.topics.depth), ("objects", self.topics.objects), ("parts", self.topics.parts),
+                   ("gt_depth", self.topics.gt_depth))
         return FrameAssembler(
             slop_ns=self.topics.slop_ns,
             max_pending=self._max_pending,
@@ -101,6 +102,8 @@ class BagFrameSource:
                 a.add_annotation("objects", header_stamp_ns(msg, m.log_time_ns), msg_adapters.image_to_numpy(msg))
             elif topic == t.parts:
                 a.add_annotation("parts", header_stamp_ns(msg, m.log_time_ns), msg_adapters.image_to_numpy(msg))
+            elif topic == t.gt_depth:
+                a.add_annotation("gt_depth", header_stamp_ns(msg, m.log_time_ns), msg_adapters.image_to_numpy(msg))
             elif topic == t.labels:
                 self.labels.merge(SceneLabels.from_json(str(msg.data)))
         except (BagDecodeError, ValueError, LookupError, AttributeError) as exc:

@@ -30,6 +30,9 @@ class TopicConfig:
     """Optional sensor_msgs/Image (16UC1/mono16) ground-truth object ids."""
     parts_topic: str | None = "/opennerf/gt/parts"
     """Optional sensor_msgs/Image (16UC1/mono16) ground-truth part ids."""
+    gt_depth_topic: str | None = "/opennerf/gt/depth"
+    """Optional sensor_msgs/Image ground-truth depth (32FC1 metres or 16UC1 millimetres) for the simulated backend's
+    viewing-angle and occlusion effects (a generated bag without its depth camera has it); the field never reads it."""
     labels_topic: str | None = "/opennerf/gt/labels"
     """Optional std_msgs/String with the SceneLabels JSON."""
     slop_s: float = 0.02
@@ -63,11 +66,13 @@ class ResolvedTopics:
     depth: str | None = None
     objects: str | None = None
     parts: str | None = None
+    gt_depth: str | None = None
     labels: str | None = None
     slop_ns: int = 20_000_000
 
     def roles(self) -> dict[str, str]:
-        """topic -> role ("image", "camera_info", "pose", "tf", "depth", "gt objects", "gt parts", "gt labels")."""
+        """topic -> role ("image", "camera_info", "pose", "tf", "depth", "gt objects", "gt parts", "gt depth",
+        "gt labels")."""
         out = {self.image: "image"}
         if self.camera_info:
             out[self.camera_info] = "camera_info"
@@ -76,7 +81,7 @@ class ResolvedTopics:
         for t in self.tf:
             out[t] = "tf"
         for topic, role in ((self.depth, "depth"), (self.objects, "gt objects"), (self.parts, "gt parts"),
-                            (self.labels, "gt labels")):
+                            (self.gt_depth, "gt depth"), (self.labels, "gt labels")):
             if topic:
                 out[topic] = role
         return out
@@ -95,7 +100,7 @@ class ResolvedTopics:
         else:
             parts.append(f"pose from {' + '.join(self.tf)} (fixed frame {self.fixed_frame or 'the tf root'})")
         for label, topic in (("depth", self.depth), ("gt objects", self.objects), ("gt parts", self.parts),
-                             ("gt labels", self.labels)):
+                             ("gt depth", self.gt_depth), ("gt labels", self.labels)):
             if topic:
                 parts.append(f"{label} {topic}")
         return ", ".join(parts)
@@ -217,6 +222,8 @@ def resolve_topics(bag_topics: list[TopicInfo], config: TopicConfig | None = Non
                           config.is_explicit("objects_topic")),
         parts=_optional(types, config.parts_topic, ("sensor_msgs/msg/Image",), "gt parts", bag_topics,
                         config.is_explicit("parts_topic")),
+        gt_depth=_optional(types, config.gt_depth_topic, ("sensor_msgs/msg/Image",), "gt depth", bag_topics,
+                           config.is_explicit("gt_depth_topic")),
         labels=_optional(types, config.labels_topic, (STRING_TYPE,), "gt labels", bag_topics,
                          config.is_explicit("labels_topic")),
         slop_ns=int(round(config.slop_s * 1e9)),

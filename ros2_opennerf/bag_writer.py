@@ -18,10 +18,15 @@ topic                           type                            content
 /tf                             tf2_msgs/msg/TFMessage          world -> camera_link, 3 samples per frame interval
 /tf_static                      tf2_msgs/msg/TFMessage          camera_link -> camera_optical_frame (latched)
 /opennerf/gt/objects, /parts    sensor_msgs/msg/Image           16UC1 ids, same stamps as the RGB image
+/opennerf/gt/depth              sensor_msgs/msg/Image           32FC1 metres, only with depth=False (see below)
 /opennerf/gt/labels             std_msgs/msg/String             SceneLabels JSON at the start and every 20 frames
 ==============================  ==============================  ==================================================
 
 ``poses=False`` leaves out /camera/pose, /tf and /tf_static (a bag whose poses must come from the images).
+``depth=False`` leaves out /camera/depth and writes the frames' ground-truth depth as the annotation
+/opennerf/gt/depth instead: the simulated backend's viewing-angle and occlusion effects need the scene's 3D, and
+real models fail on occluded objects whether or not the robot has a depth camera. Nothing but the simulated backend
+reads it; the field trains without depth.
 
 /tf samples are never at image stamps: each frame gets a pair at ``stamp -/+ h`` (``h`` = a quarter of the
 shorter neighbouring gap) built symmetrically around the frame's pose, plus one midway between frames. A reader
@@ -84,6 +89,7 @@ TOPICS = {
     "tf_static": ("/tf_static", "tf2_msgs/msg/TFMessage"),
     "objects": ("/opennerf/gt/objects", "sensor_msgs/msg/Image"),
     "parts": ("/opennerf/gt/parts", "sensor_msgs/msg/Image"),
+    "gt_depth": ("/opennerf/gt/depth", "sensor_msgs/msg/Image"),
     "labels": ("/opennerf/gt/labels", "std_msgs/msg/String"),
 }
 """key -> (topic, type) of every channel the writer can create."""
@@ -364,6 +370,11 @@ def _write_frame(writer: _Rosbag2McapWriter, frame: Frame, compressed: bool, dep
     for key, ids in (("objects", frame.gt_objects), ("parts", frame.gt_parts)):
         if ids is not None:
             writer.write(key, numpy_to_image_dict(np.asarray(ids, dtype=np.uint16), "16UC1", t, fid), t)
+    truth = frame.gt_depth if frame.gt_depth is not None else frame.depth
+    if not (depth and frame.depth is not None) and truth is not None and frame.gt_objects is not None:
+        # no depth camera in the bag: the annotations carry the scene's 3D, for the simulated backend
+        metres = np.nan_to_num(np.asarray(truth, dtype=np.float32), nan=0.0)
+        writer.write("gt_depth", numpy_to_image_dict(metres, "32FC1", stamp_ns=t, frame_id=fid), t)
     if poses:
         pose = {"header": header_dict(t, WORLD_FRAME), "pose": matrix_to_pose_dict(frame.pose_c2w)}
         writer.write("pose", pose, t)
@@ -432,8 +443,9 @@ def write_scene_bag(
     ``rate_hz`` re-stamps frame i at ``first stamp + i / rate_hz`` (None keeps the frames' own increasing stamps).
     ``compressed`` writes the RGB as JPEG on ``/camera/image_raw/compressed`` instead of raw rgb8.
     ``total`` (frame count) only sizes the progress bar. ``depth=False`` leaves out ``/camera/depth`` (an RGB-only
-    bag); ``poses=False`` leaves out ``/camera/pose``, ``/tf`` and ``/tf_static`` (poses must then come from the
-    images, e.g. structure from motion). Raises ValueError for unusable input (no frames,
+    bag; annotated frames' depth goes to ``/opennerf/gt/depth``, for the simulated backend only); ``poses=False``
+    leaves out ``/camera/pose``, ``/tf`` and ``/tf_static`` (poses must then come from the images, e.g. structure
+    from motion). Raises ValueError for unusable input (no frames,
     non-increasing stamps, wrong image types).
     """
     if rate_hz is not None and not rate_hz > 0:

@@ -25,8 +25,9 @@ from msg_adapters import CameraModel, StampedTransform
 from opennerf_core.transforms import TransformBuffer, interpolate_pose, is_rigid
 from opennerf_core.types import Frame
 
-ANNOTATION_KINDS = ("objects", "parts")
-"""Ground-truth id image streams (``/opennerf/gt/objects``, ``/opennerf/gt/parts``)."""
+ANNOTATION_KINDS = ("objects", "parts", "gt_depth")
+"""Ground-truth image streams: ids (``/opennerf/gt/objects``, ``/opennerf/gt/parts``) and depth
+(``/opennerf/gt/depth``, for the simulated backend; ``Frame.gt_depth``)."""
 
 UNKNOWN_POSE = np.full((4, 4), np.nan)
 """The pose of a frame whose pose is not known yet (``pose_mode`` optional / none); frames get a copy."""
@@ -106,7 +107,8 @@ class FrameStats:
     """Counters of one assembler: messages received per stream, frames emitted, images dropped by reason."""
 
     received: Counter = field(default_factory=Counter)
-    """stream ("image", "camera_info", "pose", "transform", "depth", "objects", "parts") -> messages added."""
+    """stream ("image", "camera_info", "pose", "transform", "depth", "objects", "parts", "gt_depth") -> messages
+    added."""
     emitted: int = 0
     """Frames returned by poll/flush."""
     dropped: Counter = field(default_factory=Counter)
@@ -271,11 +273,18 @@ class FrameAssembler:
         return max(0, int(stamp_ns) - since)
 
     def add_annotation(self, kind: str, stamp_ns: int, ids: np.ndarray) -> str | None:
-        """One [H, W] integer id image of ``kind`` "objects" or "parts" (0 = none)."""
+        """One [H, W] integer id image of ``kind`` "objects" or "parts" (0 = none), or the ground-truth depth of
+        ``kind`` "gt_depth" (uint16 millimetres or float metres)."""
         if kind not in self._annotations:
             expected = ", ".join(ANNOTATION_KINDS)
             return self.record_drop("invalid annotation", f"kind {kind!r}: expected one of {expected}")
         self._stats.received[kind] += 1
+        if kind == "gt_depth":
+            try:
+                self._annotations[kind].add(int(stamp_ns), depth_to_metres(ids))
+            except ValueError as exc:
+                return self.record_drop("invalid annotation", f"gt depth: {exc}")
+            return None
         ids = np.asarray(ids)
         if ids.ndim != 2 or not np.issubdtype(ids.dtype, np.integer):
             detail = f"{kind}: expected [H, W] integers, got {ids.shape} {ids.dtype}"
@@ -457,7 +466,7 @@ class FrameAssembler:
             try:
                 rgb, K = msg_adapters.undistort_image(rgb, camera)
                 optional = {
-                    k: None if v is None else msg_adapters.undistort_depth(v, camera) if k == "depth"
+                    k: None if v is None else msg_adapters.undistort_depth(v, camera) if k in ("depth", "gt_depth")
                     else msg_adapters.undistort_image(v, camera, interpolation="nearest")[0]
                     for k, v in optional.items()
                 }
@@ -472,5 +481,6 @@ class FrameAssembler:
             depth=optional["depth"],
             gt_objects=optional["objects"],
             gt_parts=optional["parts"],
+            gt_depth=optional["gt_depth"],
             frame_id=image.frame_id,
         )

@@ -94,6 +94,7 @@ class ScenePublisher:
         self.depth = node.create_publisher(Image, f"{prefix}/depth", reliable)
         self.objects = node.create_publisher(Image, f"{gt_prefix}/objects", reliable)
         self.parts = node.create_publisher(Image, f"{gt_prefix}/parts", reliable)
+        self.gt_depth = node.create_publisher(Image, f"{gt_prefix}/depth", reliable)
         self.labels = node.create_publisher(String, f"{gt_prefix}/labels", latched)
         self._String = String
 
@@ -137,6 +138,8 @@ class ScenePublisher:
         if frame.gt_objects is not None:
             self.objects.publish(msg_adapters.numpy_to_image(frame.gt_objects.astype(np.uint16), "16UC1", s))
             self.parts.publish(msg_adapters.numpy_to_image(frame.gt_parts.astype(np.uint16), "16UC1", s))
+        if frame.depth is None and frame.gt_depth is not None:  # as a bag without its depth camera carries it
+            self.gt_depth.publish(msg_adapters.numpy_to_image(frame.gt_depth.astype(np.float32), "32FC1", s))
         self.publish_image(frame.rgb, s)
 
 

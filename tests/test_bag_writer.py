@@ -291,15 +291,15 @@ def test_cdr_payloads_deserialize_with_rclpy(written, monkeypatch):
 
 
 @pytest.mark.parametrize(
-    ("flags", "absent"),
+    ("flags", "absent", "added"),
     [
-        (["--no-depth"], {"/camera/depth"}),
-        (["--no-poses"], {"/camera/pose", "/tf", "/tf_static"}),
-        (["--no-depth", "--no-poses"], {"/camera/depth", "/camera/pose", "/tf", "/tf_static"}),
+        (["--no-depth"], {"/camera/depth"}, {"/opennerf/gt/depth"}),
+        (["--no-poses"], {"/camera/pose", "/tf", "/tf_static"}, set()),
+        (["--no-depth", "--no-poses"], {"/camera/depth", "/camera/pose", "/tf", "/tf_static"}, {"/opennerf/gt/depth"}),
     ],
     ids=["no-depth", "no-poses", "neither"],
 )
-def test_make_scene_leaves_out_depth_or_poses(tmp_path, capsys, flags, absent):
+def test_make_scene_leaves_out_depth_or_poses(tmp_path, capsys, flags, absent, added):
     from ros2_opennerf.bags import open_bag
     from ros2_opennerf.cli import main
 
@@ -311,6 +311,7 @@ def test_make_scene_leaves_out_depth_or_poses(tmp_path, capsys, flags, absent):
     with open_bag(out) as bag:  # the project's own reader
         topics = {t.name: t.count for t in bag.topics()}
         read_back = {m.topic for m in bag.messages()}
+    everything |= added  # without the depth camera, the annotations carry the ground-truth depth
     assert set(topics) == read_back == everything - absent
     assert topics["/camera/image_raw"] == 3 and topics["/opennerf/gt/labels"] == 1
     assert all(topic not in printed for topic in absent)  # the summary lists what was written
@@ -319,3 +320,41 @@ def test_make_scene_leaves_out_depth_or_poses(tmp_path, capsys, flags, absent):
     assert set(msgs) == everything - absent
     frames, _ = scene_frames(SceneConfig(num_frames=3, width=48, height=32))
     np.testing.assert_array_equal(image_array(msgs["/camera/image_raw"][1][1]), frames[1].rgb)
+
+
+def test_a_bag_without_depth_gives_the_simulator_its_ground_truth_depth_and_the_field_none(tmp_path):
+    """``make-scene --no-depth``: the frames read back carry no depth (the field trains without it) but the
+    annotation's ground-truth depth, with which the simulated backend fails as it does with a depth camera
+    (viewing angle and occlusion), so the runs with and without depth are simulated alike."""
+    import dataclasses
+
+    from opennerf_core.backends.minilm import shared_minilm_encoder
+    from opennerf_core.backends.simulated import SimulatedConfig
+    from opennerf_core.backends.simulated.world import SimWorld
+    from ros2_opennerf.bag_frames import BagFrameSource
+    from ros2_opennerf.cli import main
+
+    config = SceneConfig(num_frames=3, width=64, height=48)
+    with_depth, without = tmp_path / "with.mcap", tmp_path / "without.mcap"
+    assert main(["make-scene", str(with_depth), "--frames", "3", "--size", "64x48", "--quiet"]) == 0
+    assert main(["make-scene", str(without), "--frames", "3", "--size", "64x48", "--quiet", "--no-depth"]) == 0
+    read = {name: list(BagFrameSource(path)) for name, path in (("with", with_depth), ("without", without))}
+    rendered, labels = scene_frames(config)
+    for a, b, truth in zip(read["with"], read["without"], rendered, strict=True):
+        assert b.depth is None and a.gt_depth is None
+        np.testing.assert_array_equal(b.gt_depth, np.nan_to_num(truth.depth, nan=0.0))
+        np.testing.assert_array_equal(a.depth, b.gt_depth)
+    world = SimWorld(SimulatedConfig(seed=3), shared_minilm_encoder())
+    world.set_labels(labels)
+    frame = read["with"][1]
+    infos = {name: world.info(f[1]) for name, f in read.items()}
+    assert infos["with"].q_angle and infos["with"].q_angle == infos["without"].q_angle
+    assert infos["with"].occluders == infos["without"].occluders
+    bare = world.info(dataclasses.replace(frame, depth=None))  # no 3D at all: no angle effects
+    assert bare.q_angle == {}
+    # A bag with depth replayed without it (`replay --depth-topic '' --gt-depth-topic /camera/depth`).
+    from ros2_opennerf.bag_topics import TopicConfig
+
+    moved = list(BagFrameSource(with_depth, TopicConfig(depth_topic=None, gt_depth_topic="/camera/depth")))
+    assert all(f.depth is None for f in moved)
+    np.testing.assert_array_equal(moved[1].gt_depth, frame.depth)

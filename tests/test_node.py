@@ -433,7 +433,8 @@ def test_checkpoint_restart_answers_the_same_at_once(world):
     restored = spinner.add(OpenNerfNode("opennerf_restored", parameter_overrides=node_parameters(
         load_checkpoint=path, image_topic="/restored/image_raw", camera_info_topic="/restored/camera_info",
         pose_topic="/restored/pose", depth_topic="/restored/depth", gt_objects_topic="/restored/gt/objects",
-        gt_parts_topic="/restored/gt/parts", labels_topic="", min_keyframes=4, max_train_steps=0)))
+        gt_parts_topic="/restored/gt/parts", gt_depth_topic="/restored/gt/depth", labels_topic="", min_keyframes=4,
+        max_train_steps=0)))
     assert restored.ready
     loaded_step = restored.engine.step_count
     assert loaded_step == STEPS
@@ -503,6 +504,9 @@ def test_checkpoint_restart_answers_the_same_at_once(world):
     waited = sum(1 for stamp in stamps if stamp - since <= DEPTH_UNMATCHED_NS)
     assert 0 < waited < len(stamps)
     assert restored.status()["keyframes_skipped_without_depth"] == 1 + waited
+    # Frames without their depth image brought the annotations' ground-truth depth (the simulated backend's 3D).
+    wait_for(lambda: restored.assembler.stats().received["gt_depth"] >= len(stamps) + 1, 20.0,
+             what="the ground-truth depth images received")
     restored.shutdown()
 
 

@@ -55,6 +55,7 @@ def generate_frames(config: SceneConfig | None = None) -> tuple[Iterator[Frame],
                 depth=view.depth,
                 gt_objects=view.objects,
                 gt_parts=view.parts,
+                gt_depth=view.depth,  # the same array: what the simulator sees when a bench drops ``depth``
                 frame_id=OPTICAL_FRAME_ID,
             )
 

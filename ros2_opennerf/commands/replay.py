@@ -21,6 +21,10 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     g.add_argument("--fixed-frame", default=None, help="take poses from /tf, expressed in this frame")
     p.add_argument("--depth-topic", default=None,
                    help="depth Image topic (default /camera/depth, used when the bag has it; '' for none)")
+    p.add_argument("--gt-depth-topic", default=None,
+                   help="ground-truth depth for the simulated backend's viewing-angle and occlusion effects only, "
+                   "never trained on (default /opennerf/gt/depth, used when the bag has it; e.g. /camera/depth with "
+                   "--depth-topic '' trains without depth while the 2D models are simulated with the scene's 3D)")
     p.add_argument("--slop", type=float, default=0.02, help="stamp matching tolerance, seconds")
     p.add_argument("--holdout-every", type=int, default=8, help="hold out every K-th frame for evaluation")
     p.add_argument("--iters", type=int, default=None, help="training steps (default: the config's, 600)")
@@ -83,14 +87,15 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--holdout-every {args.holdout_every}: expected at least 2")
     out = Path(args.out)
     # A topic named on the command line must be in the bag; only the defaults fall back (pose -> /tf) or are optional.
-    explicit = {name for name, value in (("pose_topic", args.pose_topic), ("depth_topic", args.depth_topic))
-                if value}
+    explicit = {name for name, value in (("pose_topic", args.pose_topic), ("depth_topic", args.depth_topic),
+                                         ("gt_depth_topic", args.gt_depth_topic)) if value}
     topics = TopicConfig(
         image_topic=args.image_topic,
         camera_info_topic=args.camera_info_topic,
         pose_topic=args.pose_topic if args.fixed_frame is None else None,
         fixed_frame=args.fixed_frame,
         depth_topic=TopicConfig.depth_topic if args.depth_topic is None else (args.depth_topic or None),
+        gt_depth_topic=TopicConfig.gt_depth_topic if args.gt_depth_topic is None else (args.gt_depth_topic or None),
         slop_s=args.slop,
         explicit=frozenset(explicit),
     )

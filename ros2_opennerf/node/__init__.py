@@ -11,9 +11,10 @@ training pauses only for the copy.
 Topics (node name ``opennerf``): subscribes ``image_topic`` (Image, or CompressedImage found from the graph or set by
 ``image_transport``), ``camera_info_topic``, ``pose_topic`` (PoseStamped or Odometry), ``depth_topic`` and the
 ground-truth streams of the simulated backend (``labels_topic``, transient local; ``gt_objects_topic``,
-``gt_parts_topic``). Publishes ``~/segmented_cloud`` (PointCloud2 x, y, z, rgb, relevancy; transient local),
-``~/relevancy`` (32FC1), ``~/overlay`` (rgb8) of the last query and ``~/status`` (std_msgs/String JSON) every
-``status_period_s``. Services: ``~/query`` (opennerf_interfaces/srv/Query), ``~/save_checkpoint`` (std_srvs/Trigger).
+``gt_parts_topic``, ``gt_depth_topic``). Publishes ``~/segmented_cloud`` (PointCloud2 x, y, z, rgb, relevancy;
+transient local), ``~/relevancy`` (32FC1), ``~/overlay`` (rgb8) of the last query and ``~/status``
+(std_msgs/String JSON) every ``status_period_s``.
+Services: ``~/query`` (opennerf_interfaces/srv/Query), ``~/save_checkpoint`` (std_srvs/Trigger).
 Parameters: :data:`PARAMETERS` (defaults also in ``config/opennerf.yaml``).
 
 The package, by role: ``parameters`` (declaration and checks), ``edge`` (conversion and validation of every

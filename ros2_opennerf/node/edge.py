@@ -107,9 +107,9 @@ def _single_channel(msg: Any, max_pixels: int, what: str, encodings: tuple[str, 
         raise InputRejected(f"{what} encoding", f"{what}: {exc}") from None
 
 
-def depth_sample(msg: Any, max_pixels: int) -> tuple[int, np.ndarray]:
+def depth_sample(msg: Any, max_pixels: int, what: str = "depth") -> tuple[int, np.ndarray]:
     """Depth Image -> (stamp ns, [H, W] depth as encoded: uint16 millimetres or float32 metres)."""
-    return _single_channel(msg, max_pixels, "depth", DEPTH_ENCODINGS)
+    return _single_channel(msg, max_pixels, what, DEPTH_ENCODINGS)
 
 
 def ids_sample(kind: str, msg: Any, max_pixels: int) -> tuple[int, np.ndarray]:

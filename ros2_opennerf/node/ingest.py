@@ -73,6 +73,8 @@ class IngestMixin:
         for kind, name in (("objects", "gt_objects_topic"), ("parts", "gt_parts_topic")):
             if p[name]:
                 self._pending_sensor_topics.append((Image, p[name], lambda m, k=kind: self._on_annotation(k, m)))
+        if p["gt_depth_topic"] and p["backend"] == "simulated":
+            self._pending_sensor_topics.append((Image, p["gt_depth_topic"], self._on_gt_depth))
         self._subscribe_sensor_topics()
         if p["labels_topic"]:
             self._subscribe(String, p["labels_topic"], self._on_labels, _latched(), self._ingest_group)
@@ -232,6 +234,10 @@ class IngestMixin:
     def _on_annotation(self, kind: str, msg: Any) -> None:
         stamp, ids = edge.ids_sample(kind, msg, self._params["max_image_pixels"])
         self._feed(stamp, lambda a: a.add_annotation(kind, stamp, ids))
+
+    def _on_gt_depth(self, msg: Any) -> None:
+        stamp, depth = edge.depth_sample(msg, self._params["max_image_pixels"], "gt depth")
+        self._feed(stamp, lambda a: a.add_annotation("gt_depth", stamp, depth))
 
     def _on_labels(self, msg: Any) -> None:
         labels = edge.labels_sample(msg.data)

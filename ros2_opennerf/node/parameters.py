@@ -105,6 +105,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               check=_topic, expected="an absolute topic name or empty"),
     ParamSpec("gt_parts_topic", "/opennerf/gt/parts", "16UC1 part-id images (simulated backend).",
               check=_topic, expected="an absolute topic name or empty"),
+    ParamSpec("gt_depth_topic", "/opennerf/gt/depth", "Ground-truth depth images (32FC1 metres or 16UC1 mm) for "
+              "the simulated backend's viewing-angle and occlusion effects where there is no depth camera; the "
+              "field never reads them.", check=_topic, expected="an absolute topic name or empty"),
     ParamSpec("sensor_queue_depth", 10, "History depth of the sensor-data QoS subscriptions.",
               check=lambda v: 1 <= v <= 1000, expected="an integer in [1, 1000]"),
     ParamSpec("sensor_reliability", "auto", "Reliability of the image, depth, camera_info and annotation "

@@ -87,8 +87,8 @@ class WorkersMixin:
         knowledge = self.engine.add_keyframe(frame)
         self.keyframe_seconds.append(time.perf_counter() - t0)
         kept = self.engine.store.keyframes[-1].frame
-        nbytes = keyframe_nbytes(kept.rgb, kept.depth, kept.gt_objects, kept.gt_parts, knowledge.background,
-                                 *knowledge.rows.values())
+        nbytes = keyframe_nbytes(kept.rgb, kept.depth, kept.gt_objects, kept.gt_parts, kept.gt_depth,
+                                 knowledge.background, *knowledge.rows.values())
         self.buffer.add(kept.pose_c2w, nbytes)
         for position in self.buffer.evictions():
             self.engine.remove_keyframe(position)

@@ -23,7 +23,10 @@ Open-NeRF's integrate-and-distill exists for and those that real models make:
 The embedding space is all-MiniLM-L6-v2's (:class:`~opennerf_core.backends.minilm.MiniLMTextEncoder`): the semantic
 part of a region's embedding is the text embedding of its name, so language queries score against it meaningfully.
 
-Frames without depth get no viewing-angle or occlusion effects (both need 3D); the other failures still apply.
+The viewing-angle and occlusion effects need the scene's 3D: the frame's ground-truth depth (``frame.gt_depth``, the
+annotation topic ``/opennerf/gt/depth`` that ``make-scene --no-depth`` writes in place of the depth camera's), else
+its sensor depth. A frame with neither gets no viewing-angle or occlusion effects (the other failures still apply),
+so a bag without any depth would be simulated more kindly than real models treat it.
 
 Determinism: randomness is seeded per (``seed``, ``frame.index``, what is drawn, which region or box): the same frame
 gives the same output whatever else was processed before, and raising a probability knob only adds failures (each

@@ -131,12 +131,12 @@ def _mean_colours(images: tuple[np.ndarray, ...], rgb: np.ndarray | None) -> dic
     return out
 
 
-def _valid_depth(depth: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray | None:
+def _valid_depth(depth: np.ndarray | None, shape: tuple[int, int], name: str) -> np.ndarray | None:
     if depth is None:
         return None
     depth = np.asarray(depth, np.float64)
     if depth.shape != shape:
-        raise ValueError(f"simulated backend: frame.depth must be [H, W] = {shape}, got {depth.shape}")
+        raise ValueError(f"simulated backend: frame.{name} must be [H, W] = {shape}, got {depth.shape}")
     return np.where(np.isfinite(depth) & (depth > 0), depth, np.nan)
 
 
@@ -301,7 +301,7 @@ class SimWorld:
                 "(record /opennerf/gt/objects or pick a real backend)"
             )
         # The entry keeps the frame's arrays alive, so their ids cannot be reused by another frame while cached.
-        arrays = (frame.gt_objects, frame.gt_parts, frame.depth, frame.K, frame.pose_c2w, frame.rgb)
+        arrays = (frame.gt_objects, frame.gt_parts, frame.gt_depth, frame.depth, frame.K, frame.pose_c2w, frame.rgb)
         key = (frame.index, frame.stamp_ns, *map(id, arrays))
         with self._lock:
             if key in self._infos:
@@ -347,7 +347,10 @@ class SimWorld:
             v.sort()
         q_angle: dict[int, float] = {}
         occluders: dict[int, set[int]] = {}
-        depth = _valid_depth(frame.depth, objects.shape)
+        # The scene's 3D: the annotation's ground-truth depth, else the depth camera's. Real models fail on occluded
+        # and obliquely seen objects whether or not the robot has a depth camera.
+        name = "gt_depth" if frame.gt_depth is not None else "depth"
+        depth = _valid_depth(getattr(frame, name), objects.shape, name)
         if depth is not None:
             K = np.asarray(frame.K, np.float64)
             pose = np.asarray(frame.pose_c2w, np.float64)

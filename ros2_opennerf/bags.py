@@ -228,6 +228,9 @@ class _McapFile(_FileReader):
                 heapq.heappush(pending, (t, seq, schemas.get(channel.schema_id), channel, record))
 
         data_end = False  # past the data section: what follows is the summary (index, statistics) and the footer
+        # In a chunked file (rosbag2's MCAP plugin always chunks) every message is inside a CRC-checked chunk; a bare
+        # Message record there is a damaged record (a flipped opcode turns a message index into one) with no CRC.
+        chunked = self._summary is not None and bool(self._summary.chunk_indexes)
         with open(self.path, "rb") as f:
             records = StreamReader(f, emit_chunks=True, record_size_limit=self._size).records
             while True:
@@ -250,7 +253,12 @@ class _McapFile(_FileReader):
                     data_end = True
                 if data_end:
                     continue
+                if isinstance(record, Message) and chunked:
+                    self._damaged(offset, "a message record outside the chunks of a chunked file (a damaged "
+                                  "record: it has no CRC)", "that record", read)
+                    continue
                 if isinstance(record, Chunk):
+                    chunked = True
                     limit = int(record.message_start_time)
                     try:
                         inner = breakup_chunk(record, validate_crc=True)

@@ -136,6 +136,21 @@ def test_flipped_bytes_lose_at_most_what_they_hit(small_bag, where, flip, second
         assert all(d.offset >= 0 for d in damage)
 
 
+def test_a_message_index_turned_into_a_message_is_damage_not_a_message(small_bag, tmp_path):
+    """A flipped bit turns the message index record after a chunk (opcode 0x07) into a Message record (0x05), which
+    has no CRC: in a chunked file it is reported as damage and dropped (found by the fuzz test above)."""
+    data, messages = small_bag
+    start, end, n = chunk_spans(data)[2]
+    assert data[end] == 0x07  # the chunk's first message index
+    mutated = bytearray(data)
+    mutated[end] ^= 0x02
+    path = tmp_path / "index.mcap"
+    path.write_bytes(bytes(mutated))
+    got, damage, error = read_all(path)
+    assert error is None and got == messages
+    assert len(damage) == 1 and damage[0].offset == end and "outside the chunks" in damage[0].reason
+
+
 def test_a_damaged_chunk_is_skipped_and_the_rest_is_read(small_bag, tmp_path):
     data, messages = small_bag
     spans = chunk_spans(data)

@@ -198,3 +198,64 @@ def test_failures_are_named_cli_errors(tmp_path, capsys):
     assert "no COLMAP model" in capsys.readouterr().err
     with pytest.raises(TooFewRegisteredError):
         run_sfm([np.zeros((64, 64, 3), np.uint8)] * 3, None, progress=False)
+
+
+def test_a_folded_model_is_found_and_mapped_again_without_the_fold(frames, tmp_path):
+    """A fold (a block of views registered ~180 degrees off through repeated texture seen from the other side, as
+    the demo's orbit gave in one of two runs) shows as consecutive frames that jump in rotation; run_sfm then maps
+    again with other seeds and, later, without the folded frames' loop-closure pairs (``unfolded``)."""
+    import dataclasses
+
+    from scipy.spatial.transform import Rotation
+
+    from opennerf_core.sfm.features import extract_features, match_features, prepare_images
+    from opennerf_core.sfm.mapping import (
+        drop_loop_pairs,
+        fold_jumps,
+        folded_frames,
+        largest_model,
+        mapping_options,
+        mapping_pass,
+        sfm_result,
+        unfolded,
+    )
+
+    truth = _true_poses(frames)
+    everyone = np.ones(N_FRAMES, bool)
+    assert fold_jumps(truth, everyone, 60.0) == []  # 5 degrees between frames
+    folded = truth.copy()
+    turn = Rotation.from_euler("z", 180, degrees=True).as_matrix()
+    folded[5:8, :3, :3] = turn @ folded[5:8, :3, :3]
+    assert fold_jumps(folded, everyone, 60.0) == [4, 7]
+    some = everyone.copy()
+    some[6] = False  # an unregistered frame is skipped, not a jump
+    assert fold_jumps(folded, some, 60.0) == [4, 7] and fold_jumps(folded, everyone, 0.0) == []
+
+    options = SfmOptions(num_threads=1, matching="exhaustive")
+    prepared = prepare_images([f.rgb for f in frames], tmp_path, None)
+    database = tmp_path / "database.db"
+    extract_features(prepared, database, frames[0].K, options, False)
+    match_features(prepared, database, options, tmp_path, False)
+    pipeline = mapping_options(options, fixed=True, max_error=options.error_threshold_px(200))
+    good = sfm_result(largest_model(mapping_pass(database, prepared.image_dir, tmp_path / "m", pipeline)),
+                      prepared.names, "sequential", {})
+    assert good.registered.all()
+    bad = dataclasses.replace(good, poses_c2w=folded, folds=fold_jumps(folded, everyone, 60.0))
+    assert folded_frames(bad) == {5, 6, 7}
+
+    with pycolmap.Database.open(database) as db:
+        before = len(db.read_two_view_geometries()[0])
+    far = {(i, j) for i in range(N_FRAMES) for j in range(i + 4, N_FRAMES) if {i, j} & {5, 6, 7}}
+    dropped = drop_loop_pairs(database, prepared.names, {5, 6, 7}, 3)
+    with pycolmap.Database.open(database) as db:
+        position = {im.image_id: int(im.name.split("_")[1].split(".")[0]) for im in db.read_all_images()}
+        left = {tuple(sorted((position[p // 2147483647], position[p % 2147483647])))
+                for p in db.read_two_view_geometries()[0]}
+    assert 0 < dropped <= len(far) and len(left) == before - dropped and not (left & far)
+
+    options.fold_retries = 2
+    again = unfolded(bad, options, database, prepared, tmp_path, pipeline)
+    assert again.folds == [] and again.mapping_attempts == 2 and again.registered.all()
+    assert again.fold_warning() == "" and "folded" in bad.fold_warning()
+    alignment = align_trajectory(again.poses_c2w, truth)
+    assert alignment.ate_rmse < 0.02 * trajectory_extent(truth)

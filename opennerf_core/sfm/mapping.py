@@ -39,6 +39,11 @@ class SfmResult:
     """stage (extraction, matching, mapping) -> seconds."""
     reconstruction: object = None
     """The pycolmap Reconstruction."""
+    folds: list[int] = field(default_factory=list)
+    """Input indices i where the registered frame after i jumps by more than ``SfmOptions.fold_step_deg`` (a
+    folded model; empty when none was found or the check does not apply)."""
+    mapping_attempts: int = 1
+    """Mapping passes run (more than one when earlier models were folded)."""
 
     @property
     def dropped(self) -> list[int]:
@@ -52,6 +57,27 @@ class SfmResult:
         which = ", ".join(self.names[i] for i in self.dropped[:20]) + (" ..." if len(self.dropped) > 20 else "")
         return (f"{len(self.dropped)} of {len(self.names)} images did not register in the SfM model and are dropped: "
                 f"{which}")
+
+    def fold_warning(self) -> str:
+        """One line when the kept model is folded ("" when it is not)."""
+        if not self.folds:
+            return ""
+        at = ", ".join(f"{self.names[i]} -> next" for i in self.folds[:6]) + (" ..." if len(self.folds) > 6 else "")
+        return (f"the SfM model looks folded after {self.mapping_attempts} mapping passes: consecutive frames jump "
+                f"in rotation at {at} (a block of views registered through repeated texture seen from the other "
+                "side); its poses are unreliable")
+
+
+def fold_jumps(poses_c2w: np.ndarray, registered: np.ndarray, max_step_deg: float) -> list[int]:
+    """Input indices i whose next registered frame's rotation differs from frame i's by more than
+    ``max_step_deg``: in a video-like sequence consecutive frames are close, so such jumps mark a folded model."""
+    idx = np.flatnonzero(registered)
+    if max_step_deg <= 0 or len(idx) < 2:
+        return []
+    R = poses_c2w[idx, :3, :3]
+    cos = (np.einsum("nij,nij->n", R[:-1], R[1:]) - 1.0) / 2.0  # trace(R_a^T R_b) = sum of R_a * R_b
+    step = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    return [int(idx[k]) for k in np.flatnonzero(step > max_step_deg)]
 
 
 def run_sfm(
@@ -109,8 +135,11 @@ def run_sfm(
         if options.min_registered <= reconstruction.num_reg_images() < n:
             reconstruction = register_remaining(reconstruction, database, prepared.image_dir, work, pipeline)
         _quiet_colmap()
-        mapping_s = time.monotonic() - t0
-        result = sfm_result(reconstruction, prepared.names, matching, {**prepared.timings, "mapping": mapping_s})
+        result = sfm_result(reconstruction, prepared.names, matching, {})
+        if matching.startswith("sequential"):
+            result = unfolded(result, options, database, prepared, work, pipeline)
+        result.timings = {**prepared.timings, "mapping": time.monotonic() - t0}
+        reconstruction = result.reconstruction
         if int(result.registered.sum()) < options.min_registered:
             raise TooFewRegisteredError(
                 f"only {int(result.registered.sum())} of {n} images registered; structure from motion needs at "
@@ -120,6 +149,72 @@ def run_sfm(
             result.model_dir.mkdir(parents=True, exist_ok=True)
             reconstruction.write(result.model_dir)
         return result
+
+
+def unfolded(result: SfmResult, options: SfmOptions, database: Path, prepared, work: Path, pipeline) -> SfmResult:
+    """``result``, or when it is folded (:func:`fold_jumps`) the first of up to ``options.fold_retries`` mappings
+    that is not and registers at least 90 % of its frames; else the one with the fewest jumps, then the most frames
+    (``folds`` set when it is still folded). Each pass moves the mapper's seed on (its first pair and order of
+    registration decide whether wrong matches on repeated texture fold the model); in the second half of the passes
+    the loop-closure pairs of the frames the last model folded are deleted from the database first
+    (:func:`drop_loop_pairs`; features and the other matches are kept, a mapping pass is seconds), which unfolds the
+    model but can leave those frames unregistered."""
+    result.folds = fold_jumps(result.poses_c2w, result.registered, options.fold_step_deg)
+    best = candidate = result
+    for attempt in range(1, options.fold_retries + 1 if best.folds else 1):
+        if candidate.folds and attempt > options.fold_retries // 2:  # first new seeds alone, then pruning too
+            drop_loop_pairs(database, prepared.names, folded_frames(candidate), options.sequential_overlap)
+        pipeline.random_seed = options.seed + attempt
+        models = mapping_pass(database, prepared.image_dir, work / f"sparse_retry{attempt}", pipeline)
+        model = largest_model(models)
+        if model is None:
+            continue
+        if options.min_registered <= model.num_reg_images() < len(prepared.names):
+            model = register_remaining(model, database, prepared.image_dir, work / f"retry{attempt}", pipeline)
+        _quiet_colmap()
+        candidate = sfm_result(model, prepared.names, result.matching, {})
+        candidate.folds = fold_jumps(candidate.poses_c2w, candidate.registered, options.fold_step_deg)
+        if (len(candidate.folds), -int(candidate.registered.sum())) < (len(best.folds), -int(best.registered.sum())):
+            best = candidate  # the fewest jumps, then the most frames
+        best.mapping_attempts = attempt + 1
+        if not best.folds and best.registered.sum() >= 0.9 * result.registered.sum():
+            break  # unfolded, and nearly every frame the first model had
+    pipeline.random_seed = options.seed
+    return best
+
+
+def folded_frames(result: SfmResult) -> set[int]:
+    """Input indices of the registered frames the model folded: each fold jump turns the orientation over, so the
+    frames fall in two groups by the parity of the jumps before them; the smaller group is the folded one."""
+    groups: tuple[list[int], list[int]] = ([], [])
+    side = 0
+    for i in (int(k) for k in np.flatnonzero(result.registered)):
+        groups[side].append(i)
+        if i in result.folds:
+            side = 1 - side
+    return set(min(groups, key=len))
+
+
+def drop_loop_pairs(database: Path, names: Sequence[str], frames: set[int], overlap: int) -> int:
+    """Delete from the database the verified pairs of images more than ``overlap`` apart in the sequence (loop
+    closures, not sequential neighbours) that involve one of ``frames``: wrong matches on repeated texture seen from
+    the other side are such pairs, and the frames' sequential pairs keep them connected. Returns how many."""
+    import pycolmap
+
+    position = {name: i for i, name in enumerate(names)}
+    dropped = 0
+    with pycolmap.Database.open(database) as db:
+        where = {im.image_id: position.get(im.name, -1) for im in db.read_all_images()}
+        pair_ids, _ = db.read_two_view_geometries()
+        for pair_id in pair_ids:
+            a, b = divmod(int(pair_id), 2147483647)  # COLMAP's pair id: id1 * kMaxNumImages + id2
+            i, j = where.get(a, -1), where.get(b, -1)
+            if i < 0 or j < 0 or abs(i - j) <= overlap or not ({i, j} & frames):
+                continue
+            db.delete_two_view_geometry(a, b)
+            db.delete_inlier_matches(a, b)
+            dropped += 1
+    return dropped
 
 
 def mapping_options(options: SfmOptions, fixed: bool, max_error: float):

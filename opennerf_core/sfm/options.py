@@ -55,6 +55,13 @@ class SfmOptions:
     again from the partial model); 1 repeats a run exactly with ``seed``."""
     seed: int = 0
     """Random seed of COLMAP's RANSAC and mapper (repeatable runs)."""
+    fold_step_deg: float = 60.0
+    """Sequential matching (a video-like sequence): a model in which two consecutive registered frames differ by
+    more than this rotation is folded (a block of views registered through repeated texture seen from the other
+    side, ~180 degrees off); 0 turns the check off."""
+    fold_retries: int = 5
+    """A folded model is mapped again (features and matches kept) with the next seeds, up to this many times; the
+    first model without a fold is kept, else the one with the fewest jumps, with a warning."""
     extraction_chunk: int = 8
     """Images per feature-extraction call (the progress bar advances per chunk)."""
 
@@ -96,5 +103,8 @@ class SfmOptions:
             raise ValueError(f"min_registered must be at least 2, got {self.min_registered}")
         if self.matching not in ("auto", "sequential", "exhaustive"):
             raise ValueError(f"matching {self.matching!r}: expected auto, sequential or exhaustive")
+        if not (math.isfinite(self.fold_step_deg) and 0 <= self.fold_step_deg < 180) or self.fold_retries < 0:
+            raise ValueError(f"fold_step_deg must be in [0, 180) and fold_retries at least 0, got "
+                             f"{self.fold_step_deg} and {self.fold_retries}")
         if self.sequential_overlap < 1 or self.loop_detection_period < 1 or self.extraction_chunk < 1:
             raise ValueError("sequential_overlap, loop_detection_period and extraction_chunk must be at least 1")

@@ -108,7 +108,8 @@ def pose_frames_with_sfm(
     alignment = align_trajectory(poses[reg], reference[reg]) if has_reference and reg.sum() >= 3 else None
     posed = [dataclasses.replace(frames[i], pose_c2w=poses[i].copy(), K=result.K[i].copy())
              for i in np.flatnonzero(reg)]
-    return PosedFrames(frames=posed, dropped=result.dropped, warning=result.dropped_warning(), scale_source=source,
+    warning = "; ".join(w for w in (result.dropped_warning(), result.fold_warning()) if w)
+    return PosedFrames(frames=posed, dropped=result.dropped, warning=warning, scale_source=source,
                        scale=scale, scale_samples=samples, alignment=alignment, sfm=result)
 
 

@@ -60,8 +60,9 @@ class SfmOptions:
     more than this rotation is folded (a block of views registered through repeated texture seen from the other
     side, ~180 degrees off); 0 turns the check off."""
     fold_retries: int = 5
-    """A folded model is mapped again (features and matches kept) with the next seeds, up to this many times; the
-    first model without a fold is kept, else the one with the fewest jumps, with a warning."""
+    """A folded model is mapped again (features and matches kept) up to this many times, with the next seeds and,
+    in the second half of the passes, without the folded frames' loop-closure pairs; the first model without a fold
+    (and with 90 % of the frames) is kept, else the one with the fewest jumps, with a warning."""
     extraction_chunk: int = 8
     """Images per feature-extraction call (the progress bar advances per chunk)."""
 

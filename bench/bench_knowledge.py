@@ -34,7 +34,7 @@ from opennerf_core.imaging import resize_image  # noqa: E402
 from opennerf_core.knowledge import KeyframeKnowledge, prepare_keyframe  # noqa: E402
 from opennerf_core.metrics import segmentation_metrics  # noqa: E402
 from opennerf_core.query import choose_level  # noqa: E402
-from opennerf_core.scene.desk import DESK_OBJECTS  # noqa: E402
+from opennerf_core.scene.desk import SECOND_TABLE  # noqa: E402
 from opennerf_core.scenes import SceneConfig, generate_frames  # noqa: E402
 from ros2_opennerf.cli import CliError  # noqa: E402
 from ros2_opennerf.commands.replay import _backend_options  # noqa: E402
@@ -43,7 +43,6 @@ HOLDOUT_EVERY = 8
 KINDS = ("paraphrase", "label", "part")
 FRAMES = {"table": 72, "explore": 120}
 """what `opennerf make-scene --layout LAYOUT` writes"""
-SECOND_TABLE = set(DESK_OBJECTS) | {"desk"}
 
 
 def knowledge_relevancy(knowledge: KeyframeKnowledge, tables: dict[str, np.ndarray], background_center,

@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from opennerf_core.engine import Engine, EngineConfig  # noqa: E402
 from opennerf_core.evaluation import default_queries, evaluate  # noqa: E402
-from opennerf_core.scene.desk import DESK_OBJECTS  # noqa: E402
+from opennerf_core.scene.desk import SECOND_TABLE  # noqa: E402
 from opennerf_core.scenes import SceneConfig, generate_frames  # noqa: E402
 
 ABSENT = (
@@ -42,7 +42,6 @@ ABSENT = (
 )
 """20 everyday objects in neither generated scene (nor a name of one of their objects)."""
 
-SECOND_TABLE = set(DESK_OBJECTS) | {"desk"}
 HOLDOUT_EVERY = 8
 
 

@@ -47,6 +47,8 @@ the simulated backend never sees them."""
 
 DESK_OBJECTS = ("laptop", "potted plant", "teddy bear", "table lamp", "rubik's cube", "banana", "alarm clock")
 """The desk's objects, in the order of their ids."""
+SECOND_TABLE = frozenset(DESK_OBJECTS) | {"desk"}
+"""The explore layout's second table: the desk and the objects on it (benches score them apart from the first's)."""
 
 _SLOTS = {
     "laptop": (0.05, -0.12),

@@ -162,7 +162,8 @@ class FrameAssembler:
         """``poll(now_ns)`` decides images older than ``now_ns - max_wait_ns`` with the data it has."""
         unknown = set(expected_streams) - {"depth", *ANNOTATION_KINDS}
         if unknown:
-            raise ValueError(f"expected_streams: {sorted(unknown)} unknown; expected depth, objects or parts")
+            kinds = ", ".join(("depth", *ANNOTATION_KINDS))
+            raise ValueError(f"expected_streams: {sorted(unknown)} unknown; expected some of {kinds}")
         self.expected_streams = tuple(expected_streams)
         if pose_mode not in ("required", "optional", "none"):
             raise ValueError(f"pose_mode {pose_mode!r}: expected required, optional or none")

@@ -7,8 +7,9 @@ relative rotation error, scale error with depth) and on real images (nvblox's 5 
                               [--no-real] [--demo-bag] [--replay]
 
 ``--demo-bag``: the demo scene written by ``make-scene --no-poses`` (72 frames, no /tf, no pose topic) through
-``opennerf poses`` with and without its depth topic. ``--replay`` also replays it with ``--poses colmap`` and with
-its true poses (AUPRC of both; ~6 minutes each on 2 cores).
+``opennerf poses`` with and without its depth topic. ``--replay`` also replays it with its true poses and with
+``--poses colmap``, with and without pose refinement (AUPRC, held-out PSNR and the written trajectory's ATE of each;
+~7 minutes each on 2 cores).
 """
 
 from __future__ import annotations
@@ -137,17 +138,25 @@ def bench_demo_bag(workdir: Path, replay: bool) -> None:
         posed_bag = workdir / "demo.mcap"
         subprocess.run([sys.executable, "-m", "ros2_opennerf.cli", "make-scene", str(posed_bag), "--quiet"],
                        check=True, cwd=REPO, capture_output=True)
-        for label, source, extra in (("true poses", posed_bag, ()), ("--poses colmap", bag, ("--poses", "colmap"))):
-            out = workdir / f"replay_{label.replace(' ', '_').strip('-')}"
+        runs = (("true poses", posed_bag, ()),
+                ("--poses colmap --refine-poses off", bag, ("--poses", "colmap", "--refine-poses", "off")),
+                ("--poses colmap (poses refined)", bag, ("--poses", "colmap")))
+        for label, source, extra in runs:
+            out = workdir / f"replay_{len(label)}_{label.split()[0].strip('-')}"
             t0 = time.monotonic()
             proc = subprocess.run([sys.executable, "-m", "ros2_opennerf.cli", "replay", str(source), "--eval",
                                    "--out", str(out), "--quiet", *extra], capture_output=True, text=True, cwd=REPO)
             if proc.returncode != 0:
                 print(f"    {label}: failed: {proc.stderr.strip()[-300:]}")
                 continue
-            mean = json.loads((out / "metrics.json").read_text())["mean"]
+            metrics = json.loads((out / "metrics.json").read_text())
+            mean, views = metrics["mean"], metrics.get("views", {})
+            _, poses = read_tum(out / "trajectory.tum")
+            a, extent, _ = _ate_row(poses, truth) if len(poses) == len(truth) else (None, 1.0, None)
+            ate = f", trajectory ATE {100 * a.ate_rmse / extent:.2f}%" if a is not None else ""
             print(f"    {label}: mean object AUPRC {100 * mean.get('auprc', float('nan')):.1f}, FPR95 "
-                  f"{100 * mean.get('fpr95', float('nan')):.1f} ({time.monotonic() - t0:.0f} s)")
+                  f"{100 * mean.get('fpr95', float('nan')):.1f}, held-out PSNR {views.get('psnr', float('nan')):.2f}"
+                  f"{ate} ({time.monotonic() - t0:.0f} s)")
 
 
 def main() -> int:

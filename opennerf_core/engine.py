@@ -259,11 +259,12 @@ class Engine:
             Ks = np.stack([np.asarray(kf.frame.K, np.float64) for kf in todo])
             poses = np.stack([np.asarray(kf.frame.pose_c2w, np.float64) for kf in todo])
             indices = [kf.frame.index for kf in todo]
-        from opennerf_core.sfm import sparse_depth_maps, triangulate_with_poses, with_stereo_depth
+        from opennerf_core.sfm import SfmOptions, sparse_depth_maps, triangulate_with_poses, with_stereo_depth
         from opennerf_core.sfm.errors import SfmError
 
         try:
-            tri = triangulate_with_poses(images, Ks, poses, progress=progress)
+            tri = triangulate_with_poses(images, Ks, poses, SfmOptions(sfm_min_size=self.config.triangulate_min_size),
+                                         progress=progress)
         except SfmError as exc:
             log.warning("triangulation of %d keyframes without depth failed: %s", len(todo), exc)
             with self.locked():
@@ -349,6 +350,8 @@ class Engine:
         finally:
             if bar is not None:
                 bar.close()
+            with self.locked():  # learnt pose corrections (TrainerConfig.refine_poses) become the keyframes' poses
+                self.trainer.bake_poses()
         return losses
 
     # --- text (opennerf_core.text_embeddings) ---

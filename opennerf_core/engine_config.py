@@ -51,6 +51,9 @@ class EngineConfig:
     triangulate: bool = True
     """Keyframes without sensor depth get sparse geometry from feature matches triangulated with their known poses
     (pycolmap): density seeds, DS-NeRF depth targets weighted by reprojection error, and map blocks around them."""
+    triangulate_min_size: int = 0
+    """``SfmOptions.sfm_min_size`` of that triangulation: keyframes smaller than this are matched upsampled (0: at
+    their own size, the default the figures without depth were measured with)."""
     stereo_depth: bool = True
     """Keyframes without sensor depth also get dense depth targets where two stereo partners agree (OpenCV's
     rectification and semi-global matching with their known poses; ``sfm/stereo.py``), between the triangulated

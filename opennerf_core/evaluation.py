@@ -4,6 +4,7 @@ heat maps and overlays a person looks at."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,7 +15,9 @@ from opennerf_core.engine import Engine, QueryResult, resize_frame
 from opennerf_core.image_quality import mean_view_quality, view_quality
 from opennerf_core.metrics import mean_metrics, segmentation_metrics
 from opennerf_core.outputs import heatmap, overlay, safe_name, write_ply, write_png
+from opennerf_core.pose_refinement import align_view
 from opennerf_core.query import decomposition_threshold
+from opennerf_core.training import sampling_for
 from opennerf_core.types import Frame, SceneLabels
 
 
@@ -111,6 +114,18 @@ def view_record(frame: Frame) -> dict:
 def held_out_views(engine: Engine, frames: list[Frame]) -> list[dict]:
     """The views :func:`evaluate` renders for ``frames`` (downscaled as training is), as :func:`view_record` dicts."""
     return [view_record(resize_frame(f, engine.config.train_max_width)) for f in frames]
+
+
+def aligned_frame(engine: Engine, frame: Frame) -> tuple[Frame, dict[str, float]]:
+    """``frame`` with its pose refined against the engine's field from its own colour and depth (:func:`align_view`:
+    for views whose poses were estimated, see :mod:`opennerf_core.pose_refinement`), and how far it moved."""
+    model = engine.ensure_field()
+    small = resize_frame(frame, engine.config.train_max_width)  # the field's resolution (a pose has none)
+    with engine.locked():
+        c2w, info = align_view(model, sampling_for(model, engine.config.trainer), small.K, small.pose_c2w,
+                               small.rgb, small.depth, engine.config.trainer.pose, engine.device,
+                               seed=int(frame.index))
+    return dataclasses.replace(frame, pose_c2w=c2w), info
 
 
 def render_relevancy(

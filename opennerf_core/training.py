@@ -16,6 +16,7 @@ from opennerf_core.field import EmbeddingField
 from opennerf_core.geometry import pixel_rays
 from opennerf_core.knowledge import KeyframeKnowledge, KnowledgeBase
 from opennerf_core.optim import LazyGridAdam
+from opennerf_core.pose_refinement import PoseAdam, PoseRefinementConfig, corrected
 from opennerf_core.rendering import SamplingConfig, distortion_loss, free_space_loss, render_rays
 from opennerf_core.types import Frame
 
@@ -84,6 +85,13 @@ class TrainerConfig:
     sampling_without_depth: SamplingConfig = field(default_factory=SamplingConfig)
     """Where samples go on a field built without sensor depth (``FieldConfig.without_depth``): stratified over the
     occupied blocks only, and proposals from the field's own density on rays without a triangulated target."""
+
+    refine_poses: bool = False
+    """Learn a pose correction per keyframe with the field (:mod:`opennerf_core.pose_refinement`; nerfstudio's
+    SO3xR3 camera optimiser): on for poses from structure from motion (``replay --poses colmap``), off for poses
+    from TF or a pose topic, which the robot's localisation already made consistent."""
+    pose: PoseRefinementConfig = field(default_factory=PoseRefinementConfig)
+    """Learning rates and start of the keyframes' pose corrections, and the held-out views' alignment."""
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.huber_delta) and self.huber_delta > 0):
@@ -159,6 +167,8 @@ class RayStore:
             # Where the target is a dense surface measurement (sensor or stereo), not a triangulated point.
             "depth_dense": np.isfinite(np.asarray(f.depth, np.float32)) if f.depth is not None
             else np.zeros(f.rgb.shape[:2], bool),
+            # The pose correction and its Adam state (pose_refinement.PoseAdam), zero until training moves it.
+            "pose": np.zeros((4, 6), np.float32),
         }
         for level, rows in kn.rows.items():
             out[f"rows_{level}"] = rows
@@ -309,6 +319,7 @@ class Trainer:
             eps=1e-15,
         )
         self.sampling = sampling_for(model, config)
+        self.pose_optimizer = PoseAdam(config.pose) if config.refine_poses else None
         self._initialised = False
         self._weights_key: tuple | None = None
         self._sparse_key: tuple | None = None
@@ -435,6 +446,26 @@ class Trainer:
         self.last_losses = losses
         return losses
 
+    @torch.no_grad()
+    def bake_poses(self) -> int:
+        """Fold the keyframes' learnt pose corrections into their poses (the store's ``c2w`` and each keyframe's
+        ``frame.pose_c2w``) and zero them (the moments stay). Returns how many keyframes moved."""
+        if self.pose_optimizer is None or len(self.store) == 0:
+            return 0
+        data = self.store.stacked()
+        delta = data["pose"][:, 0]
+        moved = torch.nonzero(delta.abs().sum(dim=1) > 0, as_tuple=True)[0].tolist()
+        if not moved:
+            return 0
+        new = corrected(data["c2w"][moved].double(), delta[moved].double())
+        for j, i in enumerate(moved):
+            data["c2w"][i] = new[j].to(data["c2w"].dtype)
+            kf = self.store.keyframes[i]
+            self.store.keyframes[i] = Keyframe(replace(kf.frame, pose_c2w=new[j].cpu().numpy()), kf.knowledge)
+        delta[moved] = 0.0
+        self._weights_key = None
+        return len(moved)
+
     def _step(self, data: dict[str, Tensor]) -> dict[str, float]:
         cfg = self.config
         n_frames, H, W = data["rgb"].shape[:3]
@@ -454,7 +485,13 @@ class Trainer:
             pick = sparse[torch.randint(0, sparse.shape[0], (k,), generator=g)].to(dev)
             f, v, u = f.clone(), v.clone(), u.clone()
             f[:k], v[:k], u[:k] = pick[:, 0], pick[:, 1], pick[:, 2]
-        origins, dirs, cos = pixel_rays(data["K"][f], data["c2w"][f], u, v)
+        c2w = data["c2w"][f]
+        delta = None
+        if (self.pose_optimizer is not None and self.step_count >= cfg.pose.start_step
+                and (self.step_count - cfg.pose.start_step) % max(1, cfg.pose.every) == 0):
+            delta = data["pose"][:, 0].detach().clone().requires_grad_(True)  # [N, 6]
+            c2w = corrected(c2w, delta[f])
+        origins, dirs, cos = pixel_rays(data["K"][f], c2w, u, v)
         surface_t = surface_distance(data["depth"][f, v, u], cos)
         has_depth = torch.isfinite(surface_t)
         out = render_rays(
@@ -497,6 +534,8 @@ class Trainer:
         loss.backward()
         self.optimizer.step()
         self.grid_optimizer.step()
+        if delta is not None and delta.grad is not None:
+            self.pose_optimizer.step(data["pose"], delta.grad)
         with torch.no_grad():
             result["psnr"] = float(-10.0 * torch.log10(loss_rgb.detach().clamp_min(1e-10)))
         result["loss"] = float(loss.detach())

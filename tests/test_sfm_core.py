@@ -11,6 +11,7 @@ from PIL import Image
 from scipy.spatial.transform import Rotation
 
 from opennerf_core.sfm import (
+    SfmOptions,
     TriangulatedPoints,
     align_trajectory,
     level_rotation,
@@ -257,11 +258,33 @@ def test_image_folder_sorted_with_depth_and_3dmatch_layout(tmp_path):
 
 
 def test_min_triangulation_angle_reaches_colmap_and_is_validated():
-    from opennerf_core.sfm.options import SfmOptions
-
     pipeline = SfmOptions(min_triangulation_angle_deg=4.0).colmap_pipeline(2.0)
     assert pipeline.triangulation.min_angle == 4.0 and pipeline.mapper.filter_min_tri_angle == 4.0
     assert SfmOptions().colmap_pipeline(2.0).triangulation.min_angle == 1.5  # COLMAP's default
     for bad in (0.0, float("nan"), 90.0):
         with pytest.raises(ValueError, match="min_triangulation_angle_deg"):
             SfmOptions(min_triangulation_angle_deg=bad).validate()
+
+
+@pytest.mark.parametrize(("size", "options", "factor"), [
+    (200, {}, 2), (150, {}, 3), (120, {}, 4), (90, {}, 4), (400, {}, 1), (1024, {}, 1), (200, {"sfm_min_size": 0}, 1),
+    (200, {"sfm_min_size": 640}, 4), (300, {"sfm_max_size": 512}, 1)])
+def test_small_images_are_upsampled_by_an_integer_factor(size, options, factor):
+    assert SfmOptions(**options).upscale_factor(size) == factor
+
+
+def test_prepared_images_are_upsampled_and_say_by_how_much(tmp_path):
+    from PIL import Image
+
+    from opennerf_core.sfm.features import prepare_images
+
+    rgb = (np.random.default_rng(0).random((150, 200, 3)) * 255).astype(np.uint8)
+    path = tmp_path / "photo.jpg"
+    Image.fromarray(rgb).save(path, quality=95)
+    prepared = prepare_images([rgb, path], tmp_path / "work")
+    assert prepared.scale == 2 and prepared.sizes == [(400, 300), (400, 300)]
+    assert [Image.open(prepared.image_dir / n).size for n in prepared.names] == [(400, 300), (400, 300)]
+    big = prepare_images([np.zeros((480, 640, 3), np.uint8)], tmp_path / "big")
+    assert big.scale == 1 and big.sizes == [(640, 480)]
+    with pytest.raises(ValueError, match="sfm_min_size"):
+        SfmOptions(sfm_min_size=-1).validate()

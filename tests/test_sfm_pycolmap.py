@@ -54,6 +54,32 @@ def test_generated_sequence_registers_every_frame_with_small_ate(frames, tmp_pat
     assert set(result.timings) == {"extraction", "matching", "mapping"}
 
 
+def test_small_images_are_upsampled_for_sift_and_the_model_is_in_their_pixels(frames, tmp_path):
+    images = [f.rgb for f in frames]
+    native = run_sfm(images, frames[0].K, SfmOptions(num_threads=1, sfm_min_size=0), workdir=tmp_path / "native",
+                     progress=False)
+    result = run_sfm(images, frames[0].K, SfmOptions(num_threads=1), workdir=tmp_path / "up", progress=False,
+                     model_dir=tmp_path / "model")
+    assert Image.open(tmp_path / "up" / "images" / result.names[0]).size == (400, 300)  # what SIFT saw: 2x
+    assert result.registered.all(), result.dropped_warning()
+    assert len(result.points) > 1.5 * len(native.points)  # finer keypoints: more of them
+    truth = _true_poses(frames)
+    assert align_trajectory(result.poses_c2w, truth).ate_rmse <= align_trajectory(native.poses_c2w, truth).ate_rmse
+    # Everything that leaves run_sfm is in the input images' pixels: K, keypoints, errors, the written model.
+    np.testing.assert_allclose(result.K, np.broadcast_to(frames[0].K, result.K.shape))
+    uv = np.concatenate([obs[0] for obs in result.points.observations])
+    assert uv.min() >= -0.5 and uv[:, 0].max() < 199.5 and uv[:, 1].max() < 149.5
+    assert result.points.errors.mean() < 1.0
+    for image in registered_images(read_model(tmp_path / "model")).values():
+        assert image.size == (200, 150)
+        np.testing.assert_allclose(image.K, frames[0].K, atol=1e-9)
+    w2c = np.linalg.inv(result.poses_c2w[3])  # a point reprojects onto its keypoint at the input resolution
+    keypoints, index = result.points.observations[3]
+    cam = result.points.points[index] @ w2c[:3, :3].T + w2c[:3, 3]
+    projected = cam @ frames[3].K.T
+    assert np.median(np.linalg.norm(projected[:, :2] / projected[:, 2:] - keypoints, axis=1)) < 0.5
+
+
 def test_a_second_mapping_pass_registers_the_images_the_first_left_out(frames, tmp_path):
     # With every core the mapper's order varies and an image can stay out (frame 0 once did); run_sfm then maps
     # again from the partial model. Here the first pass is made to leave frame 0 out.

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from opennerf_core.geometry import scale_intrinsics
 from opennerf_core.sfm.conventions import K_to_colmap_params
 from opennerf_core.sfm.errors import SfmError
 from opennerf_core.sfm.options import SfmOptions
@@ -32,7 +33,10 @@ class PreparedImages:
     image_dir: Path
     names: list[str]
     sizes: list[tuple[int, int]]
-    """(width, height) per image."""
+    """(width, height) per image, as written for COLMAP (upsampled by ``scale``)."""
+    scale: int = 1
+    """Factor the images were upsampled by (:meth:`SfmOptions.upscale_factor`); :func:`to_input_pixels` takes a
+    model back to the input images' pixels."""
     timings: dict[str, float] = field(default_factory=dict)
     """stage -> seconds (extraction, matching)."""
 
@@ -53,35 +57,63 @@ def _image_size(image: ImageInput) -> tuple[int, int]:
         return im.size
 
 
-def prepare_images(images: Sequence[ImageInput], workdir: Path, names: Sequence[str] | None = None) -> PreparedImages:
-    """Write (arrays) or link (paths) every image into ``workdir/images``; names are unique, in input order."""
+def prepare_images(images: Sequence[ImageInput], workdir: Path, names: Sequence[str] | None = None,
+                   options: SfmOptions | None = None) -> PreparedImages:
+    """Write (arrays) or link (paths) every image into ``workdir/images``; names are unique, in input order. Small
+    images are written upsampled (``options.upscale_factor`` of the largest one, bicubic; paths are then read and
+    written too, a JPEG at quality 98)."""
+    import cv2
     from PIL import Image
 
     if len(images) == 0:
         raise SfmError("no images given")
     image_dir = workdir / "images"
     image_dir.mkdir(parents=True, exist_ok=True)
+    given = [_image_size(image) for image in images]
+    scale = (options or SfmOptions()).upscale_factor(max(max(s) for s in given))
     out_names, sizes = [], []
     for i, image in enumerate(images):
         if isinstance(image, np.ndarray):
             if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
                 raise SfmError(f"image {i}: expected [H, W, 3] uint8 RGB, got {image.shape} {image.dtype}")
             name = names[i] if names else f"frame_{i:06d}.png"
-            Image.fromarray(image).save(image_dir / name)
         else:
             src = Path(image).resolve()
             if not src.is_file():
                 raise SfmError(f"image {i}: {image} is not a file")
             name = names[i] if names else f"{i:06d}_{src.name}"
-            link = image_dir / name
-            if link.is_symlink() or link.exists():
-                link.unlink()
-            link.symlink_to(src)
+        target = image_dir / name
+        if target.is_symlink() or target.exists():
+            target.unlink()
+        if scale > 1 or isinstance(image, np.ndarray):
+            rgb = image if isinstance(image, np.ndarray) else np.asarray(Image.open(src).convert("RGB"))
+            if scale > 1:
+                rgb = cv2.resize(rgb, (rgb.shape[1] * scale, rgb.shape[0] * scale), interpolation=cv2.INTER_CUBIC)
+            Image.fromarray(rgb).save(target, **({"quality": 98} if target.suffix.lower() in (".jpg", ".jpeg")
+                                                 else {}))
+        else:
+            target.symlink_to(src)
         out_names.append(name)
-        sizes.append(_image_size(image))
+        sizes.append((given[i][0] * scale, given[i][1] * scale))
     if len(set(out_names)) != len(out_names):
         raise SfmError("image names must be unique")
-    return PreparedImages(image_dir=image_dir, names=out_names, sizes=sizes)
+    return PreparedImages(image_dir=image_dir, names=out_names, sizes=sizes, scale=scale)
+
+
+def to_input_pixels(reconstruction, scale: int) -> None:
+    """A model of images upsampled by ``scale`` -> the same model in the input images' pixels (cameras rescaled,
+    keypoints divided; COLMAP's pixel coordinates start at the image corner, so this is a plain division), in
+    place; the points' reprojection errors are recomputed."""
+    if scale == 1:
+        return
+    for camera_id in list(reconstruction.cameras):
+        camera = reconstruction.cameras[camera_id]
+        camera.rescale(camera.width // scale, camera.height // scale)
+        reconstruction.cameras[camera_id] = camera
+    for image in reconstruction.images.values():
+        for point in image.points2D:
+            point.xy = point.xy / scale
+    reconstruction.update_point_3d_errors()
 
 
 def extract_features(
@@ -100,6 +132,8 @@ def extract_features(
     _quiet_colmap()
     n = len(prepared.names)
     Ks = _per_image_K(cameras, n)
+    if Ks is not None:
+        Ks = [scale_intrinsics(K, prepared.scale, prepared.scale) for K in Ks]  # the images COLMAP reads
     sizes_differ = len(set(prepared.sizes)) > 1  # images of different sizes never share a camera
     shared = Ks is None or (not sizes_differ and all(np.allclose(K, Ks[0]) for K in Ks))
     if Ks is None and sizes_differ:
@@ -110,6 +144,9 @@ def extract_features(
     extraction.max_image_size = options.sfm_max_size
     extraction.num_threads = options.num_threads
     extraction.sift.max_num_features = options.max_num_features
+    extraction.sift.peak_threshold = options.sift_peak_threshold
+    extraction.sift.first_octave = options.sift_first_octave
+    extraction.sift.domain_size_pooling = options.sift_dsp
     t0 = time.monotonic()
     bar = tqdm(total=n, desc="SfM 1/3 features (SIFT)", unit="image", disable=not progress, dynamic_ncols=True)
     camera_id = -1
@@ -199,9 +236,12 @@ def match_features(prepared: PreparedImages, database_path: Path, options: SfmOp
     return method
 
 
-def build_vocab_tree(database_path: Path, workdir: Path, max_descriptors: int = 200_000) -> Path:
+def build_vocab_tree(database_path: Path, workdir: Path, max_descriptors: int = 50_000) -> Path:
     """A vocabulary tree trained on this database's own SIFT descriptors (COLMAP's vocab_tree_builder), for loop
-    detection when no pre-trained tree is given (none can be downloaded here)."""
+    detection when no pre-trained tree is given (none can be downloaded here). Its k-means is the cost: at most
+    ``max_descriptors`` descriptors (a random sample), ~50 per visual word up to 1024 words, 10 iterations. Loop
+    detection only has to rank a sequence's own images (measured: 97k descriptors into 1939 words, 20 iterations,
+    took a minute on 2 cores for 72 images)."""
     import pycolmap
 
     with pycolmap.Database.open(database_path) as db:
@@ -211,8 +251,8 @@ def build_vocab_tree(database_path: Path, workdir: Path, max_descriptors: int = 
         data = data[np.random.default_rng(0).choice(len(data), max_descriptors, replace=False)]
     index = pycolmap.VisualIndex.create(128, 64)  # SIFT descriptors [128], Hamming embedding [64]
     build = pycolmap.VisualIndex.BuildOptions()
-    build.num_visual_words = int(min(4096, max(256, len(data) // 50)))
-    build.num_iterations = 20
+    build.num_visual_words = int(min(1024, max(256, len(data) // 50)))
+    build.num_iterations = 10
     with _stdout_to_devnull():  # faiss's k-means prints sample-size warnings on the C stdout
         index.build(build, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT,
                                                             data.astype(np.float32)))

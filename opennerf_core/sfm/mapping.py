@@ -12,7 +12,14 @@ import numpy as np
 
 from opennerf_core.sfm.conventions import cam_from_world_to_c2w, colmap_camera_to_K
 from opennerf_core.sfm.errors import SfmError, TooFewRegisteredError
-from opennerf_core.sfm.features import ImageInput, _quiet_colmap, extract_features, match_features, prepare_images
+from opennerf_core.sfm.features import (
+    ImageInput,
+    _quiet_colmap,
+    extract_features,
+    match_features,
+    prepare_images,
+    to_input_pixels,
+)
 from opennerf_core.sfm.options import SfmOptions
 from opennerf_core.sfm.points import TriangulatedPoints, points_of_reconstruction
 
@@ -110,7 +117,7 @@ def run_sfm(
         database = work / "database.db"
         if database.exists():
             database.unlink()  # features of another run must not mix in
-        prepared = prepare_images(images, work, names)
+        prepared = prepare_images(images, work, names, options)
         n = len(prepared.names)
         if n < options.min_registered:
             raise TooFewRegisteredError(f"{n} images given; structure from motion needs at least "
@@ -140,6 +147,10 @@ def run_sfm(
             result = unfolded(result, options, database, prepared, work, pipeline)
         result.timings = {**prepared.timings, "mapping": time.monotonic() - t0}
         reconstruction = result.reconstruction
+        if prepared.scale > 1:  # mapped on upsampled images: back to the input's pixels
+            to_input_pixels(reconstruction, prepared.scale)
+            again = sfm_result(reconstruction, prepared.names, matching, {})
+            result.K, result.points = again.K, again.points
         if int(result.registered.sum()) < options.min_registered:
             raise TooFewRegisteredError(
                 f"only {int(result.registered.sum())} of {n} images registered; structure from motion needs at "

@@ -13,8 +13,20 @@ class SfmOptions:
     sfm_max_size: int = 1024
     """Images are downscaled so that their longer side is at most this many pixels for feature extraction
     (COLMAP scales the keypoints back, so cameras and points stay in full-resolution pixels)."""
+    sfm_min_size: int = 400
+    """Images whose longer side is smaller are upsampled (bicubic, by the smallest integer factor that reaches it, at
+    most 4 and never past ``sfm_max_size``) for features, matching and mapping, and the model is scaled back to the
+    images' own pixels. SIFT finds few and coarse keypoints on small images: on the 200x150 demo, 2x gave 3x the
+    points and half the pose error (ATE 0.71 -> 0.28 % of the extent, rotation 1.1 -> 0.5 degrees). 0 turns it off."""
     max_num_features: int = 8192
     """SIFT features kept per image."""
+    sift_peak_threshold: float = 0.02 / 3
+    """SIFT's contrast threshold on difference-of-Gaussian peaks (COLMAP's default 0.02 / octave resolution); lower
+    keeps more, weaker features."""
+    sift_first_octave: int = -1
+    """SIFT's first octave (-1, COLMAP's default: the image upsampled twice; -2: four times, for small images)."""
+    sift_dsp: bool = False
+    """Domain-size pooling (DSP-SIFT, COLMAP's ``domain_size_pooling``): descriptors pooled over scales."""
     matching: str = "auto"
     """"sequential" (video-like sequences: each image with its next ones, plus loop detection), "exhaustive" (every
     pair) or "auto": exhaustive up to ``exhaustive_max_images`` images, sequential above."""
@@ -66,6 +78,13 @@ class SfmOptions:
     extraction_chunk: int = 8
     """Images per feature-extraction call (the progress bar advances per chunk)."""
 
+    def upscale_factor(self, max_side: int) -> int:
+        """The integer factor images whose longer side is ``max_side`` pixels are upsampled by (see
+        :attr:`sfm_min_size`); 1 for images large enough."""
+        if self.sfm_min_size <= 0 or max_side <= 0 or max_side >= self.sfm_min_size:
+            return 1
+        return int(max(1, min(4, math.ceil(self.sfm_min_size / max_side), self.sfm_max_size // max_side)))
+
     def error_threshold_px(self, max_side: int) -> float:
         """:attr:`max_error_px`, or its automatic value for images whose longer side is ``max_side`` pixels."""
         if self.max_error_px > 0:
@@ -89,6 +108,8 @@ class SfmOptions:
 
     def validate(self) -> None:
         """Raise ValueError naming the first field out of range."""
+        if self.sfm_min_size < 0:
+            raise ValueError(f"sfm_min_size must be 0 (off) or a size in pixels, got {self.sfm_min_size}")
         if self.sfm_max_size < 64:
             raise ValueError(f"sfm_max_size must be at least 64 pixels, got {self.sfm_max_size}")
         if self.max_num_features < 64:

@@ -15,7 +15,14 @@ import numpy as np
 
 from opennerf_core.sfm.conventions import c2w_to_cam_from_world
 from opennerf_core.sfm.errors import SfmError
-from opennerf_core.sfm.features import ImageInput, _quiet_colmap, extract_features, match_features, prepare_images
+from opennerf_core.sfm.features import (
+    ImageInput,
+    _quiet_colmap,
+    extract_features,
+    match_features,
+    prepare_images,
+    to_input_pixels,
+)
 from opennerf_core.sfm.options import SfmOptions
 from opennerf_core.sfm.points import TriangulatedPoints, points_of_reconstruction
 from opennerf_core.transforms import is_rigid
@@ -40,7 +47,9 @@ def triangulate_with_poses(
     """
     import pycolmap
 
-    options = options or SfmOptions()
+    # Small keyframes are not upsampled here by default (SfmOptions.sfm_min_size): the figures of fields without
+    # depth were measured with native-size features, and upsampling costs ~10x the matching time.
+    options = options or SfmOptions(sfm_min_size=0)
     options.validate()
     _quiet_colmap()
     poses = np.asarray(poses_c2w, dtype=np.float64)
@@ -58,7 +67,7 @@ def triangulate_with_poses(
         database = work / "database.db"
         if database.exists():
             database.unlink()
-        prepared = prepare_images(images, work)
+        prepared = prepare_images(images, work, options=options)
         extract_features(prepared, database, K_per_image, options, progress)
         match_features(prepared, database, options, work, progress)
 
@@ -82,6 +91,7 @@ def triangulate_with_poses(
             refine_intrinsics=False,
         )
         _quiet_colmap()
+        to_input_pixels(reconstruction, prepared.scale)
         points = points_of_reconstruction(reconstruction, prepared.names)
         prepared.timings["triangulation"] = time.monotonic() - t0
         return points

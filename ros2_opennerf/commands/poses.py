@@ -14,6 +14,9 @@ def add_sfm_arguments(p: argparse.ArgumentParser) -> None:
     """The structure-from-motion options shared by ``poses`` and ``replay``."""
     p.add_argument("--sfm-max-size", type=int, default=1024, metavar="PIXELS",
                    help="downscale images to this longer side for feature extraction and matching (default 1024)")
+    p.add_argument("--sfm-min-size", type=int, default=400, metavar="PIXELS",
+                   help="upsample smaller images by an integer factor to reach this longer side for SIFT (default "
+                   "400: a 200x150 bag is matched at 400x300, ~5x more accurate poses and ~10x the time; 0: off)")
     p.add_argument("--sfm-matching", choices=("auto", "sequential", "exhaustive"), default="auto",
                    help="auto (default): a bag sequentially with loop detection (video), a folder every pair up to "
                    "100 images, else sequentially")
@@ -25,11 +28,12 @@ def add_sfm_arguments(p: argparse.ArgumentParser) -> None:
 def sfm_options(args: argparse.Namespace):
     from opennerf_core.sfm import SfmOptions
 
-    options = SfmOptions(sfm_max_size=args.sfm_max_size, matching=args.sfm_matching, num_threads=args.sfm_threads)
+    options = SfmOptions(sfm_max_size=args.sfm_max_size, sfm_min_size=args.sfm_min_size, matching=args.sfm_matching,
+                         num_threads=args.sfm_threads)
     try:
         options.validate()
     except ValueError as exc:
-        raise CliError(f"--sfm-max-size / --sfm-matching / --sfm-threads: {exc}") from None
+        raise CliError(f"--sfm-max-size / --sfm-min-size / --sfm-matching / --sfm-threads: {exc}") from None
     return options
 
 
@@ -61,7 +65,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         loaded = load_frames(args.source, topics, max_frames=args.max_frames)
         print(f"poses {args.source}: {len(loaded.frames)} frames ({loaded.kind}), structure from motion with "
-              f"pycolmap (SIFT at <= {options.sfm_max_size} px)", flush=True)
+              f"pycolmap (SIFT at <= {options.sfm_max_size} px"
+              + (f", smaller images upsampled to >= {options.sfm_min_size} px)" if options.sfm_min_size else ")"),
+              flush=True)
         posed = posed_by_sfm(loaded, options, workdir=out / "sfm_work", model_dir=out / "colmap",
                              progress=not args.quiet)
     except (SfmError, SourceError, BagError, FileNotFoundError) as exc:

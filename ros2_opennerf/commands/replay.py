@@ -62,6 +62,36 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def _refined_poses(engine, train_frames: list, held_out: list, out: Path, progress: bool) -> list:
+    """Align the held-out views to the field (:func:`opennerf_core.evaluation.aligned_frame`), rewrite
+    OUT/trajectory.tum with the poses as refined, print how far they moved; returns the aligned held-out frames."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from opennerf_core.evaluation import aligned_frame
+    from ros2_opennerf.commands.replay_sources import write_trajectory
+
+    iterator = held_out
+    if progress:
+        from tqdm.auto import tqdm
+
+        iterator = tqdm(held_out, desc="aligning held-out views", unit="view", dynamic_ncols=True)
+    aligned = [aligned_frame(engine, f)[0] for f in iterator]
+    learnt = {kf.frame.index: kf.frame for kf in engine.store.keyframes}
+    refined = [learnt.get(f.index, f) for f in train_frames]
+    for label, before, after in (("training frames", train_frames, refined), ("held-out views", held_out, aligned)):
+        if not before:
+            continue
+        a = np.stack([f.pose_c2w for f in before])
+        b = np.stack([f.pose_c2w for f in after])
+        rot = np.degrees(Rotation.from_matrix(np.swapaxes(a[:, :3, :3], 1, 2) @ b[:, :3, :3]).magnitude())
+        move = np.linalg.norm(a[:, :3, 3] - b[:, :3, 3], axis=1)
+        print(f"pose refinement, {label}: moved by {rot.mean():.2f} deg (max {rot.max():.2f}) and "
+              f"{move.mean():.4f} (max {move.max():.4f}) on average", flush=True)
+    write_trajectory(out, refined + aligned)
+    return aligned
+
+
 def run(args: argparse.Namespace) -> int:
     # Heavy imports only now: `opennerf --help` stays fast.
     from opennerf_core.answers import answer_json
@@ -79,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
     from opennerf_core.knowledge import KnowledgeConfig
     from opennerf_core.outputs import write_json
     from ros2_opennerf.bags import BagError
-    from ros2_opennerf.commands.replay_sources import replay_source, write_trajectory
+    from ros2_opennerf.commands.replay_sources import refine_poses, replay_source, write_trajectory
     from ros2_opennerf.frames import TopicConfig
     from ros2_opennerf.reporting import print_metrics_table
 
@@ -129,6 +159,10 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         source, frames_in = replay_source(args, topics, out)  # a bag streams; folders and SfM give a list
+        config.trainer.refine_poses = refine_poses(args, source)
+        if config.trainer.refine_poses:
+            print("poses refined with the field (training frames) and aligned to it (held-out views); "
+                  "--refine-poses off to keep them as given", flush=True)
         engine = Engine(config)
         train_frames, held_out = [], []
         t0 = time.monotonic()
@@ -191,6 +225,8 @@ def run(args: argparse.Namespace) -> int:
     if not queries:
         raise CliError("no queries: pass --query TEXT (the bag has no labels to default to)")
 
+    if config.trainer.refine_poses:  # estimated poses: the training frames' as learnt, the held-out views' aligned
+        held_out = _refined_poses(engine, train_frames, held_out, out, progress=not args.quiet)
     engine.finish_cloud()
     out.mkdir(parents=True, exist_ok=True)
     engine.extra_views = held_out_views(engine, held_out)  # `opennerf query` renders the same views from it

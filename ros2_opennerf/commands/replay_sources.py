@@ -19,6 +19,22 @@ def add_pose_arguments(p: argparse.ArgumentParser) -> None:
                    "(transforms.json, COLMAP model, pose files); 'colmap' runs structure from motion first (a bag's "
                    "pose topics and TF are then ignored), 'colmap:DIR' reuses a model (e.g. from `opennerf poses`)")
     add_sfm_arguments(p)
+    p.add_argument("--refine-poses", choices=("auto", "on", "off"), default="auto",
+                   help="learn a pose correction per training frame with the field and align each held-out view's "
+                   "pose to the field before scoring it; auto (default): on where the poses come from structure "
+                   "from motion (--poses colmap, colmap:DIR, a COLMAP model, transforms.json), off for a bag's pose "
+                   "topic or TF")
+
+
+ESTIMATED_POSES = ("the COLMAP model", "transforms.json")
+"""``FolderFrames.poses_from`` of sources whose poses some structure from motion estimated."""
+
+
+def refine_poses(args: argparse.Namespace, source) -> bool:
+    """Whether replay refines poses (``--refine-poses``; auto: where they come from structure from motion)."""
+    if args.refine_poses != "auto":
+        return args.refine_poses == "on"
+    return bool(getattr(source, "estimated_poses", False))
 
 
 @dataclass
@@ -29,6 +45,8 @@ class _FolderSource:
     stats: object = None
     warnings: list[str] = field(default_factory=list)
     topics: object = None
+    estimated_poses: bool = False
+    """Poses from structure from motion (see :func:`refine_poses`)."""
 
     def __post_init__(self) -> None:
         from ros2_opennerf.frames import FrameStats
@@ -82,6 +100,7 @@ def replay_source(args: argparse.Namespace, topics, out: Path) -> tuple[object, 
     except (SfmError, SourceError, BagError, FileNotFoundError) as exc:
         raise CliError(_named(path, exc)) from None
     source = loaded.bag_source if loaded.bag_source is not None else _FolderSource(labels=loaded.labels)
+    source.estimated_poses = poses != "" or loaded.poses_from in ESTIMATED_POSES
     return source, frames
 
 

@@ -139,8 +139,8 @@ def bench_demo_bag(workdir: Path, replay: bool) -> None:
         subprocess.run([sys.executable, "-m", "ros2_opennerf.cli", "make-scene", str(posed_bag), "--quiet"],
                        check=True, cwd=REPO, capture_output=True)
         runs = (("true poses", posed_bag, ()),
-                ("--poses colmap --refine-poses off", bag, ("--poses", "colmap", "--refine-poses", "off")),
-                ("--poses colmap (poses refined)", bag, ("--poses", "colmap")))
+                ("--poses colmap", bag, ("--poses", "colmap")),
+                ("--poses colmap --refine-poses on", bag, ("--poses", "colmap", "--refine-poses", "on")))
         for label, source, extra in runs:
             out = workdir / f"replay_{len(label)}_{label.split()[0].strip('-')}"
             t0 = time.monotonic()

@@ -144,8 +144,6 @@ def extract_features(
     extraction.max_image_size = options.sfm_max_size
     extraction.num_threads = options.num_threads
     extraction.sift.max_num_features = options.max_num_features
-    extraction.sift.peak_threshold = options.sift_peak_threshold
-    extraction.sift.first_octave = options.sift_first_octave
     extraction.sift.domain_size_pooling = options.sift_dsp
     t0 = time.monotonic()
     bar = tqdm(total=n, desc="SfM 1/3 features (SIFT)", unit="image", disable=not progress, dynamic_ncols=True)

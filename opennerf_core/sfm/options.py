@@ -20,13 +20,9 @@ class SfmOptions:
     points and half the pose error (ATE 0.71 -> 0.28 % of the extent, rotation 1.1 -> 0.5 degrees). 0 turns it off."""
     max_num_features: int = 8192
     """SIFT features kept per image."""
-    sift_peak_threshold: float = 0.02 / 3
-    """SIFT's contrast threshold on difference-of-Gaussian peaks (COLMAP's default 0.02 / octave resolution); lower
-    keeps more, weaker features."""
-    sift_first_octave: int = -1
-    """SIFT's first octave (-1, COLMAP's default: the image upsampled twice; -2: four times, for small images)."""
     sift_dsp: bool = False
-    """Domain-size pooling (DSP-SIFT, COLMAP's ``domain_size_pooling``): descriptors pooled over scales."""
+    """Domain-size pooling (DSP-SIFT, COLMAP's ``domain_size_pooling``): descriptors pooled over scales. On the
+    upsampled demo one run gave ATE 0.20 % instead of 0.28 %; not measured further, so off."""
     matching: str = "auto"
     """"sequential" (video-like sequences: each image with its next ones, plus loop detection), "exhaustive" (every
     pair) or "auto": exhaustive up to ``exhaustive_max_images`` images, sequential above."""

@@ -19,11 +19,11 @@ def add_pose_arguments(p: argparse.ArgumentParser) -> None:
                    "(transforms.json, COLMAP model, pose files); 'colmap' runs structure from motion first (a bag's "
                    "pose topics and TF are then ignored), 'colmap:DIR' reuses a model (e.g. from `opennerf poses`)")
     add_sfm_arguments(p)
-    p.add_argument("--refine-poses", choices=("auto", "on", "off"), default="auto",
+    p.add_argument("--refine-poses", choices=("auto", "on", "off"), default="off",
                    help="learn a pose correction per training frame with the field and align each held-out view's "
-                   "pose to the field before scoring it; auto (default): on where the poses come from structure "
-                   "from motion (--poses colmap, colmap:DIR, a COLMAP model, transforms.json), off for a bag's pose "
-                   "topic or TF")
+                   "pose to the field before scoring it; auto: where the poses come from structure from motion "
+                   "(--poses colmap, colmap:DIR, a COLMAP model, transforms.json); default off (on the demo without "
+                   "poses it did not pay: AUPRC 82.3 against 82.6, held-out PSNR 19.5 against 19.8)")
 
 
 ESTIMATED_POSES = ("the COLMAP model", "transforms.json")

@@ -53,7 +53,8 @@ class EngineConfig:
     (pycolmap): density seeds, DS-NeRF depth targets weighted by reprojection error, and map blocks around them."""
     triangulate_min_size: int = 0
     """``SfmOptions.sfm_min_size`` of that triangulation: keyframes smaller than this are matched upsampled (0: at
-    their own size, the default the figures without depth were measured with)."""
+    their own size). Measured on the demo without depth (seed 0, 300 steps): 400 triangulated 7024 points instead of
+    ~2030 in 133 s instead of 10 s, and the AUPRC fell to 77.4 (FPR95 21.3) from 80.3 (8.2), so 0."""
     stereo_depth: bool = True
     """Keyframes without sensor depth also get dense depth targets where two stereo partners agree (OpenCV's
     rectification and semi-global matching with their known poses; ``sfm/stereo.py``), between the triangulated

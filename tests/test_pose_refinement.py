@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 from opennerf_core.engine import Engine, EngineConfig
 from opennerf_core.evaluation import aligned_frame
 from opennerf_core.geometry import backproject_depth
-from opennerf_core.pose_refinement import PoseAdam, PoseRefinementConfig, correction_matrix, corrected
+from opennerf_core.pose_refinement import PoseAdam, PoseRefinementConfig, corrected, correction_matrix
 from opennerf_core.scenes import SceneConfig, generate_frames
 from ros2_opennerf.commands.replay_sources import refine_poses
 

@@ -30,18 +30,20 @@ from opennerf_core.engine_checkpoint import engine_state, load_engine, save_engi
 from opennerf_core.engine_config import EngineConfig as EngineConfig
 from opennerf_core.engine_config import dataclass_from_dict as dataclass_from_dict
 from opennerf_core.engine_config import resolve_device
+from opennerf_core.engine_geometry import triangulate_keyframes
 from opennerf_core.field import EmbeddingField
 from opennerf_core.geometry import backproject_depth, image_rays
 from opennerf_core.imaging import resize_frame as resize_frame  # moved there; evaluation and tests import it here
 from opennerf_core.knowledge import KeyframeKnowledge, KnowledgeBase, prepare_keyframe
 from opennerf_core.query import choose_level
+from opennerf_core.ray_store import Keyframe, RayStore
 from opennerf_core.rendered_cloud import RenderedCloud, neighbour_views, render_surface, seen_through
 from opennerf_core.rendering import estimate_surface, render_rays
 from opennerf_core.scene_map import SceneMap, first_bound
 from opennerf_core.snapshots import FeatureBuffers, take_snapshot
 from opennerf_core.surface import SurfaceCloud
 from opennerf_core.text_embeddings import TextEmbeddings
-from opennerf_core.training import Keyframe, RayStore, Trainer, sampling_for
+from opennerf_core.training import Trainer, sampling_for
 from opennerf_core.types import Frame, SceneLabels
 
 log = logging.getLogger("opennerf_core.engine")
@@ -247,56 +249,7 @@ class Engine:
         """Sparse geometry for keyframes without sensor depth that have none yet, over the latest ``window`` of them
         (default ``triangulate_window``; 0: all): returns how many keyframes got depth targets. The matching and
         triangulation run without the engine lock; their results are applied under it."""
-        if not self.config.triangulate:
-            return 0
-        with self.locked():
-            todo = [kf for kf in self.store.keyframes if kf.frame.depth is None]
-            window = self.config.triangulate_window if window is None else window
-            todo = todo[-window:] if window > 0 else todo
-            if not any(kf.frame.index not in self._triangulated for kf in todo) or len(todo) < 3:
-                return 0
-            images = [kf.frame.rgb.copy() for kf in todo]
-            Ks = np.stack([np.asarray(kf.frame.K, np.float64) for kf in todo])
-            poses = np.stack([np.asarray(kf.frame.pose_c2w, np.float64) for kf in todo])
-            indices = [kf.frame.index for kf in todo]
-        from opennerf_core.sfm import SfmOptions, sparse_depth_maps, triangulate_with_poses, with_stereo_depth
-        from opennerf_core.sfm.errors import SfmError
-
-        try:
-            tri = triangulate_with_poses(images, Ks, poses, SfmOptions(sfm_min_size=self.config.triangulate_min_size),
-                                         progress=progress)
-        except SfmError as exc:
-            log.warning("triangulation of %d keyframes without depth failed: %s", len(todo), exc)
-            with self.locked():
-                self._allocate_deferred_frusta(indices)
-            return 0
-        sparse = sparse_depth_maps(tri, Ks, poses, [(im.shape[1], im.shape[0]) for im in images])
-        maps = with_stereo_depth(sparse, images, Ks, poses) if self.config.stereo_depth else sparse
-        dense = [np.isfinite(d) & ~np.isfinite(s) for (d, _), (s, _) in zip(maps, sparse)]
-        done = 0
-        with self.locked():
-            positions = {kf.frame.index: i for i, kf in enumerate(self.store.keyframes)}
-            for index, (depth, weight), stereo in zip(indices, maps, dense):
-                pos = positions.get(index)
-                if pos is None or not np.isfinite(depth).any():
-                    continue
-                self.store.set_sparse_depth(pos, depth, weight, dense=stereo)
-                self._triangulated.add(index)
-                if index in self._deferred:
-                    self._deferred.discard(index)
-                    self.map.allocate_sparse(*self._target_points(pos),
-                                             origin=self.store.keyframes[pos].frame.pose_c2w[:3, 3])
-                done += 1
-            self._allocate_deferred_frusta(indices, positions)  # those triangulation found no depth for
-            if len(tri.points):
-                colors = tri.colors if tri.colors is not None else np.full((len(tri), 3), 128, np.uint8)
-                self.map.add_surface(tri.points, colors, sparse=True)
-                if self.trainer is not None and self.trainer._initialised:
-                    self.model.density_grid.set_nearest(
-                        torch.as_tensor(tri.points, dtype=torch.float32, device=self.device),
-                        self.config.trainer.init_density_value)
-        self.triangulated_points = len(tri.points)
-        return done
+        return triangulate_keyframes(self, progress, window)
 
     def _allocate_deferred_frusta(self, indices: list[int], positions: dict[int, int] | None = None) -> None:
         """Keyframes (frame ``indices``; ``positions``: frame index -> store position, if known) whose blocks waited

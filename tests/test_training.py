@@ -9,8 +9,9 @@ from conftest import HASH_DIM, make_fast_backend, tiny_field_config
 
 from opennerf_core.geometry import pixel_rays
 from opennerf_core.knowledge import KnowledgeBase, KnowledgeConfig, extract_knowledge
+from opennerf_core.ray_store import Keyframe, RayStore
 from opennerf_core.rendering import SamplingConfig, render_rays
-from opennerf_core.training import Keyframe, RayStore, Trainer, TrainerConfig, huber, surface_distance
+from opennerf_core.training import Trainer, TrainerConfig, huber, surface_distance
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 

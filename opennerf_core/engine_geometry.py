@@ -1,0 +1,67 @@
+"""Sparse geometry for an engine's keyframes without sensor depth: SIFT matches triangulated with their known poses
+(pycolmap), stereo depth between them, applied to the keyframe store, the map and the density grid
+(:meth:`Engine.triangulate_keyframes`). The matching and triangulation run without the engine lock; their results
+are applied under it."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import torch
+
+log = logging.getLogger("opennerf_core.engine")
+
+
+def triangulate_keyframes(engine, progress: bool = False, window: int | None = None) -> int:
+    """See :meth:`opennerf_core.engine.Engine.triangulate_keyframes`."""
+    if not engine.config.triangulate:
+        return 0
+    with engine.locked():
+        todo = [kf for kf in engine.store.keyframes if kf.frame.depth is None]
+        window = engine.config.triangulate_window if window is None else window
+        todo = todo[-window:] if window > 0 else todo
+        if not any(kf.frame.index not in engine._triangulated for kf in todo) or len(todo) < 3:
+            return 0
+        images = [kf.frame.rgb.copy() for kf in todo]
+        Ks = np.stack([np.asarray(kf.frame.K, np.float64) for kf in todo])
+        poses = np.stack([np.asarray(kf.frame.pose_c2w, np.float64) for kf in todo])
+        indices = [kf.frame.index for kf in todo]
+    from opennerf_core.sfm import SfmOptions, sparse_depth_maps, triangulate_with_poses, with_stereo_depth
+    from opennerf_core.sfm.errors import SfmError
+
+    try:
+        tri = triangulate_with_poses(images, Ks, poses, SfmOptions(sfm_min_size=engine.config.triangulate_min_size),
+                                     progress=progress)
+    except SfmError as exc:
+        log.warning("triangulation of %d keyframes without depth failed: %s", len(todo), exc)
+        with engine.locked():
+            engine._allocate_deferred_frusta(indices)
+        return 0
+    sparse = sparse_depth_maps(tri, Ks, poses, [(im.shape[1], im.shape[0]) for im in images])
+    maps = with_stereo_depth(sparse, images, Ks, poses) if engine.config.stereo_depth else sparse
+    dense = [np.isfinite(d) & ~np.isfinite(s) for (d, _), (s, _) in zip(maps, sparse)]
+    done = 0
+    with engine.locked():
+        positions = {kf.frame.index: i for i, kf in enumerate(engine.store.keyframes)}
+        for index, (depth, weight), stereo in zip(indices, maps, dense):
+            pos = positions.get(index)
+            if pos is None or not np.isfinite(depth).any():
+                continue
+            engine.store.set_sparse_depth(pos, depth, weight, dense=stereo)
+            engine._triangulated.add(index)
+            if index in engine._deferred:
+                engine._deferred.discard(index)
+                engine.map.allocate_sparse(*engine._target_points(pos),
+                                         origin=engine.store.keyframes[pos].frame.pose_c2w[:3, 3])
+            done += 1
+        engine._allocate_deferred_frusta(indices, positions)  # those triangulation found no depth for
+        if len(tri.points):
+            colors = tri.colors if tri.colors is not None else np.full((len(tri), 3), 128, np.uint8)
+            engine.map.add_surface(tri.points, colors, sparse=True)
+            if engine.trainer is not None and engine.trainer._initialised:
+                engine.model.density_grid.set_nearest(
+                    torch.as_tensor(tri.points, dtype=torch.float32, device=engine.device),
+                    engine.config.trainer.init_density_value)
+    engine.triangulated_points = len(tri.points)
+    return done

@@ -89,7 +89,8 @@ def targets_by_surface(frames, images, Ks, poses, truth) -> None:
     sizes = [(f.width, f.height) for f in frames]
     for angle in (1.5, 6.0):
         t = time.perf_counter()
-        tri = triangulate_with_poses(images, Ks, poses, SfmOptions(num_threads=1, min_triangulation_angle_deg=angle))
+        tri = triangulate_with_poses(images, Ks, poses, SfmOptions(num_threads=1, min_triangulation_angle_deg=angle,
+                                                              sfm_min_size=0))
         sparse = sparse_depth_maps(tri, Ks, poses, sizes)
         rows = [(f"triangulated, smallest angle {angle:g} deg", sparse)]
         if angle == 1.5:

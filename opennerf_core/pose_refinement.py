@@ -55,7 +55,8 @@ class PoseRefinementConfig:
     every: int = 4
     """Keyframe corrections take a step every this many training steps: a step whose rays carry a pose gradient
     reads the grids with gradients (eager, not the compiled kernel) and back-propagates into every sample's
-    position, ~70 % more time on this CPU; every 4th step costs ~18 %."""
+    position: 70 % more time per step in one measurement on this CPU (80x60 test scene, 300 steps, 54 s against
+    32 s), so every 4th step should cost about a quarter of that (not measured on its own)."""
     lr_rotation: float = 5e-4
     """Adam learning rate of the rotation vectors (radians per step)."""
     lr_translation: float = 1e-3

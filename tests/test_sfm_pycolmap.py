@@ -124,7 +124,7 @@ def test_triangulated_points_lie_on_the_scene_surface(frames, tmp_path):
     keyframes = frames[::2]
     Ks = np.stack([f.K for f in keyframes])
     poses = _true_poses(keyframes)
-    tri = triangulate_with_poses([f.rgb for f in keyframes], Ks, poses, workdir=tmp_path)
+    tri = triangulate_with_poses([f.rgb for f in keyframes], Ks, poses, SfmOptions(sfm_min_size=0), workdir=tmp_path)
     assert len(tri) > 40 and len(tri.observations) == len(keyframes)
     scene = build_scene(0)
     distance = np.min([np.abs(signed_distance(scene, gid, tri.points)) for gid in scene.labels.objects], axis=0)

@@ -47,9 +47,7 @@ def triangulate_with_poses(
     """
     import pycolmap
 
-    # Small keyframes are not upsampled here by default (SfmOptions.sfm_min_size): the figures of fields without
-    # depth were measured with native-size features, and upsampling costs ~10x the matching time.
-    options = options or SfmOptions(sfm_min_size=0)
+    options = options or SfmOptions()
     options.validate()
     _quiet_colmap()
     poses = np.asarray(poses_c2w, dtype=np.float64)

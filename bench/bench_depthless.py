@@ -9,9 +9,9 @@ Each is replayed as ``opennerf replay BAG --eval`` does (``bench/timed_replay.py
 stage, then training), and after each training-time checkpoint the held-out views are scored: PSNR, SSIM, depth
 AbsRel against the scene's true depth (the bag without depth is scored on the same held-out views read from the bag
 with depth, so its rendered depth is measured too; held-out views are never trained on), and the mean over the
-object labels of AUPRC and FPR95, as ``metrics.json`` reports them. The training clock is CPU seconds of the
-training steps by default (``--clock cpu``; one torch thread), which on a shared machine is about what a quiet one
-would take in wall time.
+objects' paraphrases (the default queries, not the labels) of AUPRC and FPR95, as ``metrics.json``'s ``mean``. The
+training clock is CPU seconds of the training steps by default (``--clock cpu``; one torch thread), which on a
+shared machine is about what a quiet one would take in wall time.
 """
 
 from __future__ import annotations

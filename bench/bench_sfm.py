@@ -4,12 +4,12 @@ relative rotation error, scale error with depth) and on real images (nvblox's 5 
 `opennerf poses`, against their given poses).
 
     python bench/bench_sfm.py [--frames 24,72] [--sizes 200x150,640x480] [--matching sequential,exhaustive]
-                              [--no-real] [--demo-bag] [--replay]
+                              [--no-real] [--demo-bag] [--compressed] [--replay]
 
 ``--demo-bag``: the demo scene written by ``make-scene --no-poses`` (72 frames, no /tf, no pose topic) through
-``opennerf poses`` with and without its depth topic. ``--replay`` also replays it with its true poses and with
-``--poses colmap``, with and without pose refinement (AUPRC, held-out PSNR and the written trajectory's ATE of each;
-~7 minutes each on 2 cores).
+``opennerf poses`` with and without its depth topic (``--compressed``: its images as JPEG). ``--replay`` also
+replays it with its true poses and with ``--poses colmap``, with and without pose refinement (AUPRC, held-out PSNR
+and the written trajectory's ATE of each; ~7 minutes each on 2 cores).
 """
 
 from __future__ import annotations
@@ -107,16 +107,17 @@ def bench_real(workdir: Path) -> None:
           f"max {a.rotation_errors_deg.max():.2f} deg; wall {s['wall_s']:.1f} s (timings {s['timings_s']})")
 
 
-def bench_demo_bag(workdir: Path, replay: bool) -> None:
-    print("\n## The demo scene without poses (`make-scene --no-poses`, 72 frames 200x150) via `opennerf poses`")
+def bench_demo_bag(workdir: Path, replay: bool, compressed: bool = False) -> None:
+    how = "--no-poses --compressed" if compressed else "--no-poses"
+    print(f"\n## The demo scene without poses (`make-scene {how}`, 72 frames 200x150) via `opennerf poses`")
     from opennerf_core.scenes import SceneConfig, generate_frames
     from opennerf_core.sfm import read_tum
 
     bag = workdir / "demo_no_poses.mcap"
-    proc = subprocess.run([sys.executable, "-m", "ros2_opennerf.cli", "make-scene", str(bag), "--no-poses",
+    proc = subprocess.run([sys.executable, "-m", "ros2_opennerf.cli", "make-scene", str(bag), *how.split(),
                            "--quiet"], capture_output=True, text=True, cwd=REPO)
     if proc.returncode != 0:
-        print(f"    make-scene --no-poses failed: {proc.stderr.strip()[-300:]}")
+        print(f"    make-scene {how} failed: {proc.stderr.strip()[-300:]}")
         return
     truth = np.stack([f.pose_c2w for f in generate_frames(SceneConfig())[0]])
     for label, extra in (("with depth", ()), ("without depth", ("--depth-topic", ""))):
@@ -167,6 +168,8 @@ def main() -> int:
     p.add_argument("--no-generated", action="store_true")
     p.add_argument("--no-real", action="store_true")
     p.add_argument("--demo-bag", action="store_true", help="the demo scene written without poses")
+    p.add_argument("--compressed", action="store_true",
+                   help="with --demo-bag: its images as JPEG (sensor_msgs/CompressedImage), as many cameras send them")
     p.add_argument("--replay", action="store_true", help="with --demo-bag: replay it with --poses colmap (slow)")
     p.add_argument("--workdir", default=None, help="keep the models here (default: a temporary folder)")
     args = p.parse_args()
@@ -182,7 +185,7 @@ def main() -> int:
         if not args.no_real:
             bench_real(work)
         if args.demo_bag:
-            bench_demo_bag(work, args.replay)
+            bench_demo_bag(work, args.replay, args.compressed)
     print("\nA 1000-frame bag: extraction and sequential matching grow linearly with the frames (ms/frame above); "
           "incremental mapping grows faster (its bundle adjustments cover more images as the model grows).")
     return 0

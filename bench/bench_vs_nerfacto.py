@@ -2,6 +2,8 @@
 
     python bench/bench_vs_nerfacto.py                  # everything (~1 h 15 min on 2 cores, most of it nerfacto)
     python bench/bench_vs_nerfacto.py --reuse-nerfacto # our side only; nerfacto's stored results
+    python bench/bench_vs_nerfacto.py --only-nerfacto & python bench/bench_vs_nerfacto.py --only-ours  # one core each
+    python bench/bench_vs_nerfacto.py --report         # the table from both sides' stored results
     python bench/bench_vs_nerfacto.py --nerfacto-steps 50,100,250,500 --ours-budgets 30,60,120,240,480
 
 1. The demo scene is written as ``opennerf make-scene --no-depth`` writes it (72 frames, 200x150, RGB + TF poses).
@@ -304,6 +306,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only-ours", action="store_true",
                         help="our side only (while nerfacto trains elsewhere); compared with stored nerfacto results "
                         "when there are any")
+    parser.add_argument("--report", action="store_true",
+                        help="train nothing: print the table from WORK/nerfacto_results.json and "
+                        "WORK/ours_results.json")
     parser.add_argument("--score-existing", action="store_true",
                         help="do not train nerfacto: score the checkpoints of the run already in WORK/nerfacto_runs")
     parser.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
@@ -314,10 +319,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
+    work = Path(args.work).resolve()
+    if args.report:
+        stored = [work / "ours_results.json", work / "nerfacto_results.json"]
+        missing = [str(p) for p in stored if not p.exists()]
+        if missing:
+            raise SystemExit(f"--report: {', '.join(missing)} missing; run the bench (or --only-nerfacto and "
+                             f"--only-ours) first")
+        print_report(*(json.loads(p.read_text()) for p in stored), args.goal_step)
+        return 0
+
     import torch
 
     torch.set_num_threads(args.threads)
-    work = Path(args.work).resolve()
     work.mkdir(parents=True, exist_ok=True)
     width, height = (int(v) for v in args.size.lower().split("x"))
     bag = write_demo_bag(work / f"scene_nodepth_{args.frames}_{width}x{height}_seed{args.seed}.mcap", args.frames,

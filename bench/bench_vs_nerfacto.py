@@ -2,7 +2,7 @@
 
     python bench/bench_vs_nerfacto.py                  # everything (~1 h 15 min on 2 cores, most of it nerfacto)
     python bench/bench_vs_nerfacto.py --reuse-nerfacto # our side only; nerfacto's stored results
-    python bench/bench_vs_nerfacto.py --only-nerfacto & python bench/bench_vs_nerfacto.py --only-ours  # one core each
+    python bench/bench_vs_nerfacto.py --only-nerfacto & python bench/bench_vs_nerfacto.py --only-ours  # a core each
     python bench/bench_vs_nerfacto.py --report         # the table from both sides' stored results
     python bench/bench_vs_nerfacto.py --nerfacto-steps 50,100,250,500 --ours-budgets 30,60,120,240,480
 

@@ -11,6 +11,7 @@ the same as one replay with the longer budget: evaluation reads the field and ch
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
@@ -28,14 +29,17 @@ HOLDOUT_EVERY = 8
 
 def write_demo_bag(path: Path, frames: int = 72, size: tuple[int, int] = (200, 150), seed: int = 0,
                    depth: bool = True) -> Path:
-    """The demo scene as ``opennerf make-scene PATH [--no-depth]`` writes it (kept when it already exists)."""
+    """The demo scene as ``opennerf make-scene PATH [--no-depth]`` writes it (kept when it already exists; written
+    under another name and renamed, so two benches started at once do not read a half-written bag)."""
     from opennerf_core.scenes import SceneConfig, generate_frames
     from ros2_opennerf.bag_writer import write_scene_bag
 
     if not path.exists():
         config = SceneConfig(seed=seed, num_frames=frames, width=size[0], height=size[1])
         scene_frames, labels = generate_frames(config)
-        write_scene_bag(path, scene_frames, labels, progress=False, depth=depth)
+        partial = path.with_name(f"{path.stem}.{os.getpid()}.partial{path.suffix}")
+        write_scene_bag(partial, scene_frames, labels, progress=False, depth=depth)
+        os.replace(partial, path)
     return path
 
 

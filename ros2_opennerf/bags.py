@@ -23,7 +23,7 @@ from pathlib import Path
 
 import yaml
 
-from ros2_opennerf.bag_common import (  # noqa: F401 - the public names of reading bags live here
+from ros2_opennerf.bag_common import (
     MCAP_MAGIC,
     STORAGE_SUFFIXES,
     BagDamage,
@@ -38,6 +38,10 @@ from ros2_opennerf.bag_common import (  # noqa: F401 - the public names of readi
 )
 from ros2_opennerf.bag_mcap import _McapFile
 from ros2_opennerf.bag_sqlite import _Sqlite3File
+
+__all__ = ["MCAP_MAGIC", "STORAGE_SUFFIXES", "BagDamage", "BagDamagedError", "BagDecodeError", "BagError",
+           "BagMessage", "BagReader", "TopicInfo", "bag_files", "normalize_type", "open_bag", "warn_damage"]
+"""The public names of reading bags (those of ``bag_common`` re-exported, so callers import them from here)."""
 
 
 def _natural_key(name: str) -> list:

@@ -19,7 +19,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from opennerf_core.grid_kernels import fast_corner_rows_weights
+from opennerf_core.grid_kernels import fast_corner_rows_weights, fast_scatter_corner_gradients
 
 
 class BlockMap:
@@ -293,10 +293,6 @@ class SparseBlockGrid(nn.Module):
         per = self.n**3
         return (slots[:, None] * per + torch.arange(per)[None, :]).reshape(-1).to(self.weight.device)
 
-    CORNER_VALUES_BYTES = 8 << 20
-    """Up to this size the backward pass adds the [N, 8, C] corner gradients at once (faster for a few channels);
-    above it, corner by corner, so that a step's reads make no temporaries of ~100 MB."""
-
     RESET_ROWS = 1 << 16
     """Rows re-initialised at a time when blocks are freed: an eviction of a third of a 1 GB map would otherwise
     build the fresh values of all its rows at once, a transient of a few hundred MB on top of the map."""
@@ -328,10 +324,11 @@ class SparseBlockGrid(nn.Module):
             torch.tensor(self.voxel, dtype=points.dtype, device=device), self.n, null)
         return rows, w, w.sum(dim=1)
 
-    def forward(self, points: Tensor) -> tuple[Tensor, Tensor]:
-        """[N, 3] world points -> ([N, C] trilinear values, [N] weight on allocated corners); unallocated corners read
-        the initial value. The weight's gradient is row-sparse and coalesced (see :class:`_TrilinearRead`)."""
-        rows, w, covered = self.corner_rows(points)
+    def forward(self, points: Tensor | PointCorners) -> tuple[Tensor, Tensor]:
+        """[N, 3] world points (or their :class:`PointCorners`) -> ([N, C] trilinear values, [N] weight on allocated
+        corners); unallocated corners read the initial value. The weight's gradient is row-sparse and coalesced (see
+        :class:`_TrilinearRead`)."""
+        rows, w, covered = points.of(self) if isinstance(points, PointCorners) else self.corner_rows(points)
         out = _TrilinearRead.apply(self.weight, rows, w, self)
         if self.init != 0.0:
             out = out + (1.0 - covered)[:, None] * self.init
@@ -349,14 +346,7 @@ class SparseBlockGrid(nn.Module):
             acc = (torch.zeros_like(weight), torch.zeros(weight.shape[0], dtype=torch.bool, device=weight.device))
             self._gradient_sum = acc
         total, flag = acc
-        grad_out, w = grad_out.to(weight.dtype), w.to(weight.dtype)
-        flat = rows.reshape(-1)
-        if flat.numel() * weight.shape[1] * weight.element_size() <= self.CORNER_VALUES_BYTES:
-            total.index_add_(0, flat, (w[..., None] * grad_out[:, None, :]).reshape(flat.shape[0], -1))
-        else:  # corner by corner: [N, C] at a time
-            for k in range(rows.shape[1]):
-                total.index_add_(0, rows[:, k], grad_out * w[:, k : k + 1])
-        flag[flat] = True
+        fast_scatter_corner_gradients(total, flag, rows, w.to(weight.dtype), grad_out.to(weight.dtype))
         touched = torch.nonzero(flag, as_tuple=True)[0]
         flag[touched] = False
         values = total.index_select(0, touched)
@@ -389,6 +379,35 @@ class SparseBlockGrid(nn.Module):
 
     def bytes_per_block(self) -> int:
         return self.n**3 * self.channels * self.weight.element_size()
+
+
+class PointCorners:
+    """One set of points [N, 3] and their corner rows and weights (:meth:`SparseBlockGrid.corner_rows`), made once per
+    grid factor and shared by every grid of that factor: the grids of a field share one block map, so density,
+    colour and embedding grids of one voxel size read the same rows. A :meth:`subset` (the samples a ray's colour
+    and embedding are read at) gathers them from its parent where the parent has them.
+
+    Measured on the demo without depth (one thread): the colour and embedding reads of a training step made their
+    six corner computations on the density's samples again, 40 ms of a 0.8 s step."""
+
+    def __init__(self, points: Tensor, parent: PointCorners | None = None, index: Tensor | None = None) -> None:
+        self.points = points
+        self._parent, self._index = parent, index
+        self._made: dict[tuple[int, int], tuple[Tensor, Tensor, Tensor]] = {}
+
+    def of(self, grid: SparseBlockGrid) -> tuple[Tensor, Tensor, Tensor]:
+        """(rows [N, 8], weights [N, 8], allocated weight [N]) of these points in ``grid``."""
+        key = (grid.factor, int(grid.weight.shape[0]))  # a grid's rows follow from its factor and the block map
+        made = self._made.get(key)
+        if made is None:
+            have = self._parent._made.get(key) if self._parent is not None else None
+            made = (tuple(t[self._index] for t in have) if have is not None else grid.corner_rows(self.points))
+            self._made[key] = made
+        return made
+
+    def subset(self, index: Tensor) -> PointCorners:
+        """The points ``index`` [L] of these, with the corners already made gathered instead of made again."""
+        return PointCorners(self.points[index], self, index)
 
 
 class _TrilinearRead(torch.autograd.Function):
@@ -424,4 +443,4 @@ def unique_in_order(rows: np.ndarray) -> np.ndarray:
     return rows[np.sort(first)]
 
 
-__all__ = ["BlockMap", "SparseBlockGrid", "unique_in_order"]
+__all__ = ["BlockMap", "PointCorners", "SparseBlockGrid", "unique_in_order"]

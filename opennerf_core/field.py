@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from opennerf_core.blocks import BlockMap, SparseBlockGrid
+from opennerf_core.blocks import BlockMap, PointCorners, SparseBlockGrid
 
 EMBED_LEVELS = ("object", "part", "background")
 """Embedding heads of the field: the paper's hierarchical levels (object and part distil the fused mask embeddings,
@@ -236,19 +236,20 @@ class EmbeddingField(nn.Module):
     def voxel_size(self) -> float:
         return self.blocks.voxel
 
-    def density(self, points: Tensor) -> Tensor:
+    # Points are [N, 3] world points, or their PointCorners when several reads share them (one render's samples).
+    def density(self, points: Tensor | PointCorners) -> Tensor:
         """[N, 3] -> [N] density per metre (zero where no block is allocated)."""
         raw, covered = self.density_grid(points)
         for grid in self.density_coarse:
             raw = raw + grid(points)[0]
         return F.softplus(raw[:, 0]) * (covered > 0).to(raw.dtype)
 
-    def color(self, points: Tensor, directions: Tensor) -> Tensor:
+    def color(self, points: Tensor | PointCorners, directions: Tensor) -> Tensor:
         """[N, 3] points and unit view directions -> [N, 3] RGB in [0, 1]."""
         feats = torch.cat([g(points)[0] for g in self.color_grids], dim=-1)
         return torch.sigmoid(self.color_mlp(torch.cat([feats, directions], dim=-1)))
 
-    def embedding_features(self, points: Tensor) -> Tensor:
+    def embedding_features(self, points: Tensor | PointCorners) -> Tensor:
         """[N, 3] -> [N, embed_channels]: direction-independent; a head maps them to a level's embedding."""
         return torch.cat([g(points)[0] for g in self.embed_grids], dim=-1)
 

@@ -1,10 +1,12 @@
 """The index arithmetic of a block-sparse grid read (:meth:`SparseBlockGrid.corner_rows`): for every point the rows
-of its voxel's 8 corners and their trilinear weights, as one function of plain tensors.
+of its voxel's 8 corners and their trilinear weights, as one function of plain tensors; and the scatter of its
+backward pass (:func:`scatter_corner_gradients`).
 
 On the CPU it runs compiled by ``torch.compile`` (inductor fuses its ~40 element-wise operations on [N, 8] tensors
 into one loop). Measured on this 2-core CPU for 262,144 points (a training step's density samples): 46-91 ms eager,
 18 ms compiled, with identical rows and weights; the density reads were about a third of a training step without
-depth. The first call compiles (~30 s here; inductor's cache on disk makes later processes faster), so the node warms
+depth (since then halved again by arithmetic in float32 and int32, see the function). The first call compiles
+(~30 s here; inductor's cache on disk makes later processes faster), so the node warms
 it up at start (:func:`warm_up`). Where compiling fails (no C++ compiler, an unsupported platform) or
 ``OPENNERF_COMPILE=0`` is set, the eager function runs, with one log line. On other devices it runs eagerly.
 """
@@ -27,17 +29,20 @@ def corner_rows_weights(points: Tensor, index: Tensor, lo: Tensor, dims: Tensor,
     the block map's flat int32 index (slot per block, -1 where unallocated) over ``dims`` [3] blocks from block
     ``lo`` [3]; ``voxel`` (0-d) the layer's voxel edge and ``n`` its corners per block edge. A corner in an
     unallocated block, or outside the index, gets row ``null_row`` and weight 0."""
+    # The voxel and block arithmetic is done in the points' float type (exact for cells within 2^24 voxels of the
+    # origin, 167 km at 1 cm; farther ones fall outside the index anyway) and the flat offsets in int32: int64
+    # division does not vectorise, and this form took half the time (97,000 points: 5-7 ms against 11-12 ms).
     p = points / voxel
-    base = torch.floor(p)
-    frac = p - base
-    cell = base.long()
-    block = torch.div(cell, n, rounding_mode="floor")  # [N, 3] block of the lower corner
-    local = cell - block * n  # [N, 3] its place in the block
-    edge = (local == n - 1).long()  # per axis: the upper corner lies in the next block
-    rel = block - lo
-    inside = ((rel >= 0) & (rel < dims - 1)).all(dim=-1)  # +1 stays inside the index
-    rel = torch.where(inside[:, None], rel, torch.zeros_like(rel))
-    sy, sx = dims[2], dims[1] * dims[2]
+    cell = torch.floor(p)
+    frac = p - cell
+    block = torch.floor(cell / n)  # [N, 3] block of the lower corner
+    local_f = cell - block * n  # [N, 3] its place in the block
+    edge = (local_f == n - 1).to(torch.int32)  # per axis: the upper corner lies in the next block
+    rel_f = block - lo.to(p.dtype)
+    inside = ((rel_f >= 0) & (rel_f < dims.to(p.dtype) - 1)).all(dim=-1)  # +1 stays inside the index
+    rel = torch.where(inside[:, None], rel_f, torch.zeros_like(rel_f)).to(torch.int32)
+    local = torch.where(inside[:, None], local_f, torch.zeros_like(local_f)).to(torch.int32)
+    sy, sx = dims[2].to(torch.int32), (dims[1] * dims[2]).to(torch.int32)
     flat = rel[:, 0] * sx + rel[:, 1] * sy + rel[:, 2]
     lower = local[:, 0] + n * (local[:, 1] + n * local[:, 2])
     wx = (1.0 - frac[:, 0], frac[:, 0])
@@ -47,50 +52,82 @@ def corner_rows_weights(points: Tensor, index: Tensor, lo: Tensor, dims: Tensor,
     for corner in range(8):
         cx, cy, cz = corner & 1, (corner >> 1) & 1, (corner >> 2) & 1
         nx, ny, nz = edge[:, 0] * cx, edge[:, 1] * cy, edge[:, 2] * cz  # steps into the next block
-        slot = index[flat + nx * sx + ny * sy + nz].long()
+        slot = index[flat + nx * sx + ny * sy + nz]
         valid = inside & (slot >= 0)
         # the corner's place in its block: one step on, or back to the block's start in the next block
         place = lower + (cx - n * nx) + n * (cy - n * ny) + n * n * (cz - n * nz)
-        rows.append(torch.where(valid, slot * (n**3) + place, torch.full_like(slot, null_row)))
+        null = torch.full_like(slot, null_row, dtype=torch.int64)
+        rows.append(torch.where(valid, slot.long() * (n**3) + place, null))
         weights.append(wz[cz] * wy[cy] * wx[cx] * valid.to(frac.dtype))
     return torch.stack(rows, dim=1), torch.stack(weights, dim=1)
 
 
-_lock = threading.Lock()
-_compiled = None  # the compiled function once made; False when compiling failed or is switched off
+def scatter_corner_gradients(total: Tensor, touched: Tensor, rows: Tensor, w: Tensor, grad_out: Tensor) -> None:
+    """The backward pass of a grid read, in place: ``total[rows[i, k]] += w[i, k] * grad_out[i]`` for every point i
+    and corner k, and ``touched[rows] = True``. ``total`` [V, C], ``touched`` [V] bool, ``rows`` [N, 8] int64, ``w``
+    [N, 8], ``grad_out`` [N, C], all of one dtype and device. Compiled, the product is fused into the scatter (no
+    [N, 8, C] temporary); eagerly it is made corner by corner above ``CORNER_VALUES_BYTES``."""
+    flat = rows.reshape(-1)
+    total.index_put_((flat,), (w[..., None] * grad_out[:, None, :]).reshape(flat.shape[0], -1), accumulate=True)
+    touched.index_fill_(0, flat, True)
 
 
-def _kernel():  # noqa: ANN202 - the compiled callable, or None for eager
-    global _compiled
-    if _compiled is None:
-        if os.environ.get("OPENNERF_COMPILE", "1") == "0":
-            _compiled = False
-        else:
-            _compiled = torch.compile(corner_rows_weights, dynamic=True)
-    return _compiled or None
+CORNER_VALUES_BYTES = 8 << 20
+"""Up to this size the eager backward pass adds the [N, 8, C] corner gradients at once (faster for a few channels);
+above it, corner by corner, so that a step's reads make no temporaries of ~100 MB."""
 
 
-def fast_corner_rows_weights(points: Tensor, index: Tensor, lo: Tensor, dims: Tensor, voxel: Tensor, n: int,
-                             null_row: int) -> tuple[Tensor, Tensor]:
-    """:func:`corner_rows_weights`, compiled for float32 points on the CPU that need no gradient; eager otherwise or
-    where compiling failed. Calls are serialised (a compiled function's first call is not safe from two threads)."""
-    args = (points, index, lo, dims, voxel, n, null_row)
-    if points.device.type != "cpu" or points.dtype != torch.float32 or (points.requires_grad
-                                                                         and torch.is_grad_enabled()):
-        return corner_rows_weights(*args)
-    global _compiled
-    with _lock:
-        kernel = _kernel()
-        if kernel is None:
-            return corner_rows_weights(*args)
-        try:
-            with torch.no_grad():
-                return kernel(*args)
-        except Exception as exc:  # noqa: BLE001 - any compiler failure falls back to the same function, eagerly
-            _compiled = False
-            log.warning("torch.compile of the grid reads failed (%s: %s); they run eagerly (slower on the CPU)",
-                        type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "")
-            return corner_rows_weights(*args)
+def _scatter_eager(total: Tensor, touched: Tensor, rows: Tensor, w: Tensor, grad_out: Tensor) -> None:
+    if rows.numel() * total.shape[1] * total.element_size() <= CORNER_VALUES_BYTES:
+        scatter_corner_gradients(total, touched, rows, w, grad_out)
+        return
+    for k in range(rows.shape[1]):  # [N, C] at a time
+        total.index_add_(0, rows[:, k], grad_out * w[:, k : k + 1])
+    touched.index_fill_(0, rows.reshape(-1), True)
+
+
+class CompiledKernel:
+    """``torch.compile(function, dynamic=True)`` for float32 CPU tensors that need no gradient, made on the first call;
+    ``eager`` (the same arithmetic) otherwise, where ``OPENNERF_COMPILE=0`` is set, or once compiling failed (one log
+    line). Calls are serialised: a compiled function's first call is not safe from two threads."""
+
+    def __init__(self, function, eager, what: str) -> None:  # noqa: ANN001 - plain functions of tensors
+        self.function, self.eager, self.what = function, eager, what
+        self.compiled = None  # the compiled function once made; False when compiling failed or is switched off
+        self._lock = threading.Lock()
+
+    def _kernel(self):  # noqa: ANN202 - the compiled callable, or None for eager
+        if self.compiled is None:
+            if os.environ.get("OPENNERF_COMPILE", "1") == "0":
+                self.compiled = False
+            else:
+                self.compiled = torch.compile(self.function, dynamic=True)
+        return self.compiled or None
+
+    def __call__(self, first: Tensor, *args):  # noqa: ANN002, ANN204 - the function's own arguments and result
+        if first.device.type != "cpu" or first.dtype != torch.float32 or (first.requires_grad
+                                                                            and torch.is_grad_enabled()):
+            return self.eager(first, *args)
+        with self._lock:
+            kernel = self._kernel()
+            if kernel is None:
+                return self.eager(first, *args)
+            try:
+                with torch.no_grad():
+                    return kernel(first, *args)
+            except Exception as exc:  # noqa: BLE001 - any compiler failure falls back to the same arithmetic, eagerly
+                self.compiled = False
+                log.warning("torch.compile of the %s failed (%s: %s); they run eagerly (slower on the CPU)", self.what,
+                            type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "")
+                return self.eager(first, *args)
+
+
+fast_corner_rows_weights = CompiledKernel(corner_rows_weights, corner_rows_weights, "grid reads")
+""":func:`corner_rows_weights`, compiled on the CPU (see the module's docstring)."""
+fast_scatter_corner_gradients = CompiledKernel(scatter_corner_gradients, _scatter_eager, "grid gradients")
+""":func:`scatter_corner_gradients`, compiled on the CPU. Measured on this 2-core CPU, one thread, 49,000 points of
+8 and 16 channels: 9.4 and 7.4 ms compiled against 25.5 and 18.9 ms eagerly; the scatter was about a fifth of a
+training step without depth."""
 
 
 def warm_up() -> bool:
@@ -100,7 +137,11 @@ def warm_up() -> bool:
     index[13] = 0
     fast_corner_rows_weights(torch.full((8, 3), 0.15), index, torch.zeros(3, dtype=torch.int64),
                              torch.full((3,), 3, dtype=torch.int64), torch.tensor(0.1), 2, 8)
-    return bool(_compiled)
+    rows = torch.zeros((4, 8), dtype=torch.int64)
+    fast_scatter_corner_gradients(torch.zeros(2, 3), torch.zeros(2, dtype=torch.bool), rows, torch.ones(4, 8),
+                                  torch.ones(4, 3))
+    return bool(fast_corner_rows_weights.compiled)
 
 
-__all__ = ["corner_rows_weights", "fast_corner_rows_weights", "warm_up"]
+__all__ = ["CompiledKernel", "corner_rows_weights", "fast_corner_rows_weights", "fast_scatter_corner_gradients",
+           "scatter_corner_gradients", "warm_up"]

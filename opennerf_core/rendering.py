@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from opennerf_core.blocks import PointCorners
 from opennerf_core.field import EmbeddingField
 
 
@@ -276,7 +277,7 @@ def render_rays(
     ts = sample_ts(t_near, t_far, surface_t, config, model.voxel_size, jitter, occupancy, proposal)  # [N, S]
     hit = (t_far > t_near).to(ts.dtype)
     n, s = ts.shape
-    points = (origins[:, None, :] + dirs[:, None, :] * ts[..., None]).reshape(-1, 3)
+    points = PointCorners((origins[:, None, :] + dirs[:, None, :] * ts[..., None]).reshape(-1, 3))
     sigma = model.density(points).view(n, s) * hit[:, None]
     path = ts if occupancy is None else occupied_distance(occupancy, ts)
     weights = render_weights(sigma, ts, path)  # [N, S]
@@ -285,9 +286,10 @@ def render_rays(
     flat_w = weights.reshape(-1)
     live = torch.nonzero(flat_w.detach() > config.min_weight, as_tuple=True)[0]  # [L]
     ray_of = torch.div(live, s, rounding_mode="floor")
+    live_points = points.subset(live)  # colour and embedding read the same corners (the density's where it has them)
     rgb = None
     if with_color:
-        colors = model.color(points[live], dirs[ray_of])  # [L, 3]
+        colors = model.color(live_points, dirs[ray_of])  # [L, 3]
         rgb = torch.zeros(n, 3, dtype=ts.dtype, device=ts.device).index_add(0, ray_of, flat_w[live, None] * colors)
         rgb = rgb + (1.0 - opacity)[:, None] * model.env_color_at(dirs)
     features = None
@@ -295,7 +297,7 @@ def render_rays(
     if with_features:
         # The paper keeps the embedding branch from disturbing the NeRF: its loss must not reach density.
         w = flat_w.detach()[live]
-        feats = model.embedding_features(points[live])  # [L, C]
+        feats = model.embedding_features(live_points)  # [L, C]
         features = torch.zeros(n, feats.shape[1], dtype=ts.dtype, device=ts.device).index_add(
             0, ray_of, w[:, None] * feats
         )

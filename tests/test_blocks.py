@@ -8,7 +8,7 @@ import pytest
 import torch
 from conftest import make_fast_backend, tiny_field_config
 
-from opennerf_core.blocks import BlockMap, SparseBlockGrid
+from opennerf_core.blocks import BlockMap, PointCorners, SparseBlockGrid
 from opennerf_core.engine import Engine, EngineConfig
 from opennerf_core.optim import LazyGridAdam
 from opennerf_core.scene_map import MapConfig
@@ -62,13 +62,19 @@ def test_unallocated_corners_read_the_initial_value_and_get_no_gradient():
     assert grid.weight.grad.coalesce().values().abs().sum() == 0
 
 
-@pytest.mark.parametrize("corner_values_bytes", [SparseBlockGrid.CORNER_VALUES_BYTES, 0])
-def test_the_gradient_is_one_summed_row_each_and_matches_an_embedding_lookup(corner_values_bytes, monkeypatch):
+@pytest.mark.parametrize("mode", ["compiled", "eager", "eager, corner by corner"])
+def test_the_gradient_is_one_summed_row_each_and_matches_an_embedding_lookup(mode, monkeypatch):
     """The read hands the weight a coalesced gradient (each touched row once, already summed), equal to that of a
     plain embedding lookup with the same trilinear weights; a grid read twice in one graph still gets the sum of both
-    reads; in both cases the optimiser takes the same step as from the lookup's gradient. Both ways of adding the
-    corners' gradients (all at once, and corner by corner for reads above ``CORNER_VALUES_BYTES``)."""
-    monkeypatch.setattr(SparseBlockGrid, "CORNER_VALUES_BYTES", corner_values_bytes)
+    reads; in both cases the optimiser takes the same step as from the lookup's gradient. Every way of adding the
+    corners' gradients: the compiled scatter, and eagerly all at once or corner by corner (reads above
+    ``CORNER_VALUES_BYTES``)."""
+    from opennerf_core import grid_kernels
+
+    if mode != "compiled":
+        monkeypatch.setattr(grid_kernels.fast_scatter_corner_gradients, "compiled", False)
+    if mode == "eager, corner by corner":
+        monkeypatch.setattr(grid_kernels, "CORNER_VALUES_BYTES", 0)
     torch.manual_seed(3)
     blocks = BlockMap(voxel=0.05, block_voxels=4)
     blocks.allocate(torch.tensor([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 1]]))
@@ -106,6 +112,40 @@ def test_the_gradient_is_one_summed_row_each_and_matches_an_embedding_lookup(cor
     LazyGridAdam([grid.weight], lr=0.01).step()
     LazyGridAdam([reference], lr=0.01).step()
     torch.testing.assert_close(grid.weight.detach(), reference.detach())
+
+
+def test_shared_corners_read_and_train_as_separate_reads(monkeypatch):
+    """Grids of one factor read one set of points through PointCorners with the corners made once per factor, and a
+    subset gathers them from its parent where the parent has them (a factor it lacks is made for the subset's points
+    alone): values and gradients equal those of each grid reading the points itself."""
+    torch.manual_seed(4)
+    blocks = BlockMap(voxel=0.05, block_voxels=4)
+    blocks.allocate(torch.tensor([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 1]]))
+    fine = [SparseBlockGrid(blocks, factor=1, channels=c, noise=0.1) for c in (1, 3)]
+    coarse = SparseBlockGrid(blocks, factor=2, channels=4, noise=0.1)
+    points = torch.rand(400, 3) * 2 * blocks.block_size
+    index = torch.randperm(400)[:150]
+
+    def reads(shared: bool) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        for g in (*fine, coarse):
+            g.weight.grad = None
+        whole = PointCorners(points) if shared else points
+        part = whole.subset(index) if shared else points[index]
+        out = [fine[0](whole)[0], fine[1](part)[0], coarse(part)[0], fine[0](part)[0]]
+        sum((o * (k + 1)).sum() for k, o in enumerate(out)).backward()
+        return out, [g.weight.grad.coalesce().to_dense() for g in (*fine, coarse)]
+
+    made = []
+    corner_rows = SparseBlockGrid.corner_rows
+    monkeypatch.setattr(SparseBlockGrid, "corner_rows", lambda self, p: made.append((self.factor, len(p)))
+                        or corner_rows(self, p))
+    values, grads = reads(shared=True)
+    assert made == [(1, 400), (2, 150)]  # the subset's fine rows gathered, its coarse ones made once for both reads
+    made.clear()
+    ref_values, ref_grads = reads(shared=False)
+    assert len(made) == 4
+    for a, b in zip(values + grads, ref_values + ref_grads):
+        torch.testing.assert_close(a, b)
 
 
 def test_a_read_differentiates_its_trilinear_weights_too():
@@ -350,7 +390,8 @@ def test_the_compiled_grid_read_equals_the_eager_one_and_falls_back_when_compili
             raise RuntimeError("no C++ compiler")
         return call
 
-    monkeypatch.setattr(grid_kernels, "_compiled", None)
+    kernel = grid_kernels.fast_corner_rows_weights
+    monkeypatch.setattr(kernel, "compiled", None)
     monkeypatch.setattr(torch, "compile", broken)
     with caplog.at_level("WARNING", logger="opennerf_core.grid_kernels"):
         fallback = grid_kernels.fast_corner_rows_weights(*args)
@@ -358,4 +399,4 @@ def test_the_compiled_grid_read_equals_the_eager_one_and_falls_back_when_compili
     assert torch.equal(fallback[0], eager_rows)
     ours = [r.getMessage() for r in caplog.records if r.name == "opennerf_core.grid_kernels"]
     assert len(ours) == 1 and "eagerly" in ours[0]
-    assert grid_kernels._compiled is False
+    assert kernel.compiled is False

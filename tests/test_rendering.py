@@ -31,7 +31,8 @@ SLAB_SIGMA = 30.0
 
 def slab_density(points: torch.Tensor) -> torch.Tensor:
     """[N, 3] -> [N]: an opaque slab |x| < 0.1 in a faint haze (analytic, so the test does not depend on how the
-    field stores its grid)."""
+    field stores its grid). A render hands the field its samples as PointCorners."""
+    points = getattr(points, "points", points)
     return torch.where(points[:, 0].abs() < 0.1, SLAB_SIGMA, 0.05) * (points.abs() <= 0.5).all(dim=-1)
 
 
@@ -257,7 +258,7 @@ def test_a_gap_carries_no_density():
     """Haze in both boxes: the transmittance across the gap is that of the boxes' own lengths (0.8 m), not of the
     whole 2 m the samples span."""
     model = gapped_field()
-    model.density = lambda p: torch.full((p.shape[0],), 1.0)  # 1 per metre wherever a sample is
+    model.density = lambda p: torch.full((getattr(p, "points", p).shape[0],), 1.0)  # 1 per metre at every sample
     o, d = torch.tensor([[-1.5, 0.0, 0.0]]), torch.tensor([[1.0, 0.0, 0.0]])
     out = render_rays(model, o, d, None, SamplingConfig(num_uniform=64, num_surface=0), with_color=False,
                       with_features=False)

@@ -1,6 +1,7 @@
-"""The index arithmetic of a block-sparse grid read (:meth:`SparseBlockGrid.corner_rows`): for every point the rows
-of its voxel's 8 corners and their trilinear weights, as one function of plain tensors; and the scatter of its
-backward pass (:func:`scatter_corner_gradients`).
+"""The CPU kernels of the block-sparse grids, each one function of plain tensors: the index arithmetic of a grid read
+(:meth:`SparseBlockGrid.corner_rows`: for every point the rows of its voxel's 8 corners and their trilinear
+weights), the scatter of its backward pass (:func:`scatter_corner_gradients`) and the optimiser's step on the rows a
+step touched (:func:`adam_rows`, for :class:`opennerf_core.optim.LazyGridAdam`).
 
 On the CPU it runs compiled by ``torch.compile`` (inductor fuses its ~40 element-wise operations on [N, 8] tensors
 into one loop). Measured on this 2-core CPU for 262,144 points (a training step's density samples): 46-91 ms eager,
@@ -130,6 +131,23 @@ fast_scatter_corner_gradients = CompiledKernel(scatter_corner_gradients, _scatte
 training step without depth."""
 
 
+def adam_rows(table: Tensor, m: Tensor, rows: Tensor, g: Tensor, b1: float, scale: Tensor, lr: Tensor,
+              max_step: float) -> None:
+    """One step on the distinct ``rows`` [T] of ``table`` [V, C] with gradients ``g`` [T, C], in place: the momentum
+    ``m`` [V, C] of those rows becomes ``b1 m + (1 - b1) g``, and the rows move by ``-lr clamp(m scale, +-max_step)``
+    (``scale``: Adam's bias correction over the grid's RMS; ``scale`` and ``lr`` are 0-d tensors, so that a compiled
+    kernel is not made again when they change)."""
+    mt = m[rows] * b1 + g * (1.0 - b1)
+    m.index_put_((rows,), mt)
+    table.index_put_((rows,), -(mt * scale).clamp(-max_step, max_step) * lr, accumulate=True)
+
+
+fast_adam_rows = CompiledKernel(adam_rows, adam_rows, "grid optimiser steps")
+""":func:`adam_rows`, compiled on the CPU: the gather, the update and both scatters in one loop. Measured on this
+2-core CPU, one thread: 100,000 rows of 8 channels 10.4 ms against 25.8 ms eagerly, 60,000 of 16 4.8 against 14.5
+ms (200,000 of one channel: 6.2 against 5.1 ms)."""
+
+
 def warm_up() -> bool:
     """Compile the CPU kernel now (a few points through it), so the first training step does not wait for it.
     Returns whether the compiled kernel is in use."""
@@ -140,8 +158,10 @@ def warm_up() -> bool:
     rows = torch.zeros((4, 8), dtype=torch.int64)
     fast_scatter_corner_gradients(torch.zeros(2, 3), torch.zeros(2, dtype=torch.bool), rows, torch.ones(4, 8),
                                   torch.ones(4, 3))
+    fast_adam_rows(torch.zeros(2, 3), torch.zeros(2, 3), torch.tensor([1]), torch.ones(1, 3), 0.9, torch.tensor(1.0),
+                   torch.tensor(0.1), 5.0)
     return bool(fast_corner_rows_weights.compiled)
 
 
-__all__ = ["CompiledKernel", "corner_rows_weights", "fast_corner_rows_weights", "fast_scatter_corner_gradients",
-           "scatter_corner_gradients", "warm_up"]
+__all__ = ["CompiledKernel", "adam_rows", "corner_rows_weights", "fast_adam_rows", "fast_corner_rows_weights",
+           "fast_scatter_corner_gradients", "scatter_corner_gradients", "warm_up"]

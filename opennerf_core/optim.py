@@ -12,26 +12,8 @@ loss's scale, and costs nothing.
 from __future__ import annotations
 
 import torch
-from torch import Tensor
 
-from opennerf_core.grid_kernels import CompiledKernel
-
-
-def adam_rows(table: Tensor, m: Tensor, rows: Tensor, g: Tensor, b1: float, scale: Tensor, lr: Tensor,
-              max_step: float) -> None:
-    """One step on the distinct ``rows`` [T] of ``table`` [V, C] with gradients ``g`` [T, C], in place: the momentum
-    ``m`` [V, C] of those rows becomes ``b1 m + (1 - b1) g``, and the rows move by ``-lr clamp(m scale, +-max_step)``
-    (``scale``: Adam's bias correction over the grid's RMS; ``scale`` and ``lr`` are 0-d tensors, so that a compiled
-    kernel is not made again when they change)."""
-    mt = m[rows] * b1 + g * (1.0 - b1)
-    m.index_put_((rows,), mt)
-    table.index_put_((rows,), -(mt * scale).clamp(-max_step, max_step) * lr, accumulate=True)
-
-
-fast_adam_rows = CompiledKernel(adam_rows, adam_rows, "grid optimiser steps")
-""":func:`adam_rows`, compiled on the CPU: the gather, the update and both scatters in one loop. Measured on this
-2-core CPU, one thread: 100,000 rows of 8 channels 10.4 ms against 25.8 ms eagerly, 60,000 of 16 4.8 against 14.5
-ms (200,000 of one channel: 6.2 against 5.1 ms)."""
+from opennerf_core.grid_kernels import fast_adam_rows
 
 
 class LazyGridAdam(torch.optim.Optimizer):

@@ -3,13 +3,14 @@
 weights), the scatter of its backward pass (:func:`scatter_corner_gradients`) and the optimiser's step on the rows a
 step touched (:func:`adam_rows`, for :class:`opennerf_core.optim.LazyGridAdam`).
 
-On the CPU it runs compiled by ``torch.compile`` (inductor fuses its ~40 element-wise operations on [N, 8] tensors
-into one loop). Measured on this 2-core CPU for 262,144 points (a training step's density samples): 46-91 ms eager,
-18 ms compiled, with identical rows and weights; the density reads were about a third of a training step without
-depth (since then halved again by arithmetic in float32 and int32, see the function). The first call compiles
-(~30 s here; inductor's cache on disk makes later processes faster), so the node warms
-it up at start (:func:`warm_up`). Where compiling fails (no C++ compiler, an unsupported platform) or
-``OPENNERF_COMPILE=0`` is set, the eager function runs, with one log line. On other devices it runs eagerly.
+On the CPU each runs compiled by ``torch.compile`` (:class:`CompiledKernel`). The grid read: inductor fuses its ~40
+element-wise operations on [N, 8] tensors into one loop; measured on this 2-core CPU for 262,144 points (a training
+step's density samples), 46-91 ms eager, 18 ms compiled, with identical rows and weights, when the density reads were
+about a third of a training step without depth (since then halved again by arithmetic in float32 and int32, see the
+function). The scatter and the optimiser's step: the products fused into the scatters (figures at each kernel). The
+first calls compile (~30 s here; inductor's cache on disk makes later processes faster), so the node warms them up
+at start (:func:`warm_up`). Where compiling fails (no C++ compiler, an unsupported platform) or
+``OPENNERF_COMPILE=0`` is set, the eager functions run, with one log line each. On other devices they run eagerly.
 """
 
 from __future__ import annotations

@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+from opennerf_core import grid_kernels
 from opennerf_core.optim import LazyGridAdam
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
@@ -116,7 +117,12 @@ def test_sparse_row_gradients_update_only_the_gathered_rows():
     assert torch.all(torch.sign(delta[nz]) == -torch.sign(dense_grad[nz]))
 
 
-def test_sparse_and_dense_layouts_take_the_same_step():
+@pytest.mark.parametrize("compiled", [True, False])
+def test_sparse_and_dense_layouts_take_the_same_step(compiled, monkeypatch):
+    """Rows [V, C] with a row-sparse gradient (the step on the touched rows: compiled on the CPU, and eager) and a
+    [1, C, *spatial] grid with a dense one (always eager) move alike."""
+    if not compiled:
+        monkeypatch.setattr(grid_kernels.fast_adam_rows, "compiled", False)
     g = torch.Generator().manual_seed(6)
     values = torch.randn(30, 2, generator=g)
     grad = torch.zeros(30, 2)

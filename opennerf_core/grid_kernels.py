@@ -33,7 +33,8 @@ def corner_rows_weights(points: Tensor, index: Tensor, lo: Tensor, dims: Tensor,
     unallocated block, or outside the index, gets row ``null_row`` and weight 0."""
     # The voxel and block arithmetic is done in the points' float type (exact for cells within 2^24 voxels of the
     # origin, 167 km at 1 cm; farther ones fall outside the index anyway) and the flat offsets in int32: int64
-    # division does not vectorise, and this form took half the time (97,000 points: 5-7 ms against 11-12 ms).
+    # division does not vectorise, and this form took half the time compiled (97,000 points: 5-7 ms against 11-12 ms
+    # for the int64 form, a probe; bench/bench_grid_kernels.py times this form compiled against eager).
     p = points / voxel
     cell = torch.floor(p)
     frac = p - cell
@@ -127,9 +128,10 @@ class CompiledKernel:
 fast_corner_rows_weights = CompiledKernel(corner_rows_weights, corner_rows_weights, "grid reads")
 """:func:`corner_rows_weights`, compiled on the CPU (see the module's docstring)."""
 fast_scatter_corner_gradients = CompiledKernel(scatter_corner_gradients, _scatter_eager, "grid gradients")
-""":func:`scatter_corner_gradients`, compiled on the CPU. Measured on this 2-core CPU, one thread, 49,000 points of
-8 and 16 channels: 9.4 and 7.4 ms compiled against 25.5 and 18.9 ms eagerly; the scatter was about a fifth of a
-training step without depth."""
+""":func:`scatter_corner_gradients`, compiled on the CPU. ``bench/bench_grid_kernels.py`` (this 2-core CPU, one
+thread, the touched flags included): 49,000 points of 8 and 16 channels 22.2 and 14.2 ms compiled against 52.5 and
+31.9 ms eagerly; 97,000 of one channel 15.4 against 12.9 ms (slower: the density grids could stay eager). The
+scatter was about a fifth of a training step without depth."""
 
 
 def adam_rows(table: Tensor, m: Tensor, rows: Tensor, g: Tensor, b1: float, scale: Tensor, lr: Tensor,
@@ -144,9 +146,9 @@ def adam_rows(table: Tensor, m: Tensor, rows: Tensor, g: Tensor, b1: float, scal
 
 
 fast_adam_rows = CompiledKernel(adam_rows, adam_rows, "grid optimiser steps")
-""":func:`adam_rows`, compiled on the CPU: the gather, the update and both scatters in one loop. Measured on this
-2-core CPU, one thread: 100,000 rows of 8 channels 10.4 ms against 25.8 ms eagerly, 60,000 of 16 4.8 against 14.5
-ms (200,000 of one channel: 6.2 against 5.1 ms)."""
+""":func:`adam_rows`, compiled on the CPU: the gather, the update and both scatters in one loop.
+``bench/bench_grid_kernels.py`` (one thread): 100,000 rows of 8 channels 13.5 ms against 30.9 ms eagerly, 60,000 of
+16 5.8 against 15.5 ms; 200,000 of one channel 5.3 against 3.9 ms (slower)."""
 
 
 def warm_up() -> bool:

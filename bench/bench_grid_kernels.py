@@ -79,8 +79,8 @@ def main(argv: list[str] | None = None) -> int:
         rows = torch.randperm(table)[:touched_rows].sort().values
         g = torch.randn(touched_rows, channels)
         consts = (0.9, torch.tensor(2.0), torch.tensor(0.05), 5.0)
-        t1, m1, t2, m2 = (torch.randn(table, channels) for _ in range(4))
-        t2.copy_(t1), m2.copy_(m1)
+        t1, m1 = torch.randn(table, channels), torch.randn(table, channels)
+        t2, m2 = t1.clone(), m1.clone()
         gk.fast_adam_rows(t1, m1, rows, g, *consts)
         gk.adam_rows(t2, m2, rows, g, *consts)
         assert torch.allclose(t1, t2, atol=1e-5) and torch.allclose(m1, m2, atol=1e-5)

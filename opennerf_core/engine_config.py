@@ -59,6 +59,11 @@ class EngineConfig:
     """Keyframes without sensor depth also get dense depth targets where two stereo partners agree (OpenCV's
     rectification and semi-global matching with their known poses; ``sfm/stereo.py``), between the triangulated
     points."""
+    plane_target_weight: float = 0.5
+    """Without sensor depth, a keyframe's masks whose depth targets lie on a bounding plane (a floor or a wall that
+    every camera sees from one side; ``sfm/bounding_planes.py``) give their pixels without a target the plane's depth,
+    with this weight (stereo's; 0: none). A tiled floor gets almost no targets of its own: its periodic texture
+    repeats along the epipolar lines, and half of the few it got on the demo were wrong."""
     triangulate_window: int = 32
     """Triangulate over at most this many of the latest keyframes without depth at a time (the node runs it
     incrementally, off the callback threads)."""

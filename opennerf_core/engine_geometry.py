@@ -10,6 +10,8 @@ import logging
 import numpy as np
 import torch
 
+from opennerf_core.geometry import backproject_depth
+
 log = logging.getLogger("opennerf_core.engine")
 
 
@@ -64,4 +66,74 @@ def triangulate_keyframes(engine, progress: bool = False, window: int | None = N
                     torch.as_tensor(tri.points, dtype=torch.float32, device=engine.device),
                     engine.config.trainer.init_density_value)
     engine.triangulated_points = len(tri.points)
+    if done:
+        update_bounding_planes(engine)
     return done
+
+
+def update_bounding_planes(engine, per_keyframe: int = 2000) -> int:
+    """Fit the bounding planes (:func:`opennerf_core.sfm.bounding_planes.fit_bounding_planes`) to the measured
+    depth targets of every keyframe without sensor depth (at most ``per_keyframe`` points of each), keep them as
+    ``engine.bounding_planes`` and give the pixels of the masks that lie on one the plane's depth
+    (:func:`~opennerf_core.sfm.bounding_planes.plane_depth_targets`), with the map's blocks around them. The fits run
+    without the engine lock. Returns how many planes there are."""
+    from opennerf_core.sfm.bounding_planes import fit_bounding_planes, plane_depth_targets
+
+    cfg = engine.config
+    rng = np.random.default_rng(cfg.seed)
+    with engine.locked():
+        if cfg.plane_target_weight <= 0:
+            return 0
+        chunks, centres, views = [], [], []
+        data = engine.store.stacked() if len(engine.store) else None
+        for pos, kf in enumerate(engine.store.keyframes):
+            if kf.frame.depth is not None:
+                continue
+            centres.append(np.asarray(kf.frame.pose_c2w, np.float64)[:3, 3])
+            got = [p for p in engine._target_points(pos, measured=True) if p is not None and len(p)]
+            if got:
+                pts = np.concatenate(got)
+                chunks.append(pts[rng.choice(len(pts), per_keyframe, replace=False)] if len(pts) > per_keyframe
+                              else pts)
+            rows = kf.knowledge.rows.get("object")
+            if rows is not None:
+                depth = np.where(data["depth_plane"][pos].cpu().numpy(), np.nan, data["depth"][pos].cpu().numpy())
+                views.append((kf.frame.index, depth, rows, kf.frame.K, kf.frame.pose_c2w))
+    if not chunks:
+        return 0
+    points = np.concatenate(chunks)
+    planes = fit_bounding_planes(points, np.stack(centres), seed=cfg.seed)
+    limit = _plane_depth_limit(engine, views)
+    plane_depths = ({index: plane_depth_targets(depth, rows, K, c2w, planes, limit)
+                     for index, depth, rows, K, c2w in views} if len(planes) and cfg.plane_target_weight > 0 else {})
+    filled = 0
+    with engine.locked():
+        engine.bounding_planes = torch.as_tensor(planes, dtype=torch.float32)
+        positions = {kf.frame.index: i for i, kf in enumerate(engine.store.keyframes)}
+        for index, depth in plane_depths.items():
+            pos = positions.get(index)
+            if pos is None:
+                continue
+            filled += engine.store.set_plane_depth(pos, depth, cfg.plane_target_weight)
+            if engine.model is not None and np.isfinite(depth).any():
+                kf = engine.store.keyframes[pos]
+                pts = backproject_depth(np.nan_to_num(depth, nan=0.0), kf.frame.K, kf.frame.pose_c2w, stride=2)[0]
+                engine.map.allocate_sparse(None, pts, origin=kf.frame.pose_c2w[:3, 3])
+    engine.plane_target_pixels = filled
+    if len(planes):
+        log.info("%d bounding planes (n . x + d = 0, cameras on the positive side): %s; %d pixels of %d keyframes "
+                 "take a plane's depth (within %.1f m)", len(planes),
+                 "; ".join(" ".join(f"{v:+.3f}" for v in plane) for plane in planes), filled, len(plane_depths), limit)
+    return len(planes)
+
+
+def _plane_depth_limit(engine, views: list) -> float:
+    """How far a plane's depth reaches (z): the map's ``max_depth`` when set, else ``auto_depth_factor`` times the
+    median measured target depth (the rule sensor depth follows), within ``max_depth_limit``."""
+    cfg = engine.config.map
+    if cfg.max_depth > 0:
+        return float(cfg.max_depth)
+    depths = np.concatenate([d[np.isfinite(d)] for _, d, *_ in views]) if views else np.zeros(0)
+    if depths.size == 0:
+        return float(cfg.max_depth_limit)
+    return float(min(cfg.max_depth_limit, cfg.auto_depth_factor * np.median(depths)))

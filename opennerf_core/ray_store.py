@@ -63,6 +63,8 @@ class RayStore:
             # Where the target is a dense surface measurement (sensor or stereo), not a triangulated point.
             "depth_dense": np.isfinite(np.asarray(f.depth, np.float32)) if f.depth is not None
             else np.zeros(f.rgb.shape[:2], bool),
+            # Where the target is a bounding plane's depth (engine_geometry.update_bounding_planes), not a measurement.
+            "depth_plane": np.zeros(f.rgb.shape[:2], bool),
             # The pose correction and its Adam state (pose_refinement.PoseAdam), zero until training moves it.
             "pose": np.zeros((4, 6), np.float32),
         }
@@ -157,7 +159,25 @@ class RayStore:
         self._slots["depth_weight"][position].copy_(torch.from_numpy(np.ascontiguousarray(weight, np.float32)))
         mask = np.zeros(np.shape(depth), bool) if dense is None else np.asarray(dense, bool) & np.isfinite(depth)
         self._slots["depth_dense"][position].copy_(torch.from_numpy(np.ascontiguousarray(mask)))
+        self._slots["depth_plane"][position].zero_()
         self.depth_version += 1
+
+    def set_plane_depth(self, position: int, depth: np.ndarray, weight: float) -> int:
+        """Replace a keyframe's bounding-plane depth targets (``depth`` [H, W], NaN where none) with weight
+        ``weight``: the previous ones are cleared, the new ones fill only pixels without a measured target (they
+        count as dense). Returns how many pixels got one."""
+        plane = self._slots["depth_plane"][position]
+        d, w = self._slots["depth"][position], self._slots["depth_weight"][position]
+        d[plane] = float("nan")
+        w[plane] = 0.0
+        self._slots["depth_dense"][position][plane] = False
+        new = torch.from_numpy(np.ascontiguousarray(depth, np.float32)).to(d.device)
+        fill = torch.isfinite(new) & ~torch.isfinite(d)
+        d[fill], w[fill] = new[fill], float(weight)
+        self._slots["depth_dense"][position][fill] = True
+        plane.copy_(fill)
+        self.depth_version += 1
+        return int(fill.sum())
 
     def stacked(self) -> dict[str, Tensor]:
         """name -> [N, ...] views of the filled slots (valid until the next add or remove)."""

@@ -139,6 +139,10 @@ def test_keyframes_without_depth_get_stereo_targets_between_their_triangulated_p
         assert ok.sum() > 0.05 * (truth > 0).sum()  # thousands of pixels a view, where SfM gives a few hundred
         assert np.median(rel) < 0.02 and (rel > 0.05).mean() < 0.1
         assert on_background(np.where(stereo_pixels, depth, np.nan), truth) < 0.01
+    # Eight views 7.5 degrees apart see too little of the floor to trust a plane there (its few targets spread over
+    # about one camera distance): no bounding plane, no plane depth.
+    assert engine.bounding_planes is None or len(engine.bounding_planes) == 0
+    assert not slots["depth_plane"].any()
     engine.train(2)  # a field without depth: its rays with targets get the free-space loss
     assert engine.trainer.last_losses["free_space"] > 0.0  # a new field has density in front of the targets
 

@@ -38,6 +38,9 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-stereo", action="store_true",
                    help="without depth, train on the triangulated points' depth alone, not also on the stereo depth "
                    "between them (EngineConfig.stereo_depth)")
+    p.add_argument("--no-bounding-planes", action="store_true",
+                   help="without depth, give no mask that lies on a bounding plane (a floor, a wall) the plane's "
+                   "depth (EngineConfig.plane_target_weight 0)")
     p.add_argument("--no-centering", action="store_true",
                    help="fuse and distil the raw embeddings, as the paper does, not the embeddings minus their "
                    "model's mean (the default; see KnowledgeConfig.center_embeddings)")
@@ -136,6 +139,8 @@ def run(args: argparse.Namespace) -> int:
                                                                 center_embeddings=not args.no_centering),
         stereo_depth=not args.no_stereo,
     )
+    if args.no_bounding_planes:
+        config.plane_target_weight = 0.0
     if args.models:
         config.backend = "onnx"
         config.backend_options = {"models_dir": args.models}
@@ -207,8 +212,10 @@ def run(args: argparse.Namespace) -> int:
     t1 = time.monotonic()
     if any(f.depth is None for f in train_frames):  # no depth camera: sparse geometry from the images themselves
         got = engine.triangulate_keyframes(progress=not args.quiet, window=0)
+        planes = engine.bounding_planes
         print(f"triangulated {engine.triangulated_points} points for {got} keyframes without depth "
-              f"({time.monotonic() - t1:.1f} s)")
+              f"({time.monotonic() - t1:.1f} s); {0 if planes is None else len(planes)} bounding planes, "
+              f"{engine.plane_target_pixels} pixels with a plane's depth")
     losses = engine.train(iters, progress=not args.quiet, time_budget_s=args.time_budget)
     t_train = time.monotonic() - t1
     print(f"trained {engine.step_count} steps in {t_train:.1f} s: psnr {losses.get('psnr', float('nan')):.2f}, "

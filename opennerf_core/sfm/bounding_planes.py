@@ -1,0 +1,247 @@
+"""Bounding planes: the large planes of a map's sparse geometry that every camera sees from the same side and that
+nothing seen lies beyond (a floor, a wall, a ceiling), and the depth they give the masks that lie on them.
+
+Why: without depth, a large flat surface of periodic texture (the demo's tiled floor, seen at a grazing angle) gets
+almost no depth targets (its SIFT and stereo matches repeat along the epipolar lines: 0.6 % of the floor's pixels,
+half of them wrong), so its density did not form and the environment map explained its flat colour (opacity 0.25).
+The plane is found where the few good targets agree, and a mask - the 2D stage's own grouping of pixels into one
+surface - whose targets mostly lie on it takes the plane's depth where it has none. A plane alone could not say
+which pixels see it: a ray towards the floor may end on a table leg in front of it. A one-sided bound on every ray
+towards the plane (the ray ends before it) was tried and not kept: without a depth, the density it asked for formed
+as floaters anywhere in front (demo without depth, seed 0: the table legs' rendered depth more than 10 % off on 39 %
+of their pixels against 7 %, the table's FPR95 13.7 against 1.5)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from opennerf_core.geometry import image_rays
+
+
+@dataclass(frozen=True)
+class BoundingPlaneOptions:
+    """How bounding planes are found among the depth targets' world points."""
+
+    max_planes: int = 6
+    """At most this many planes, at least ``min_angle_deg`` apart."""
+    directions: int = 1500
+    """Candidate normals, spread evenly over the sphere (a Fibonacci lattice), the best refined on their inliers."""
+    inlier_distance: float = 0.015
+    """A point within this fraction of the median camera-to-point distance (the targets' scale) of the plane
+    supports it (triangulated and stereo depths on a grazing floor are off by a few per cent)."""
+    max_beyond: float = 0.01
+    """At most this fraction of the points may lie beyond the plane by more than twice the inlier distance (wrong
+    triangulations and stereo matches do; a table top, with the floor's points beyond it, has many more)."""
+    tail: float = 0.1
+    """The plane is looked for among this fraction of the points nearest the far side along its normal."""
+    min_support: float = 0.004
+    """A plane needs at least this fraction of all the points as support, and at least ``min_points``: a real
+    surface, not the tail of a cloud."""
+    min_points: int = 30
+    min_extent: float = 2.0
+    """The supporting points spread over at least this many median camera-to-point distances along both directions
+    in the plane (5th to 95th percentile): a floor or a wall, not a few object faces that happen to line up. The
+    demo's floor spreads over 4.3; eight views 7.5 degrees apart found four planes of 0.6-1.0 through the backs of
+    the objects and a floor tilted by 6 degrees, which the masks then spread over their pixels."""
+    camera_clearance: float = 0.05
+    """Every camera lies on the near side, at least this fraction of the median camera-to-point distance away."""
+    min_angle_deg: float = 30.0
+    """Two planes' normals differ by at least this much (the best of a family of near-parallel candidates)."""
+    max_points: int = 10000
+    """Points are subsampled to this many before fitting (the search is O(directions x points))."""
+
+
+def fit_bounding_planes(points: np.ndarray, camera_centres: np.ndarray,
+                        options: BoundingPlaneOptions | None = None, seed: int = 0) -> np.ndarray:
+    """[P, 4] planes (n, d) with unit n pointing to the cameras' side (n . c + d > 0 for every camera centre c)
+    among ``points`` [N, 3] (depth targets in world coordinates) seen from ``camera_centres`` [M, 3]; [0, 4] when
+    none qualifies, best supported first.
+
+    A bounding plane supports the point set from outside: for each candidate normal n, the offsets n . x of the
+    points nearest the far side are binned at the inlier distance, and the plane is the most populated offset that
+    almost nothing lies beyond (``max_beyond``). It qualifies when enough points lie on it (``min_support``) and
+    every camera is clear of it on the near side. The best candidates are refitted to their supporting points by
+    least squares."""
+    opt = options or BoundingPlaneOptions()
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    cams = np.asarray(camera_centres, dtype=np.float64).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    none = np.zeros((0, 4))
+    if len(pts) < opt.min_points or len(cams) == 0:
+        return none
+    rng = np.random.default_rng(seed)
+    if len(pts) > opt.max_points:
+        pts = pts[rng.choice(len(pts), opt.max_points, replace=False)]
+    probe = cams[rng.choice(len(cams), min(len(cams), 16), replace=False)]
+    scale = float(np.median(np.linalg.norm(pts[:, None, :] - probe[None], axis=2).min(axis=1)))
+    if not scale > 0:
+        return none
+    tol = opt.inlier_distance * scale
+    need = max(opt.min_points, int(np.ceil(opt.min_support * len(pts))))
+    normals = _sphere(opt.directions)  # [K, 3]
+    base, support = _supporting_offsets(pts @ normals.T, tol, opt)  # [K], [K]
+    clearance = opt.camera_clearance * scale
+    clear = (cams @ normals.T - base).min(axis=0) >= clearance
+    planes: list[np.ndarray] = []
+    for j in np.argsort(-np.where(clear, support, -1)):
+        if len(planes) >= opt.max_planes or not clear[j] or support[j] < need:
+            break
+        if any(float(normals[j] @ q[:3]) > np.cos(np.radians(opt.min_angle_deg)) for q in planes):
+            continue
+        plane = _refined(pts, normals[j], float(base[j]), tol, opt)
+        if plane is None or np.min(cams @ plane[:3] + plane[3]) < clearance:
+            continue
+        on = np.abs(pts @ plane[:3] + plane[3]) <= tol
+        if on.sum() < need or _extent(pts[on], plane[:3]) < opt.min_extent * scale:
+            continue
+        if any(float(plane[:3] @ q[:3]) > np.cos(np.radians(opt.min_angle_deg)) for q in planes):
+            continue
+        planes.append(plane)
+    return np.stack(planes) if planes else none
+
+
+def _supporting_offsets(offsets: np.ndarray, tol: float, opt: BoundingPlaneOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Per column of ``offsets`` [N, K] (the points along K normals): the bounding plane's offset [K] and its
+    support [K] (points within ``tol``): the most populated window of width 2 tol among the ``tail`` lowest offsets
+    that at most ``max_beyond`` of the points lie below by more than 2 tol."""
+    n, k = offsets.shape
+    lo = np.partition(offsets, 0, axis=0)[0]
+    hi = np.partition(offsets, int(opt.tail * (n - 1)), axis=0)[int(opt.tail * (n - 1))]
+    bins = int(np.clip(np.ceil((hi - lo).max() / tol), 1, 4096))
+    idx = np.floor((offsets - lo) / tol).astype(np.int64)
+    keep = idx < bins
+    cols = np.broadcast_to(np.arange(k), offsets.shape)
+    counts = np.bincount((cols[keep] * bins + idx[keep]), minlength=k * bins).reshape(k, bins)  # [K, B]
+    window = counts.copy()
+    window[:, 1:] += counts[:, :-1]  # bins b-1 and b: offsets within tol of the bin's lower edge... roughly 2 tol wide
+    below = np.cumsum(counts, axis=1) - counts  # points in the bins before b
+    beyond = np.zeros_like(below)
+    beyond[:, 2:] = below[:, :-2]  # before b - 2: more than ~2 tol below the window
+    ok = beyond <= opt.max_beyond * n
+    best = np.argmax(np.where(ok, window, -1), axis=1)  # [K]
+    support = window[np.arange(k), best]
+    return lo + best * tol, support
+
+
+def _extent(points: np.ndarray, normal: np.ndarray) -> float:
+    """The smaller of the points' two spreads in the plane with ``normal`` (5th to 95th percentile)."""
+    _, _, vt = np.linalg.svd(np.eye(3) - np.outer(normal, normal))
+    inplane = points @ vt[:2].T  # [N, 2] coordinates along two in-plane axes
+    spread = np.percentile(inplane, 95, axis=0) - np.percentile(inplane, 5, axis=0)
+    return float(spread.min())
+
+
+def _sphere(count: int) -> np.ndarray:
+    """[count, 3] unit vectors spread evenly over the sphere (Fibonacci lattice)."""
+    i = np.arange(count) + 0.5
+    z = 1.0 - 2.0 * i / count
+    r = np.sqrt(np.clip(1.0 - z * z, 0.0, None))
+    phi = np.pi * (1.0 + 5.0**0.5) * i
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def _refined(pts: np.ndarray, normal: np.ndarray, base: float, tol: float,
+             opt: BoundingPlaneOptions) -> np.ndarray | None:
+    """The plane n . x = base refitted to the points near it: iteratively reweighted least squares with Tukey's
+    biweight over a slab of 3 ``tol`` (a noisy floor's points, seen from one side, tilt a plain fit through a thin
+    slab towards the candidate's lattice direction); as (n, d) with n . x + d >= 0 on the near side; None when it
+    falls apart or too many points lie beyond it (``max_beyond``, by more than 3 ``tol``)."""
+    n, b, slab = normal, base, 3.0 * tol
+    for _ in range(10):
+        r = pts @ n - b
+        sel = np.abs(r) <= slab
+        if sel.sum() < 3:
+            return None
+        w = (1.0 - (r[sel] / slab) ** 2) ** 2
+        centre = (pts[sel] * w[:, None]).sum(axis=0) / w.sum()
+        _, s, vt = np.linalg.svd((pts[sel] - centre) * np.sqrt(w)[:, None], full_matrices=False)
+        if s[1] <= 1e-9:
+            return None
+        n = vt[-1] if vt[-1] @ n > 0 else -vt[-1]
+        b = float(n @ centre)
+    if np.mean(pts @ n - b < -slab) > opt.max_beyond:
+        return None
+    return np.concatenate([n, [-b]])
+
+
+def distance_to_planes(origins: torch.Tensor, dirs: torch.Tensor, planes: torch.Tensor) -> torch.Tensor:
+    """[N] distance along each ray (``origins``, unit ``dirs`` [N, 3]) to the nearest bounding plane it is headed
+    for, inf when it is headed for none (``planes`` [P, 4] as :func:`fit_bounding_planes`)."""
+    inf = torch.full_like(origins[:, 0], float("inf"))
+    if planes.shape[0] == 0:
+        return inf
+    n, d = planes[:, :3].to(origins.dtype), planes[:, 3].to(origins.dtype)
+    side = origins @ n.T + d  # [N, P] > 0 on the cameras' side
+    speed = dirs @ n.T  # [N, P] < 0 when heading for the plane
+    heading = (speed < -1e-6) & (side > 0)
+    t = torch.where(heading, side / (-speed).clamp_min(1e-6), inf[:, None])
+    return t.min(dim=1).values
+
+
+@dataclass(frozen=True)
+class PlaneTargetOptions:
+    """Which masks of a keyframe lie on a bounding plane, so that their pixels take the plane's depth."""
+
+    min_targets: int = 8
+    """A mask needs at least this many depth targets (triangulated or stereo) to be judged."""
+    edge: float = 0.015
+    """Pixels within this fraction of the image width of the mask's outline keep no plane depth: a mask's outline
+    is off by a few pixels (SAM's boundary noise), and a floor's that spills onto a table leg would pull the leg
+    into the floor."""
+    on_plane: float = 0.05
+    """A target within this fraction of its depth of the plane lies on it."""
+    min_share: float = 0.4
+    """At least this share of a mask's targets lie on the plane..."""
+    max_in_front: float = 0.6
+    """...and at most this share lie in front of it by more than ``on_plane``. The demo's floor masks had 30-60 %
+    of their few targets that far in front (a periodic texture's wrong matches), an object standing on the floor
+    nearly all of them. Measured on the demo without depth (63 keyframes, the true depth as reference): 55 % of the
+    floor's pixels got the plane's depth, none of them more than 5 % off, and 0.7 % of the table's (masks leaked
+    into the floor); with (0.6, 0.15) 12.8 % of the floor's."""
+
+
+def plane_depth_targets(depth: np.ndarray, rows: np.ndarray, K: np.ndarray, c2w: np.ndarray, planes: np.ndarray,
+                        max_depth: float, options: PlaneTargetOptions | None = None) -> np.ndarray:
+    """[H, W] z-depth of the bounding plane where a keyframe's mask lies on it, NaN elsewhere.
+
+    ``depth`` [H, W]: the keyframe's depth targets (z, NaN where none); ``rows`` [H, W]: its object-level mask rows
+    (0: no mask); ``planes`` [P, 4] as :func:`fit_bounding_planes`. A mask lies on a plane when most of its targets
+    do (:class:`PlaneTargetOptions`); its pixels without a target whose ray meets that plane within ``max_depth``
+    (z) get the plane's depth. The masks say which pixels are one surface, which the plane alone cannot: a ray
+    towards the floor may end on a table leg in front of it."""
+    opt = options or PlaneTargetOptions()
+    H, W = depth.shape
+    out = np.full((H, W), np.nan, np.float32)
+    if len(planes) == 0 or not (rows > 0).any():
+        return out
+    o, d, cos = image_rays(np.asarray(K, np.float64), np.asarray(c2w, np.float64), W, H)
+    z_all = []
+    for plane in planes:  # per plane: its z-depth per pixel (inf where the ray does not meet it)
+        zp = distance_to_planes(o.double(), d.double(), torch.as_tensor(plane[None], dtype=torch.float64))
+        z_all.append((zp * cos.double()).numpy().reshape(H, W))
+    has = np.isfinite(depth)
+    radius = int(round(opt.edge * W))
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1,) * 2) if radius > 0 else None
+    flat_rows = rows.reshape(-1)
+    for r in np.unique(flat_rows[flat_rows > 0]):
+        mask = rows == r
+        targets = mask & has
+        if targets.sum() < opt.min_targets:
+            continue
+        for zp in z_all:
+            meets = np.isfinite(zp[targets])
+            if not meets.mean() > 0.9:  # the mask's rays must head for the plane
+                continue
+            rel = (depth[targets][meets] - zp[targets][meets]) / zp[targets][meets]  # < 0: in front of the plane
+            share = float(np.mean(np.abs(rel) <= opt.on_plane))
+            front = float(np.mean(rel < -opt.on_plane))
+            if share >= opt.min_share and front <= opt.max_in_front:
+                inner = cv2.erode(mask.astype(np.uint8), kernel).astype(bool) if kernel is not None else mask
+                fill = inner & ~has & np.isfinite(zp) & (zp <= max_depth)
+                out[fill] = zp[fill]
+                break
+    return out

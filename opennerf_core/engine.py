@@ -182,8 +182,8 @@ class Engine:
 
     def _target_points(self, position: int, measured: bool = False) -> tuple[np.ndarray | None, np.ndarray | None]:
         """World points of a keyframe's depth targets without sensor depth: (triangulated, stereo and bounding-plane;
-        ``measured``: stereo only), each None when it has none (both for a keyframe with sensor depth, whose blocks
-        come from that depth)."""
+        ``measured``: stereo only, without the planes' depth), each None when it has none (both for a keyframe with
+        sensor depth, whose blocks come from that depth)."""
         kf = self.store.keyframes[position]
         if kf.frame.depth is not None:
             return None, None

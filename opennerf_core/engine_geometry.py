@@ -104,8 +104,9 @@ def update_bounding_planes(engine, per_keyframe: int = 2000) -> int:
     points = np.concatenate(chunks)
     planes = fit_bounding_planes(points, np.stack(centres), seed=cfg.seed)
     limit = _plane_depth_limit(engine, views)
-    plane_depths = ({index: plane_depth_targets(depth, rows, K, c2w, planes, limit)
-                     for index, depth, rows, K, c2w in views} if len(planes) and cfg.plane_target_weight > 0 else {})
+    # Every keyframe gets its plane depth anew (none where the planes are gone: the old is cleared).
+    plane_depths = {index: plane_depth_targets(depth, rows, K, c2w, planes, limit)
+                    for index, depth, rows, K, c2w in views}
     filled = 0
     with engine.locked():
         engine.bounding_planes = torch.as_tensor(planes, dtype=torch.float32)

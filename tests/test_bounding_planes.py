@@ -95,7 +95,7 @@ def test_a_mask_whose_targets_lie_on_the_floor_takes_the_floors_depth_and_an_obj
     out = plane_depth_targets(depth, rows, K, c2w, planes, max_depth=10.0)
     filled = np.isfinite(out)
     np.testing.assert_allclose(out[filled], z_floor[filled], rtol=1e-5)
-    assert filled.sum() > 0.8 * ((rows == 1) & ~np.isfinite(depth)).sum()
+    assert filled.sum() > 0.6 * ((rows == 1) & ~np.isfinite(depth)).sum()
     assert not np.isfinite(out[rows == 2]).any()  # the box keeps its own geometry
     ring = np.zeros_like(filled)
     ring[24:41, 29:51] = True
@@ -103,6 +103,8 @@ def test_a_mask_whose_targets_lie_on_the_floor_takes_the_floors_depth_and_an_obj
     ring[[24, 24, 40, 40], [29, 50, 29, 50]] = False  # the diagonal corners (the 3x3 ellipse is a cross)
     assert not (filled & ring).any()  # and the floor's pixels next to it none (a mask's outline is noisy)
     assert not np.isfinite(out[np.isfinite(depth)]).any()  # measured targets stay as they are
+    merged = np.where(rows == 2, 1, rows)  # the 2D stage merged the box into the floor's mask: its targets say so
+    assert not np.isfinite(plane_depth_targets(depth, merged, K, c2w, planes, 10.0)[27:38, 32:48]).any()
     near = plane_depth_targets(depth, rows, K, c2w, planes, max_depth=2.0)
     assert np.isfinite(near).any() and np.nanmax(near) <= 2.0  # no plane depth beyond the map's depth range
     assert not np.isfinite(plane_depth_targets(depth, rows, K, c2w, planes[:0], 10.0)).any()
@@ -134,3 +136,35 @@ def test_the_store_replaces_plane_targets_and_never_overwrites_a_measured_one():
     assert np.isfinite(depth).sum() == 2 and int(data["depth_plane"][0].sum()) == 1
     store.set_sparse_depth(0, measured, np.where(np.isfinite(measured), 0.9, 0.0).astype(np.float32))
     assert int(store.stacked()["depth_plane"][0].sum()) == 0  # new measurements clear the plane flags
+
+
+def test_an_engine_without_depth_finds_the_demo_floor_and_gives_its_masks_the_floors_depth():
+    """The demo's orbit in 24 views without depth: triangulation and stereo give the floor a few targets, enough for
+    its plane; the floor's masks then take the plane's depth, and nothing else does."""
+    import dataclasses
+
+    from conftest import make_fast_backend
+    from test_engine import engine_config
+
+    from opennerf_core.engine import Engine
+    from opennerf_core.scenes import SceneConfig, generate_frames
+
+    frames, labels = generate_frames(SceneConfig(num_frames=24, width=200, height=150))
+    frames = list(frames)
+    engine = Engine(engine_config(), backend=make_fast_backend(labels))
+    engine.set_labels(labels)
+    for f in frames:
+        engine.add_keyframe(dataclasses.replace(f, depth=None))
+    engine.triangulate_keyframes(window=0)
+    planes = engine.bounding_planes.numpy()
+    # z = 0, within 2 degrees and 4 cm (COLMAP's threads vary the points between runs; a floor's wrong matches lie in
+    # front of it and draw the fit up by up to 3 cm in 24 views, 1 mm in the demo's 63)
+    assert len(planes) == 1 and planes[0, 2] > np.cos(np.radians(2.0)) and abs(planes[0, 3]) < 0.04
+    slots = engine.store.stacked()
+    plane = slots["depth_plane"].numpy()
+    truth, ids = np.stack([f.depth for f in frames]), np.stack([f.gt_objects for f in frames])
+    floor_id = next(i for i, name in labels.objects.items() if name == "floor")
+    assert plane[ids == floor_id].mean() > 0.05 and np.all(ids[plane] == floor_id)
+    rel = np.abs(slots["depth"].numpy()[plane] - truth[plane]) / truth[plane]
+    assert np.median(rel) < 0.03 and (rel > 0.05).mean() < 0.1
+    assert engine.plane_target_pixels == plane.sum()

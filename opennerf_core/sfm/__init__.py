@@ -3,7 +3,9 @@
 - :func:`run_sfm` (``mapping``): poses and one shared (or the given) pinhole camera from images alone.
 - :func:`triangulate_with_poses` (``triangulation``): sparse points from images with known poses and intrinsics;
   :func:`sparse_depth_maps` (``sparse_depth``) turns them into per-view depth targets (DS-NeRF style);
-  :func:`with_stereo_depth` (``stereo``) fills in dense targets between them from rectified stereo pairs (OpenCV).
+  :func:`with_stereo_depth` (``stereo``) fills in dense targets between them from rectified stereo pairs (OpenCV);
+  :func:`fit_bounding_planes` and :func:`plane_depth_targets` (``bounding_planes``) find the floor and walls among
+  those targets and give the masks that lie on them the plane's depth.
 - :func:`umeyama`, :func:`align_trajectory` (``alignment``): Sim(3) alignment and the absolute trajectory error.
 - :func:`scale_from_depth`, :func:`scale_from_reference` (``scale``): metric scale of an SfM model.
 - :func:`write_tum`, :func:`read_tum` (``tum``): TUM trajectory files.
@@ -32,6 +34,10 @@ _EXPORTS = {
     "StereoOptions": "stereo",
     "stereo_depth_maps": "stereo",
     "with_stereo_depth": "stereo",
+    "BoundingPlaneOptions": "bounding_planes",
+    "PlaneTargetOptions": "bounding_planes",
+    "fit_bounding_planes": "bounding_planes",
+    "plane_depth_targets": "bounding_planes",
     "umeyama": "alignment",
     "align_trajectory": "alignment",
     "AlignmentResult": "alignment",

@@ -64,8 +64,8 @@ def fit_bounding_planes(points: np.ndarray, camera_centres: np.ndarray,
     A bounding plane supports the point set from outside: for each candidate normal n, the offsets n . x of the
     points nearest the far side are binned at the inlier distance, and the plane is the most populated offset that
     almost nothing lies beyond (``max_beyond``). It qualifies when enough points lie on it (``min_support``) and
-    every camera is clear of it on the near side. The best candidates are refitted to their supporting points by
-    least squares."""
+    every camera is clear of it on the near side. The best candidates are refitted to their supporting points
+    (Tukey-weighted least squares) and must spread over ``min_extent``."""
     opt = options or BoundingPlaneOptions()
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     cams = np.asarray(camera_centres, dtype=np.float64).reshape(-1, 3)
@@ -117,7 +117,7 @@ def _supporting_offsets(offsets: np.ndarray, tol: float, opt: BoundingPlaneOptio
     cols = np.broadcast_to(np.arange(k), offsets.shape)
     counts = np.bincount((cols[keep] * bins + idx[keep]), minlength=k * bins).reshape(k, bins)  # [K, B]
     window = counts.copy()
-    window[:, 1:] += counts[:, :-1]  # bins b-1 and b: offsets within tol of the bin's lower edge... roughly 2 tol wide
+    window[:, 1:] += counts[:, :-1]  # bins b-1 and b: the offsets within tol of bin b's lower edge
     below = np.cumsum(counts, axis=1) - counts  # points in the bins before b
     beyond = np.zeros_like(below)
     beyond[:, 2:] = below[:, :-2]  # before b - 2: more than ~2 tol below the window
@@ -168,6 +168,20 @@ def _refined(pts: np.ndarray, normal: np.ndarray, base: float, tol: float,
     return np.concatenate([n, [-b]])
 
 
+def _on_plane_nearby(depth: np.ndarray, zp: np.ndarray, targets: np.ndarray, on_plane: float,
+                     radius: int) -> np.ndarray:
+    """[H, W] bool: of the ``targets`` within ``radius`` pixels (a box), some lie on the plane (z-depth ``zp``) and
+    at least as many on it as in front of it."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rel = np.where(targets & np.isfinite(zp), (depth - zp) / zp, np.nan)
+    on = (np.abs(rel) <= on_plane).astype(np.float32)
+    front = (rel < -on_plane).astype(np.float32)
+    size = (2 * radius + 1,) * 2
+    n_on = cv2.boxFilter(on, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    n_front = cv2.boxFilter(front, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    return (n_on > 0.5) & (n_on >= n_front)
+
+
 def distance_to_planes(origins: torch.Tensor, dirs: torch.Tensor, planes: torch.Tensor) -> torch.Tensor:
     """[N] distance along each ray (``origins``, unit ``dirs`` [N, 3]) to the nearest bounding plane it is headed
     for, inf when it is headed for none (``planes`` [P, 4] as :func:`fit_bounding_planes`)."""
@@ -192,6 +206,12 @@ class PlaneTargetOptions:
     """Pixels within this fraction of the image width of the mask's outline keep no plane depth: a mask's outline
     is off by a few pixels (SAM's boundary noise), and a floor's that spills onto a table leg would pull the leg
     into the floor."""
+    window: float = 0.1
+    """Within a mask that lies on a plane, a pixel takes the plane's depth only where its neighbourhood (this
+    fraction of the image width either side) holds one of the mask's targets on the plane and no more in front of
+    it than on it: the plane fills between its targets. Two touching objects that the 2D stage merged into one mask
+    (a grey desk on the explore scene's grey floor, in one keyframe of 105) are told apart: the desk's top has no
+    target on the floor."""
     on_plane: float = 0.05
     """A target within this fraction of its depth of the plane lies on it."""
     min_share: float = 0.4
@@ -241,7 +261,8 @@ def plane_depth_targets(depth: np.ndarray, rows: np.ndarray, K: np.ndarray, c2w:
             front = float(np.mean(rel < -opt.on_plane))
             if share >= opt.min_share and front <= opt.max_in_front:
                 inner = cv2.erode(mask.astype(np.uint8), kernel).astype(bool) if kernel is not None else mask
-                fill = inner & ~has & np.isfinite(zp) & (zp <= max_depth)
+                fill = inner & ~has & np.isfinite(zp) & (zp <= max_depth) & _on_plane_nearby(
+                    depth, zp, targets, opt.on_plane, max(1, int(round(opt.window * W))))
                 out[fill] = zp[fill]
                 break
     return out

@@ -219,9 +219,10 @@ class PlaneTargetOptions:
     max_in_front: float = 0.6
     """...and at most this share lie in front of it by more than ``on_plane``. The demo's floor masks had 30-60 %
     of their few targets that far in front (a periodic texture's wrong matches), an object standing on the floor
-    nearly all of them. Measured on the demo without depth (63 keyframes, the true depth as reference): 55 % of the
-    floor's pixels got the plane's depth, none of them more than 5 % off, and 0.7 % of the table's (masks leaked
-    into the floor); with (0.6, 0.15) 12.8 % of the floor's."""
+    nearly all of them. Measured on the demo without depth (63 keyframes, the true depth as reference): 26 % of the
+    floor's pixels got the plane's depth, none of them more than 5 % off, and none of the table's or the objects'
+    (without ``edge`` and ``window`` 55 % of the floor's and 0.7 % of the table's; with (0.6, 0.15) and neither,
+    12.8 % of the floor's)."""
 
 
 def plane_depth_targets(depth: np.ndarray, rows: np.ndarray, K: np.ndarray, c2w: np.ndarray, planes: np.ndarray,
@@ -231,7 +232,8 @@ def plane_depth_targets(depth: np.ndarray, rows: np.ndarray, K: np.ndarray, c2w:
     ``depth`` [H, W]: the keyframe's depth targets (z, NaN where none); ``rows`` [H, W]: its object-level mask rows
     (0: no mask); ``planes`` [P, 4] as :func:`fit_bounding_planes`. A mask lies on a plane when most of its targets
     do (:class:`PlaneTargetOptions`); its pixels without a target whose ray meets that plane within ``max_depth``
-    (z) get the plane's depth. The masks say which pixels are one surface, which the plane alone cannot: a ray
+    (z), away from its outline (``edge``) and near its targets on the plane (``window``), get the plane's depth.
+    The masks say which pixels are one surface, which the plane alone cannot: a ray
     towards the floor may end on a table leg in front of it."""
     opt = options or PlaneTargetOptions()
     H, W = depth.shape

@@ -72,7 +72,6 @@ class Engine:
         self._deferred: set[int] = set()  # frame indices of keyframes without depth whose blocks wait for it
         self.triangulated_points = 0
         self.bounding_planes: torch.Tensor | None = None  # [P, 4], engine_geometry.update_bounding_planes
-        self.plane_target_pixels = 0
         self._splats = SplatCache()
         self._latest_view: tuple | None = None
         self.rendered = RenderedCloud(self.config.rendered_cloud_after_steps, self.config.rendered_cloud_refresh_steps)
@@ -181,16 +180,14 @@ class Engine:
             return self.model
 
     def _target_points(self, position: int, measured: bool = False) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """World points of a keyframe's depth targets without sensor depth: (triangulated, stereo and bounding-plane;
-        ``measured``: stereo only, without the planes' depth), each None when it has none (both for a keyframe with
-        sensor depth, whose blocks come from that depth)."""
+        """World points of a keyframe's depth targets without sensor depth: (triangulated, dense: stereo and, unless
+        ``measured``, the bounding planes' depth), each None when it has none (both for a keyframe with sensor depth,
+        whose blocks come from that depth)."""
         kf = self.store.keyframes[position]
         if kf.frame.depth is not None:
             return None, None
         data = self.store.stacked()
-        d = data["depth"][position].cpu().numpy()
-        if measured:
-            d = np.where(data["depth_plane"][position].cpu().numpy(), np.nan, d)
+        d = self.store.measured_depth(position) if measured else data["depth"][position].cpu().numpy()
         dense = data["depth_dense"][position].cpu().numpy()
         parts = [np.where(part & np.isfinite(d), d, 0.0) for part in (~dense, dense)]
         pts = [backproject_depth(p, kf.frame.K, kf.frame.pose_c2w, stride=1)[0] if p.any() else None for p in parts]

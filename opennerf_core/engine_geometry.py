@@ -85,7 +85,6 @@ def update_bounding_planes(engine, per_keyframe: int = 2000) -> int:
         if cfg.plane_target_weight <= 0:
             return 0
         chunks, centres, views = [], [], []
-        data = engine.store.stacked() if len(engine.store) else None
         for pos, kf in enumerate(engine.store.keyframes):
             if kf.frame.depth is not None:
                 continue
@@ -97,13 +96,13 @@ def update_bounding_planes(engine, per_keyframe: int = 2000) -> int:
                               else pts)
             rows = kf.knowledge.rows.get("object")
             if rows is not None:
-                depth = np.where(data["depth_plane"][pos].cpu().numpy(), np.nan, data["depth"][pos].cpu().numpy())
-                views.append((kf.frame.index, depth, rows, kf.frame.K, kf.frame.pose_c2w))
+                views.append((kf.frame.index, engine.store.measured_depth(pos), rows, kf.frame.K, kf.frame.pose_c2w))
     if not chunks:
         return 0
     points = np.concatenate(chunks)
     planes = fit_bounding_planes(points, np.stack(centres), seed=cfg.seed)
-    limit = _plane_depth_limit(engine, views)
+    # As far as sensor depth would reach: twice the median measured target depth (the map's max_depth when set).
+    limit = cfg.map.auto_max_depth(np.concatenate([d.reshape(-1) for _, d, *_ in views]) if views else np.zeros(0))
     # Every keyframe gets its plane depth anew (none where the planes are gone: the old is cleared).
     plane_depths = {index: plane_depth_targets(depth, rows, K, c2w, planes, limit)
                     for index, depth, rows, K, c2w in views}
@@ -120,21 +119,8 @@ def update_bounding_planes(engine, per_keyframe: int = 2000) -> int:
                 kf = engine.store.keyframes[pos]
                 pts = backproject_depth(np.nan_to_num(depth, nan=0.0), kf.frame.K, kf.frame.pose_c2w, stride=2)[0]
                 engine.map.allocate_sparse(None, pts, origin=kf.frame.pose_c2w[:3, 3])
-    engine.plane_target_pixels = filled
     if len(planes):
         log.info("%d bounding planes (n . x + d = 0, cameras on the positive side): %s; %d pixels of %d keyframes "
                  "take a plane's depth (within %.1f m)", len(planes),
                  "; ".join(" ".join(f"{v:+.3f}" for v in plane) for plane in planes), filled, len(plane_depths), limit)
     return len(planes)
-
-
-def _plane_depth_limit(engine, views: list) -> float:
-    """How far a plane's depth reaches (z): the map's ``max_depth`` when set, else ``auto_depth_factor`` times the
-    median measured target depth (the rule sensor depth follows), within ``max_depth_limit``."""
-    cfg = engine.config.map
-    if cfg.max_depth > 0:
-        return float(cfg.max_depth)
-    depths = np.concatenate([d[np.isfinite(d)] for _, d, *_ in views]) if views else np.zeros(0)
-    if depths.size == 0:
-        return float(cfg.max_depth_limit)
-    return float(min(cfg.max_depth_limit, cfg.auto_depth_factor * np.median(depths)))

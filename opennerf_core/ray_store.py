@@ -162,6 +162,15 @@ class RayStore:
         self._slots["depth_plane"][position].zero_()
         self.depth_version += 1
 
+    def measured_depth(self, position: int) -> np.ndarray:
+        """[H, W] a keyframe's depth targets without the bounding planes' (NaN where none)."""
+        d = self._slots["depth"][position].cpu().numpy()
+        return np.where(self._slots["depth_plane"][position].cpu().numpy(), np.nan, d)
+
+    def plane_depth_pixels(self) -> int:
+        """How many pixels of all keyframes have a bounding plane's depth as their target."""
+        return int(self._slots["depth_plane"][: len(self.keyframes)].sum()) if self._slots else 0
+
     def set_plane_depth(self, position: int, depth: np.ndarray, weight: float) -> int:
         """Replace a keyframe's bounding-plane depth targets (``depth`` [H, W], NaN where none) with weight
         ``weight``: the previous ones are cleared, the new ones fill only pixels without a measured target (they

@@ -93,6 +93,16 @@ class MapConfig:
     evict_to: float = 0.9
     """At the cap, blocks are dropped until the map uses this fraction of it."""
 
+    def auto_max_depth(self, depths: np.ndarray) -> float:
+        """``max_depth`` when set, else ``auto_depth_factor`` times the median of ``depths`` (any shape, NaN and
+        values <= 0 ignored), within ``max_depth_limit`` (the limit itself when there is no depth)."""
+        if self.max_depth > 0:
+            return float(self.max_depth)
+        d = np.asarray(depths, np.float64).reshape(-1)
+        d = d[np.isfinite(d) & (d > 0)]
+        return float(min(self.max_depth_limit, self.auto_depth_factor * np.median(d))) if d.size \
+            else float(self.max_depth_limit)
+
 
 class SceneMap:
     """Allocation, observation stamps, eviction and the surface cloud of one field."""
@@ -119,10 +129,8 @@ class SceneMap:
         self._apply_cap()
         field.allocate_box(bound)
         if self.max_depth <= 0:
-            valid = [d[np.isfinite(d) & (d > 0)] for d in depths or []]
-            valid = np.concatenate(valid) if valid else np.zeros(0)
-            self.max_depth = (float(min(self.config.max_depth_limit, self.config.auto_depth_factor * np.median(valid)))
-                              if valid.size else self.config.max_depth_limit)
+            valid = [np.asarray(d, np.float64).reshape(-1) for d in depths or []]
+            self.max_depth = self.config.auto_max_depth(np.concatenate(valid) if valid else np.zeros(0))
         if self.frustum_range <= 0:
             centre = 0.5 * (bound[0] + bound[1])
             dist = np.linalg.norm(np.asarray(poses_c2w)[:, :3, 3] - centre, axis=1)

@@ -167,4 +167,9 @@ def test_an_engine_without_depth_finds_the_demo_floor_and_gives_its_masks_the_fl
     assert plane[ids == floor_id].mean() > 0.05 and np.all(ids[plane] == floor_id)
     rel = np.abs(slots["depth"].numpy()[plane] - truth[plane]) / truth[plane]
     assert np.median(rel) < 0.03 and (rel > 0.05).mean() < 0.1
-    assert engine.plane_target_pixels == plane.sum()
+    # A refit does not feed on its own plane depth: the same planes, the same pixels.
+    from opennerf_core.engine_geometry import update_bounding_planes
+
+    assert update_bounding_planes(engine) == 1
+    np.testing.assert_array_equal(engine.store.stacked()["depth_plane"].numpy(), plane)
+    assert engine.store.plane_depth_pixels() == plane.sum()

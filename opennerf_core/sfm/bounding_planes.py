@@ -90,7 +90,7 @@ def fit_bounding_planes(points: np.ndarray, camera_centres: np.ndarray,
     for j in np.argsort(-np.where(clear, support, -1)):
         if len(planes) >= opt.max_planes or not clear[j] or support[j] < need:
             break
-        if any(float(normals[j] @ q[:3]) > np.cos(np.radians(opt.min_angle_deg)) for q in planes):
+        if _near(normals[j], planes, opt.min_angle_deg):  # a family already has its plane: skip the refit
             continue
         plane = _refined(pts, normals[j], float(base[j]), tol, opt)
         if plane is None or np.min(cams @ plane[:3] + plane[3]) < clearance:
@@ -98,7 +98,7 @@ def fit_bounding_planes(points: np.ndarray, camera_centres: np.ndarray,
         on = np.abs(pts @ plane[:3] + plane[3]) <= tol
         if on.sum() < need or _extent(pts[on], plane[:3]) < opt.min_extent * scale:
             continue
-        if any(float(plane[:3] @ q[:3]) > np.cos(np.radians(opt.min_angle_deg)) for q in planes):
+        if _near(plane[:3], planes, opt.min_angle_deg):
             continue
         planes.append(plane)
     return np.stack(planes) if planes else none
@@ -125,6 +125,11 @@ def _supporting_offsets(offsets: np.ndarray, tol: float, opt: BoundingPlaneOptio
     best = np.argmax(np.where(ok, window, -1), axis=1)  # [K]
     support = window[np.arange(k), best]
     return lo + best * tol, support
+
+
+def _near(normal: np.ndarray, planes: list[np.ndarray], min_angle_deg: float) -> bool:
+    """Whether ``normal`` is within ``min_angle_deg`` of one of ``planes``' normals."""
+    return any(float(normal @ q[:3]) > np.cos(np.radians(min_angle_deg)) for q in planes)
 
 
 def _extent(points: np.ndarray, normal: np.ndarray) -> float:

@@ -215,7 +215,7 @@ def run(args: argparse.Namespace) -> int:
         planes = engine.bounding_planes
         print(f"triangulated {engine.triangulated_points} points for {got} keyframes without depth "
               f"({time.monotonic() - t1:.1f} s); {0 if planes is None else len(planes)} bounding planes, "
-              f"{engine.plane_target_pixels} pixels with a plane's depth")
+              f"{engine.store.plane_depth_pixels()} pixels with a plane's depth")
     losses = engine.train(iters, progress=not args.quiet, time_budget_s=args.time_budget)
     t_train = time.monotonic() - t1
     print(f"trained {engine.step_count} steps in {t_train:.1f} s: psnr {losses.get('psnr', float('nan')):.2f}, "

@@ -22,6 +22,13 @@ status=0
 bash scripts/install_chromium.sh
 "$VENV/bin/ruff" check . || { echo "test.sh: ruff check failed" >&2; status=1; }
 
+# The suite's temporary files peak at a few GB (session fixtures: exported ONNX models, a demo replay's checkpoint);
+# say so up front when the temporary directory's disk is short, rather than failing later with ENOSPC.
+tmp_dir="${TMPDIR:-/tmp}"
+free_kb=$(df -Pk "$tmp_dir" 2>/dev/null | awk 'NR==2 {print $4}')
+if [[ -n "$free_kb" && "$free_kb" -lt $((4 * 1024 * 1024)) ]]; then
+  echo "test.sh: warning: only $((free_kb / 1024)) MB free under $tmp_dir; the tests need about 4 GB there" >&2
+fi
 "$VENV/bin/python" -m pytest -q "$@"
 rc=$?
 if [[ $rc -eq 5 ]]; then

@@ -21,7 +21,8 @@ class QueryConfig:
 
     part_min_pixels: int = 100
     """The paper's N of the part rule (:func:`choose_level`): the part level is chosen only when at least this many
-    pixels of it beat the object level's maximum relevancy. In rendered views a pixel is a pixel of the evaluated
+    pixels of it beat the object level's maximum relevancy (and the background level when this many beat the
+    chosen level's). In rendered views a pixel is a pixel of the evaluated
     view (at training resolution). On the surface cloud a point counts the pixels it would cover in the latest
     keyframe, (f * voxel / d)^2: the cloud voxel's face (edge ``voxel``) at the point's distance d from that
     keyframe's camera centre (at least 5 cm, the renderer's near plane), through its focal length f in pixels; the
@@ -84,7 +85,15 @@ def choose_level(relevancies: Mapping[str, np.ndarray], min_pixels: float = 100,
 
     1. "part" when the pixels of part values strictly above max(object) add up to at least ``min_pixels``, else
        "object";
-    2. then "background" when max(background) is strictly above the maximum of the level chosen in 1.
+    2. then "background" when, in the same way, the pixels of background values strictly above the maximum of the
+       level chosen in 1 add up to at least ``min_pixels``.
+
+    Step 2 counts pixels as the part rule does rather than comparing one maximum with another, as the paper's words
+    would: the background level distils every pixel's own dense CLIP feature, without masks, and is the noisiest
+    of the three, so a single pixel of it decided. Measured on the demo without depth (seeds 0, 1, 2, the same
+    trained fields re-scored, 2026-12-25): "the grey checkered ground" took the background level in most views of
+    two seeds (AUPRC 55.6 / 28.6, FPR95 79 / 73; at the object level on the third 97.4 / 14.1); counting pixels
+    raised the paraphrases' mean from 84.3 to 85.3 and lowered FPR95 from 6.3 to 4.9.
     """
     if "object" not in relevancies:
         raise ValueError(f"choose_level: the levels {sorted(relevancies)} lack 'object', which the rule starts from")
@@ -93,15 +102,18 @@ def choose_level(relevancies: Mapping[str, np.ndarray], min_pixels: float = 100,
         return "object"
     level, top = "object", float(rel_object.max())
     rel_part = relevancies.get("part")
-    if rel_part is not None:
-        above = rel_part > top
-        count = int(np.count_nonzero(above)) if pixels is None else float(np.asarray(pixels)[above].sum())
-        if count >= min_pixels:
-            level, top = "part", float(rel_part.max())
+    if rel_part is not None and _pixels_above(rel_part, top, pixels) >= min_pixels:
+        level, top = "part", float(rel_part.max())
     rel_background = relevancies.get("background")
-    if rel_background is not None and rel_background.size and float(rel_background.max()) > top:
+    if rel_background is not None and rel_background.size and _pixels_above(rel_background, top, pixels) >= min_pixels:
         level = "background"
     return level
+
+
+def _pixels_above(relevancy: np.ndarray, top: float, pixels: np.ndarray | None) -> float:
+    """How many pixels the values of ``relevancy`` strictly above ``top`` stand for (one each without ``pixels``)."""
+    above = relevancy > top
+    return int(np.count_nonzero(above)) if pixels is None else float(np.asarray(pixels)[above].sum())
 
 
 def point_pixels(points: np.ndarray, K: np.ndarray, c2w: np.ndarray, voxel: float,

@@ -67,25 +67,35 @@ def test_part_level_rule_without_part_level_or_values():
         choose_level({"part": np.ones(3)})
 
 
-def test_background_level_wins_when_its_maximum_beats_the_chosen_levels():
+def test_background_level_wins_when_n_of_its_pixels_beat_the_chosen_levels_maximum():
     rel_object = np.full(500, 0.5)
-    # Object chosen (no part pixel above 0.5): background needs a maximum above the object's 0.5.
+    # Object chosen (no part pixel above 0.5): background needs N pixels above the object's 0.5.
     assert choose_level(levels(rel_object, part_scores(0), np.full(500, 0.5))) == "object"  # equal: not above
     assert choose_level(levels(rel_object, part_scores(0), np.full(500, 0.49))) == "object"
     bg = np.full(500, 0.3)
-    bg[11] = 0.51
+    bg[11] = 0.51  # one pixel above: the paper's comparison of maxima would take it; noise, not a level
+    assert choose_level(levels(rel_object, part_scores(0), bg)) == "object"
+    bg[:100] = 0.51
     assert choose_level(levels(rel_object, part_scores(0), bg)) == "background"
+    assert choose_level(levels(rel_object, part_scores(0), bg), min_pixels=101) == "object"
     # Part chosen: background is compared with the part level's maximum, not the object level's.
     rel_part = part_scores(150)
     assert choose_level(levels(rel_object, rel_part, bg)) == "part"
-    bg[12] = float(rel_part.max()) + 1e-6
+    bg[:100] = float(rel_part.max()) + 1e-6
     assert choose_level(levels(rel_object, rel_part, bg)) == "background"
     # A part level with too few pixels above the object does not raise the bar for background.
     few, bg = part_scores(20), np.full(500, 0.3)
-    bg[0] = 0.55
+    bg[:100] = 0.55
     assert few.max() > 0.55
     assert choose_level(levels(rel_object, few, bg)) == "background"
     assert choose_level(levels(rel_object, None, bg)) == "background"
+    # On points each value counts the pixels it stands for.
+    pixels = np.ones(500)
+    pixels[0] = 100.0
+    bg = np.full(500, 0.3)
+    bg[0] = 0.55
+    assert choose_level(levels(rel_object, None, bg), 100, pixels) == "background"
+    assert choose_level(levels(rel_object, None, bg), 101, pixels) == "object"
 
 
 def test_part_rule_on_points_sums_each_points_pixels():

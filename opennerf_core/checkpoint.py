@@ -333,7 +333,7 @@ def validate_engine_state(path: str | os.PathLike, state: dict[str, Any], versio
     if not isinstance(labels, str):
         raise s.fail("labels", f"is a {type(labels).__name__}, expected the labels JSON text")
 
-    embedding_dim = _validate_field(s, s.get(state, "field", ""), config)
+    embedding_dim, channels = _validate_field(s, s.get(state, "field", ""), config)
     _validate_knowledge(s, s.get(state, "knowledge", ""), config, embedding_dim)
 
     cloud = s.get(state, "cloud", "")
@@ -345,6 +345,7 @@ def validate_engine_state(path: str | os.PathLike, state: dict[str, Any], versio
         if not isinstance(latest, tuple) or len(latest) != 5:
             raise s.fail("latest_view", "expected null or (K, c2w, width, height, rgb)")
         _validate_view(s, "latest_view", dict(zip(("K", "c2w", "width", "height", "rgb"), latest)))
+    _validate_planes(s, state.get("planes"), channels)
     views = s.get(state, "views", "")
     if not isinstance(views, list):
         raise s.fail("views", f"is a {type(views).__name__}, expected a list")
@@ -355,6 +356,18 @@ def validate_engine_state(path: str | os.PathLike, state: dict[str, Any], versio
         _validate_view(s, f"views/{i}", view)
 
 
+def _validate_planes(s: _Schema, planes: Any, channels: int) -> None:
+    """The bounding planes (optional: null or absent when there are none), their extents and the field's features
+    on each."""
+    if planes is None:
+        return
+    if not isinstance(planes, dict):
+        raise s.fail("planes", f"is a {type(planes).__name__}, expected null or an object")
+    s.array(s.get(planes, "planes", "planes"), "planes/planes", "float32", ("planes", 4), finite=True)
+    s.array(s.get(planes, "extents", "planes"), "planes/extents", "float32", ("planes", "edges", 3), finite=True)
+    s.array(s.get(planes, "features", "planes"), "planes/features", "float32", ("planes", channels), finite=True)
+
+
 def _validate_view(s: _Schema, key: str, view: dict) -> None:
     s.array(s.get(view, "K", key), f"{key}/K", ("float64", "float32"), (3, 3), finite=True)
     s.array(s.get(view, "c2w", key), f"{key}/c2w", ("float64", "float32"), (4, 4), finite=True)
@@ -363,7 +376,7 @@ def _validate_view(s: _Schema, key: str, view: dict) -> None:
     s.array(s.get(view, "rgb", key), f"{key}/rgb", "uint8", (height, width, 3))
 
 
-def _validate_field(s: _Schema, field: Any, config: dict) -> int:
+def _validate_field(s: _Schema, field: Any, config: dict) -> tuple[int, int]:
     """The field's tensors against the skeleton its JSON part builds (on the meta device: no memory, no time)."""
     from opennerf_core.field import FieldConfig, field_skeleton
 
@@ -399,7 +412,7 @@ def _validate_field(s: _Schema, field: Any, config: dict) -> int:
     if levels != saved_levels:
         raise s.fail("field/config/levels", f"is {list(levels)}, but engine_config/field/levels is "
                                             f"{list(saved_levels)}")
-    return int(skeleton.embedding_dim)
+    return int(skeleton.embedding_dim), int(skeleton.config.embed_channels)
 
 
 def _validate_block_map(s: _Schema, field: dict, config: dict, saved: dict[str, torch.Tensor]) -> None:

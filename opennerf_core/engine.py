@@ -30,7 +30,7 @@ from opennerf_core.engine_checkpoint import engine_state, load_engine, save_engi
 from opennerf_core.engine_config import EngineConfig as EngineConfig
 from opennerf_core.engine_config import dataclass_from_dict as dataclass_from_dict
 from opennerf_core.engine_config import resolve_device
-from opennerf_core.engine_geometry import triangulate_keyframes
+from opennerf_core.engine_geometry import plane_features, triangulate_keyframes
 from opennerf_core.field import EmbeddingField
 from opennerf_core.geometry import backproject_depth, image_rays
 from opennerf_core.imaging import resize_frame as resize_frame  # moved there; evaluation and tests import it here
@@ -40,6 +40,7 @@ from opennerf_core.ray_store import Keyframe, RayStore
 from opennerf_core.rendered_cloud import RenderedCloud, neighbour_views, render_surface, seen_through
 from opennerf_core.rendering import estimate_surface, render_rays
 from opennerf_core.scene_map import SceneMap, first_bound
+from opennerf_core.sfm.bounding_planes import rays_to_planes
 from opennerf_core.snapshots import FeatureBuffers, take_snapshot
 from opennerf_core.surface import SurfaceCloud
 from opennerf_core.text_embeddings import TextEmbeddings
@@ -72,6 +73,10 @@ class Engine:
         self._deferred: set[int] = set()  # frame indices of keyframes without depth whose blocks wait for it
         self.triangulated_points = 0
         self.bounding_planes: torch.Tensor | None = None  # [P, 4], engine_geometry.update_bounding_planes
+        self.plane_extents: torch.Tensor | None = None  # [P, K, 3], sfm.bounding_planes.plane_extents
+        self.planes_version = 0
+        self._plane_features: torch.Tensor | None = None  # [P, C], engine_geometry.plane_features
+        self._plane_features_key: tuple | None = None
         self._splats = SplatCache()
         self._latest_view: tuple | None = None
         self.rendered = RenderedCloud(self.config.rendered_cloud_after_steps, self.config.rendered_cloud_refresh_steps)
@@ -319,19 +324,21 @@ class Engine:
     @torch.no_grad()
     def render_view(self, K: np.ndarray, c2w: np.ndarray, width: int, height: int) -> dict[str, np.ndarray]:
         """Volume-render a view: rgb [H,W,3] uint8, depth [H,W] (z), opacity [H,W], features [H,W,C] and the
-        rays' directions [H*W, 3]."""
-        model = self.ensure_field()
-        sampling = sampling_for(model, self.config.trainer)
+        rays' directions [H*W, 3]; with bounding planes also "plane" [H,W] (the plane each ray heads for within
+        what was seen of it, -1 for none) and "plane_features" ([P, C],
+        :func:`~opennerf_core.engine_geometry.plane_features`)."""
         o, d, cos = image_rays(K, c2w, width, height)
         outs = {"rgb": [], "depth": [], "opacity": [], "features": []}
+        planes = {}
         with self.locked():
-            for s in range(0, o.shape[0], self.config.eval_chunk):
-                sl = slice(s, s + self.config.eval_chunk)
-                oc, dc = o[sl].to(self.device), d[sl].to(self.device)
-                # Two passes, as without sensor depth: find the surface from density, then sample around it.
-                surface = estimate_surface(model, oc, dc, self.config.eval_coarse_samples,
-                                           occupancy_bins=sampling.occupancy_bins)
-                r = render_rays(model, oc, dc, surface, sampling, jitter=False)
+            features = plane_features(self)
+            if features is not None:
+                index = rays_to_planes(o.to(torch.float64), d.to(torch.float64), self.bounding_planes.double(),
+                                       self.plane_extents)[1]
+                seen = features.abs().sum(dim=1) > 0  # a plane none of whose pixels was rendered is unknown
+                index = torch.where(seen[index.clamp_min(0)] & (index >= 0), index, torch.full_like(index, -1))
+                planes = {"plane": index.numpy().reshape(height, width), "plane_features": features.numpy()}
+            for sl, r in self.render_rays_in_chunks(o, d):
                 outs["rgb"].append(r.rgb.cpu())
                 outs["depth"].append((r.depth * cos[sl].to(self.device)).cpu())
                 outs["opacity"].append(r.opacity.cpu())
@@ -343,7 +350,21 @@ class Engine:
             "opacity": torch.cat(outs["opacity"]).numpy().reshape(height, width),
             "features": torch.cat(outs["features"]).numpy().reshape(height, width, -1),
             "directions": d.numpy(),
+            **planes,
         }
+
+    def render_rays_in_chunks(self, o: torch.Tensor, d: torch.Tensor):
+        """Volume-render rays (origins, unit directions [N, 3]) in ``eval_chunk`` pieces, as held-out views are:
+        yields (slice, :class:`~opennerf_core.rendering.RenderOutputs`). Call under the engine lock."""
+        model = self.ensure_field()
+        sampling = sampling_for(model, self.config.trainer)
+        for s in range(0, o.shape[0], self.config.eval_chunk):
+            sl = slice(s, s + self.config.eval_chunk)
+            oc, dc = o[sl].to(self.device), d[sl].to(self.device)
+            # Two passes, as without sensor depth: find the surface from density, then sample around it.
+            surface = estimate_surface(model, oc, dc, self.config.eval_coarse_samples,
+                                       occupancy_bins=sampling.occupancy_bins)
+            yield sl, render_rays(model, oc, dc, surface, sampling, jitter=False)
 
     def heads(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         model = self.ensure_field()
@@ -356,17 +377,24 @@ class Engine:
         """Relevancy image [H, W] of a rendered view at one level: the paper's dot product of the volume-rendered
         embedding, sum_i w_i (A f_i + b), with the text embedding.
 
-        What a ray does not hit (1 - opacity) adds nothing: the environment map that colours such rays is indexed
-        by direction only, so for a camera that moves through a building it mixes whatever lay in that direction
-        from anywhere (measured on the explore scene with depth: counting it put the hottest false positives of
-        most queries on holes in the far wall, and dropping it raised the first table's pooled AUPRC from 35 to
-        71)."""
+        What a ray does not hit (1 - opacity) takes the embedding of the bounding plane it heads for (the floor
+        beyond the map's depth range, :func:`~opennerf_core.engine_geometry.plane_features`) and adds nothing
+        where it heads for none: the environment map that colours such rays is indexed by direction only, so for a
+        camera that moves through a building it mixes whatever lay in that direction from anywhere (measured on the
+        explore scene with depth: counting it put the hottest false positives of most queries on holes in the far
+        wall, and dropping it raised the first table's pooled AUPRC from 35 to 71)."""
         model = self.ensure_field()
         t = self.text_embedding(text)
         head = model.embed_heads[level]
         with torch.no_grad():
             A, b = head.weight.detach().cpu().numpy(), head.bias.detach().cpu().numpy()
-        return rendered["features"] @ (A.T @ t) + rendered["opacity"] * float(b @ t)
+        rel = rendered["features"] @ (A.T @ t) + rendered["opacity"] * float(b @ t)
+        planes = rendered.get("plane_features")
+        if planes is not None:
+            index = rendered["plane"]
+            beyond = np.where(index >= 0, (planes @ (A.T @ t) + float(b @ t))[np.maximum(index, 0)], 0.0)
+            rel = rel + (1.0 - rendered["opacity"]) * beyond
+        return rel
 
     def view_relevancy_auto(self, rendered: dict[str, np.ndarray], text: str) -> tuple[np.ndarray, str]:
         """The relevancy image at the level :func:`~opennerf_core.query.choose_level` picks among the field's object,

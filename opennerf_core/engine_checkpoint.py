@@ -6,7 +6,11 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+import numpy as np
+import torch
+
 from opennerf_core.engine_config import config_from_dict, config_to_dict
+from opennerf_core.engine_geometry import plane_features
 from opennerf_core.field import field_from_state, field_state
 from opennerf_core.training import Trainer
 from opennerf_core.types import SceneLabels
@@ -34,7 +38,19 @@ def engine_state(engine: Engine) -> dict:
             "labels": engine.labels.to_json(),
             "step": engine.step_count,
             "latest_view": engine._latest_view,
+            "planes": planes_state(engine),
         }
+
+
+def planes_state(engine: Engine) -> dict | None:
+    """The bounding planes, how far each was seen and the field's features on each (what relevancy images need
+    beyond the field), or None."""
+    features = plane_features(engine)
+    if features is None:
+        return None
+    return {"planes": engine.bounding_planes.numpy().astype(np.float32),
+            "extents": engine.plane_extents.numpy().astype(np.float32),
+            "features": features.numpy().astype(np.float32)}
 
 
 def config_with_map_ranges(engine: Engine) -> dict:
@@ -86,8 +102,13 @@ def load_engine(cls: type[Engine], path: str, config_overrides: dict | None = No
     engine.trainer._initialised = True
     engine.cloud.set(state["cloud"]["points"], state["cloud"]["colors"])
     engine._latest_view = state["latest_view"]
+    planes = state.get("planes")  # absent in checkpoints written before 2026-12-26
+    if planes is not None:
+        engine.bounding_planes = torch.as_tensor(planes["planes"], dtype=torch.float32)
+        engine.plane_extents = torch.as_tensor(planes["extents"], dtype=torch.float32)
+        engine._plane_features = torch.as_tensor(planes["features"], dtype=torch.float32)
     engine.extra_views = list(state["views"])
     return engine
 
 
-__all__ = ["CHECKPOINT_VERSION", "config_with_map_ranges", "engine_state", "load_engine", "save_engine"]
+__all__ = ["CHECKPOINT_VERSION", "config_with_map_ranges", "engine_state", "load_engine", "planes_state", "save_engine"]

@@ -10,7 +10,7 @@ import logging
 import numpy as np
 import torch
 
-from opennerf_core.geometry import backproject_depth
+from opennerf_core.geometry import backproject_depth, pixel_rays
 
 log = logging.getLogger("opennerf_core.engine")
 
@@ -74,10 +74,15 @@ def triangulate_keyframes(engine, progress: bool = False, window: int | None = N
 def update_bounding_planes(engine, per_keyframe: int = 2000) -> int:
     """Fit the bounding planes (:func:`opennerf_core.sfm.bounding_planes.fit_bounding_planes`) to the measured
     depth targets of every keyframe without sensor depth (at most ``per_keyframe`` points of each), keep them as
-    ``engine.bounding_planes`` and give the pixels of the masks that lie on one the plane's depth
-    (:func:`~opennerf_core.sfm.bounding_planes.plane_depth_targets`), with the map's blocks around them. The fits run
-    without the engine lock. Returns how many planes there are."""
-    from opennerf_core.sfm.bounding_planes import fit_bounding_planes, plane_depth_targets
+    ``engine.bounding_planes`` (with how far each was seen, ``engine.plane_extents``) and give the pixels of the
+    masks that lie on one the plane's depth (:func:`~opennerf_core.sfm.bounding_planes.plane_depth_targets`), with
+    the map's blocks around them. The fits run without the engine lock. Returns how many planes there are."""
+    from opennerf_core.sfm.bounding_planes import (
+        fit_bounding_planes,
+        plane_depth_targets,
+        plane_extents,
+        plane_seen_points,
+    )
 
     cfg = engine.config
     rng = np.random.default_rng(cfg.seed)
@@ -103,12 +108,17 @@ def update_bounding_planes(engine, per_keyframe: int = 2000) -> int:
     planes = fit_bounding_planes(points, np.stack(centres), seed=cfg.seed)
     # As far as sensor depth would reach: twice the median measured target depth (the map's max_depth when set).
     limit = cfg.map.auto_max_depth(np.concatenate([d.reshape(-1) for _, d, *_ in views]) if views else np.zeros(0))
+    # How far each plane was seen: its targets and, twice as far as they reach, the rays of the masks on it.
+    seen = [plane_seen_points(depth, rows, K, c2w, planes, 2.0 * limit) for _, depth, rows, K, c2w in views]
+    extents = plane_extents(np.concatenate([points, *seen]), planes, np.stack(centres), seed=cfg.seed)
     # Every keyframe gets its plane depth anew (none where the planes are gone: the old is cleared).
     plane_depths = {index: plane_depth_targets(depth, rows, K, c2w, planes, limit)
                     for index, depth, rows, K, c2w in views}
     filled = 0
     with engine.locked():
         engine.bounding_planes = torch.as_tensor(planes, dtype=torch.float32)
+        engine.plane_extents = torch.as_tensor(extents, dtype=torch.float32)
+        engine.planes_version += 1
         positions = {kf.frame.index: i for i, kf in enumerate(engine.store.keyframes)}
         for index, depth in plane_depths.items():
             pos = positions.get(index)
@@ -124,3 +134,49 @@ def update_bounding_planes(engine, per_keyframe: int = 2000) -> int:
                  "take a plane's depth (within %.1f m)", len(planes),
                  "; ".join(" ".join(f"{v:+.3f}" for v in plane) for plane in planes), filled, len(plane_depths), limit)
     return len(planes)
+
+
+@torch.no_grad()
+def plane_features(engine, samples: int = 4096) -> torch.Tensor | None:
+    """``[P, C]`` the field's embedding features of each bounding plane where it formed: over (up to ``samples``)
+    pixels that take a plane's depth, the rendered features divided by the rendered opacity (what a ray that the
+    plane stopped entirely would give; a zero row for a plane without such pixels). None without planes. The heads
+    turn a row into each level's embedding as they do a rendered pixel's (:meth:`Engine.view_relevancy`).
+
+    Why: the map's blocks reach as far as depth targets do (twice the median depth), so the far part of a floor
+    has no field; a ray towards it ended in nothing and its relevancy was 0, tied with the empty sky, and "the
+    floor" could not reach 95 % recall without every sky pixel (demo without depth: FPR95 41-77 for the floor's
+    paraphrases; with depth too). A bounding plane is what a ray heading for it meets once it has passed the field
+    (within what was seen of it, :func:`~opennerf_core.sfm.bounding_planes.plane_extents`), so the rest of such a
+    ray (1 - opacity) takes the plane's embedding. The field's own, not the 2D stage's targets: the rendered
+    embeddings are shorter than their unit targets, and the targets' unit mean gave the far floor more relevancy
+    for "book" than the book's own fainter pixels (demo without depth, seeds 0 / 1: "book" FPR95 0.1 -> 42 / 48).
+
+    Cached on the engine and recomputed when the planes, the field (a training step) or the depth targets change;
+    an engine without keyframes (loaded from a checkpoint) keeps what it has. Call under the engine lock."""
+    planes = engine.bounding_planes
+    if planes is None or len(planes) == 0:
+        return None
+    if len(engine.store) == 0:
+        return engine._plane_features
+    key = (engine.planes_version, engine.step_count, engine.store.depth_version, len(engine.store))
+    if key == engine._plane_features_key:
+        return engine._plane_features
+    data = engine.store.stacked()
+    f, v, u = torch.nonzero(data["depth_plane"], as_tuple=True)
+    if len(f) > samples:  # evenly spread over all the plane's pixels, the same ones for the same targets
+        pick = torch.linspace(0, len(f) - 1, samples).round().long().to(f.device)
+        f, v, u = f[pick], v[pick], u[pick]
+    o, d, cos = pixel_rays(data["K"][f], data["c2w"][f], u, v)
+    x = o + d * (data["depth"][f, v, u] / cos)[:, None]
+    P = planes.to(x.device, x.dtype)
+    which = (x @ P[:, :3].T + P[:, 3]).abs().argmin(dim=1).cpu() if len(f) else torch.zeros(0, dtype=torch.int64)
+    channels = engine.ensure_field().config.embed_channels
+    sums, opacity = torch.zeros(len(P), channels), torch.zeros(len(P))
+    for sl, r in engine.render_rays_in_chunks(o.to(torch.float32), d.to(torch.float32)):
+        sums.index_add_(0, which[sl], r.features.cpu().to(torch.float32))
+        opacity.index_add_(0, which[sl], r.opacity.cpu().to(torch.float32))
+    engine._plane_features = torch.where(opacity[:, None] > 1e-6, sums / opacity.clamp_min(1e-6)[:, None],
+                                         torch.zeros_like(sums))
+    engine._plane_features_key = key
+    return engine._plane_features

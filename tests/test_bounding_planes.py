@@ -1,11 +1,13 @@
-"""Bounding planes (opennerf_core.sfm.bounding_planes) and the loss that keeps rays from passing them."""
+"""Bounding planes (opennerf_core.sfm.bounding_planes): found, the depth they give masks, and the embedding that rays
+past the field take from them."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
-from opennerf_core.sfm.bounding_planes import distance_to_planes, fit_bounding_planes
+from opennerf_core.sfm.bounding_planes import distance_to_planes, fit_bounding_planes, plane_extents, rays_to_planes
 
 
 def table_scene(rng: np.random.Generator, floor_share: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
@@ -80,6 +82,28 @@ def floor_view():
     return K, c2w, rows, z_floor, W, H
 
 
+def test_a_plane_counts_only_as_far_as_it_was_seen():
+    """The floor's extent is the convex hull of the points on it: a ray that meets the plane inside it heads for
+    the floor, one that meets the plane beyond it (past the floor's edge, below the horizon) heads for nothing."""
+    rng = np.random.default_rng(0)
+    floor = np.c_[rng.uniform(-1, 1, (400, 2)), np.zeros(400)]
+    above = np.c_[rng.uniform(-0.3, 0.3, (200, 2)), rng.uniform(0.2, 0.6, 200)]  # an object: not on the plane
+    cams = np.array([[0.0, -2.0, 1.0], [2.0, 0.0, 1.0]])
+    planes = np.array([[0.0, 0.0, 1.0, 0.0]])
+    ext = plane_extents(np.r_[floor, above], planes, cams)
+    assert ext.shape[0] == 1 and ext.shape[2] == 3
+    o = torch.tensor([[0.0, -2.0, 1.0]] * 3, dtype=torch.float64)
+    targets = torch.tensor([[0.5, 0.5, 0.0], [0.0, 4.0, 0.0], [0.0, 0.0, 2.0]], dtype=torch.float64)  # in, beyond, up
+    d = torch.nn.functional.normalize(targets - o, dim=1)
+    t, index = rays_to_planes(o, d, torch.as_tensor(planes), torch.as_tensor(ext))
+    assert index.tolist() == [0, -1, -1]
+    np.testing.assert_allclose(t[0].item(), torch.linalg.norm(targets[0] - o[0]).item(), rtol=1e-9)
+    assert rays_to_planes(o, d, torch.as_tensor(planes))[1].tolist() == [0, 0, -1]  # the unbounded plane
+    # Too few points on a plane: it is seen nowhere.
+    assert (rays_to_planes(o, d, torch.as_tensor(planes),
+                           torch.as_tensor(plane_extents(above, planes, cams)))[1] == -1).all()
+
+
 def test_a_mask_whose_targets_lie_on_the_floor_takes_the_floors_depth_and_an_object_standing_on_it_does_not():
     from opennerf_core.sfm.bounding_planes import plane_depth_targets
 
@@ -138,9 +162,9 @@ def test_the_store_replaces_plane_targets_and_never_overwrites_a_measured_one():
     assert int(store.stacked()["depth_plane"][0].sum()) == 0  # new measurements clear the plane flags
 
 
-def test_an_engine_without_depth_finds_the_demo_floor_and_gives_its_masks_the_floors_depth():
-    """The demo's orbit in 24 views without depth: triangulation and stereo give the floor a few targets, enough for
-    its plane; the floor's masks then take the plane's depth, and nothing else does."""
+@pytest.fixture(scope="module")
+def demo_engine_without_depth():
+    """The demo's orbit in 24 views without depth, triangulated (its bounding planes found)."""
     import dataclasses
 
     from conftest import make_fast_backend
@@ -156,6 +180,13 @@ def test_an_engine_without_depth_finds_the_demo_floor_and_gives_its_masks_the_fl
     for f in frames:
         engine.add_keyframe(dataclasses.replace(f, depth=None))
     engine.triangulate_keyframes(window=0)
+    return engine, frames, labels
+
+
+def test_an_engine_without_depth_finds_the_demo_floor_and_gives_its_masks_the_floors_depth(demo_engine_without_depth):
+    """The demo's orbit in 24 views without depth: triangulation and stereo give the floor a few targets, enough for
+    its plane; the floor's masks then take the plane's depth, and nothing else does."""
+    engine, frames, labels = demo_engine_without_depth
     planes = engine.bounding_planes.numpy()
     # z = 0, within 2 degrees and 4 cm (COLMAP's threads vary the points between runs; a floor's wrong matches lie in
     # front of it and draw the fit up by up to 3 cm in 24 views, 1 mm in the demo's 63)
@@ -173,3 +204,48 @@ def test_an_engine_without_depth_finds_the_demo_floor_and_gives_its_masks_the_fl
     assert update_bounding_planes(engine) == 1
     np.testing.assert_array_equal(engine.store.stacked()["depth_plane"].numpy(), plane)
     assert engine.store.plane_depth_pixels() == plane.sum()
+
+
+def test_rays_past_the_field_take_the_floors_embedding_and_a_checkpoint_keeps_it(demo_engine_without_depth, tmp_path):
+    """The far floor lies beyond the map's depth range: a ray towards it passes the field, and its rest (1 -
+    opacity) takes the floor plane's embedding (the field's features where the floor formed, per unit opacity), so
+    the floor's relevancy there is the floor's, not the empty sky's 0. Rays that head for no plane are as before."""
+    from opennerf_core.engine import Engine
+    from opennerf_core.engine_geometry import plane_features
+
+    engine, frames, labels = demo_engine_without_depth
+    model = engine.ensure_field()
+    for _ in range(30):
+        engine.train_step()
+    with engine.locked():
+        features = plane_features(engine)
+    assert features.shape == (1, model.config.embed_channels) and features.abs().sum() > 0
+    # The floor plane's object embedding is the floor's: its text ranks first among the scene's object names.
+    A, b = (x.detach().numpy() for x in (model.embed_heads["object"].weight, model.embed_heads["object"].bias))
+    floor_embedding = A @ features[0].numpy() + b
+    names = sorted(set(labels.objects.values()))
+    scores = {n: float(floor_embedding @ engine.text_embedding(n)) for n in names}
+    assert max(scores, key=scores.get) == "floor", scores
+
+    view = frames[3]
+    rendered = engine.render_view(view.K, view.pose_c2w, view.width, view.height)
+    plane = rendered["plane"]
+    # The floor's rays head for its plane, up to the floor's edge; the sky's do not, below the horizon neither (the
+    # plane counts only as far as the floor's masks saw it: plane_seen_points, plane_extents).
+    floor_id = next(i for i, name in labels.objects.items() if name == "floor")
+    assert (plane[view.gt_objects == floor_id] == 0).mean() > 0.9
+    assert (view.gt_objects == 0).mean() > 0.1 and (plane[view.gt_objects == 0] == 0).mean() < 0.01
+    rel = engine.view_relevancy(rendered, "floor", "object")
+    bare = {k: v for k, v in rendered.items() if k not in ("plane", "plane_features")}
+    before = engine.view_relevancy(bare, "floor", "object")
+    np.testing.assert_array_equal(rel[plane < 0], before[plane < 0])
+    beyond = float(floor_embedding @ engine.text_embedding("floor"))
+    np.testing.assert_allclose(rel - before, (1 - rendered["opacity"]) * np.where(plane == 0, beyond, 0.0), atol=1e-5)
+
+    path = tmp_path / "checkpoint.safetensors"
+    engine.save_checkpoint(str(path))
+    loaded = Engine.load_checkpoint(str(path), backend=engine.backend)
+    np.testing.assert_allclose(loaded.bounding_planes.numpy(), engine.bounding_planes.numpy())
+    again = loaded.render_view(view.K, view.pose_c2w, view.width, view.height)
+    np.testing.assert_array_equal(again["plane"], plane)
+    np.testing.assert_allclose(loaded.view_relevancy(again, "floor", "object"), rel, atol=1e-4)

@@ -82,6 +82,10 @@ def tiny(tmp_path_factory):
         eng.add_keyframe(f)
     eng.train(1)
     eng.extra_views = held_out_views(eng, [frames[0]])
+    # A floor plane seen within a square, as a map without depth finds one (its features: none of its pixels took
+    # its depth here, a zero row): the file then holds every optional part.
+    eng.bounding_planes = torch.tensor([[0.0, 0.0, 1.0, 0.0]])
+    eng.plane_extents = torch.tensor([[[1.0, 0.0, 3.0], [-1.0, 0.0, 3.0], [0.0, 1.0, 3.0], [0.0, -1.0, 3.0]]])
     path = tmp_path_factory.mktemp("tiny") / CHECKPOINT_FILENAME
     eng.save_checkpoint(str(path))
     backend = make_fast_backend(labels)
@@ -334,9 +338,11 @@ def _expect_named_error(tmp_path, state, backend, fragment: str) -> str:
 
 
 def test_every_missing_key_is_a_named_error(tiny, tmp_path):
-    # ("knowledge", "background") as a whole may be missing: checkpoints written before embedding centring lack it.
+    # ("knowledge", "background") as a whole may be missing: checkpoints written before embedding centring lack it;
+    # ("planes",) too: a map without bounding planes has none, and checkpoints before them lack the key.
+    assert tiny["state"]["planes"] is not None
     keys = [p for p, _ in _paths(tiny["state"]) if p and isinstance(p[-1], str) and not _is_config(p)
-            and p != ("knowledge", "background")]
+            and p not in (("knowledge", "background"), ("planes",))]
     assert len(keys) > 50
     for p in keys:
         _expect_named_error(tmp_path, _replaced(tiny["state"], p, delete=True), tiny["backend"], str(p[-1]))

@@ -76,8 +76,7 @@ def fit_bounding_planes(points: np.ndarray, camera_centres: np.ndarray,
     rng = np.random.default_rng(seed)
     if len(pts) > opt.max_points:
         pts = pts[rng.choice(len(pts), opt.max_points, replace=False)]
-    probe = cams[rng.choice(len(cams), min(len(cams), 16), replace=False)]
-    scale = float(np.median(np.linalg.norm(pts[:, None, :] - probe[None], axis=2).min(axis=1)))
+    scale = _scale(pts, cams, rng)
     if not scale > 0:
         return none
     tol = opt.inlier_distance * scale
@@ -102,6 +101,66 @@ def fit_bounding_planes(points: np.ndarray, camera_centres: np.ndarray,
             continue
         planes.append(plane)
     return np.stack(planes) if planes else none
+
+
+def _scale(pts: np.ndarray, cams: np.ndarray, rng: np.random.Generator) -> float:
+    """The median distance of the points to the nearest of (up to 16 of) the cameras: the targets' scale."""
+    probe = cams[rng.choice(len(cams), min(len(cams), 16), replace=False)]
+    return float(np.median(np.linalg.norm(pts[:, None, :] - probe[None], axis=2).min(axis=1)))
+
+
+def plane_extents(points: np.ndarray, planes: np.ndarray, camera_centres: np.ndarray,
+                  options: BoundingPlaneOptions | None = None, seed: int = 0) -> np.ndarray:
+    """[P, K, 3] how far each plane was seen: the convex hull, in the plane, of ``points`` [N, 3] that lie on it
+    (within ``inlier_distance``, as :func:`fit_bounding_planes` measures it), as K half-planes ``a x + b y + c >= 0``
+    over the plane coordinates of :func:`plane_coordinates` (rows (0, 0, 1) pad: always true; a plane with fewer
+    than 3 such points gets (0, 0, -1): nowhere).
+
+    Why: a floor ends (the demo's is 6 m across, a room's at its walls); rays that head for the plane beyond what
+    was seen of it may see anything. Lifting the plane's embedding onto every ray towards the infinite plane put the
+    floor's embedding on the sky below the horizon (demo without depth, seed 0: "tiled floor" 84.0 -> 46.2)."""
+    opt = options or BoundingPlaneOptions()
+    planes = np.asarray(planes, np.float64).reshape(-1, 4)
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    cams = np.asarray(camera_centres, np.float64).reshape(-1, 3)
+    hulls = []
+    scale = _scale(pts, cams, np.random.default_rng(seed)) if len(pts) and len(cams) else 0.0
+    for plane in planes:
+        on = pts[np.abs(pts @ plane[:3] + plane[3]) <= opt.inlier_distance * scale] if scale > 0 else pts[:0]
+        if len(on) < 3:
+            hulls.append(np.array([[0.0, 0.0, -1.0]]))
+            continue
+        xy = plane_coordinates(on, plane).astype(np.float32)
+        hull = cv2.convexHull(xy)[:, 0].astype(np.float64)  # [K, 2] in order around the hull
+        if len(hull) < 3:
+            hulls.append(np.array([[0.0, 0.0, -1.0]]))
+            continue
+        a, b = hull, np.roll(hull, -1, axis=0)
+        edge = b - a
+        normal = np.stack([-edge[:, 1], edge[:, 0]], axis=1)  # left of each edge
+        normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+        c = -(normal * a).sum(axis=1)
+        sign = np.where(normal @ hull.mean(axis=0) + c >= 0, 1.0, -1.0)  # inside on the positive side
+        hulls.append(np.concatenate([normal, c[:, None]], axis=1) * sign[:, None])
+    k = max((len(h) for h in hulls), default=1)
+    out = np.tile(np.array([0.0, 0.0, 1.0]), (len(planes), k, 1))
+    for i, h in enumerate(hulls):
+        out[i, : len(h)] = h
+    return out
+
+
+def plane_coordinates(points: np.ndarray | torch.Tensor, plane: np.ndarray | torch.Tensor):
+    """[N, 2] coordinates of ``points`` [N, 3] in a fixed orthonormal basis of ``plane``'s (n, d) direction space
+    (numpy or torch, as given)."""
+    lib = torch if isinstance(points, torch.Tensor) else np
+    n = plane[:3]
+    axis = lib.zeros_like(n)
+    axis[int(lib.argmin(lib.abs(n)))] = 1.0
+    u = lib.cross(n, axis) if lib is np else torch.linalg.cross(n, axis)
+    u = u / lib.linalg.norm(u)
+    v = lib.cross(n, u) if lib is np else torch.linalg.cross(n, u)
+    return lib.stack([points @ u, points @ v], **({"axis": 1} if lib is np else {"dim": 1}))
 
 
 def _supporting_offsets(offsets: np.ndarray, tol: float, opt: BoundingPlaneOptions) -> tuple[np.ndarray, np.ndarray]:
@@ -187,18 +246,35 @@ def _on_plane_nearby(depth: np.ndarray, zp: np.ndarray, targets: np.ndarray, on_
     return (n_on > 0.5) & (n_on >= n_front)
 
 
-def distance_to_planes(origins: torch.Tensor, dirs: torch.Tensor, planes: torch.Tensor) -> torch.Tensor:
-    """[N] distance along each ray (``origins``, unit ``dirs`` [N, 3]) to the nearest bounding plane it is headed
-    for, inf when it is headed for none (``planes`` [P, 4] as :func:`fit_bounding_planes`)."""
+def rays_to_planes(origins: torch.Tensor, dirs: torch.Tensor, planes: torch.Tensor,
+                   extents: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Distance [N] along each ray (``origins``, unit ``dirs`` [N, 3]) to the nearest bounding plane it is headed
+    for (inf when none) and that plane's index [N] (-1 when none); ``planes`` [P, 4] as :func:`fit_bounding_planes`.
+    With ``extents`` ([P, K, 3], :func:`plane_extents`) a plane counts only where the ray meets it within them."""
     inf = torch.full_like(origins[:, 0], float("inf"))
     if planes.shape[0] == 0:
-        return inf
+        return inf, torch.full(inf.shape, -1, dtype=torch.int64, device=inf.device)
     n, d = planes[:, :3].to(origins.dtype), planes[:, 3].to(origins.dtype)
     side = origins @ n.T + d  # [N, P] > 0 on the cameras' side
     speed = dirs @ n.T  # [N, P] < 0 when heading for the plane
     heading = (speed < -1e-6) & (side > 0)
     t = torch.where(heading, side / (-speed).clamp_min(1e-6), inf[:, None])
-    return t.min(dim=1).values
+    if extents is not None:
+        ext = extents.to(origins.dtype)
+        for p in range(planes.shape[0]):
+            ok = torch.isfinite(t[:, p])
+            hit = origins[ok] + dirs[ok] * t[ok, p, None]
+            xy = plane_coordinates(hit, planes[p].to(origins.dtype))
+            inside = (xy @ ext[p, :, :2].T + ext[p, :, 2] >= 0).all(dim=1)
+            t[ok.nonzero(as_tuple=True)[0][~inside], p] = float("inf")
+    t, index = t.min(dim=1)
+    return t, torch.where(torch.isfinite(t), index, torch.full_like(index, -1))
+
+
+def distance_to_planes(origins: torch.Tensor, dirs: torch.Tensor, planes: torch.Tensor) -> torch.Tensor:
+    """[N] distance along each ray to the nearest bounding plane it is headed for, inf when none
+    (:func:`rays_to_planes`'s first part)."""
+    return rays_to_planes(origins, dirs, planes)[0]
 
 
 @dataclass(frozen=True)
@@ -230,36 +306,29 @@ class PlaneTargetOptions:
     12.8 % of the floor's)."""
 
 
-def plane_depth_targets(depth: np.ndarray, rows: np.ndarray, K: np.ndarray, c2w: np.ndarray, planes: np.ndarray,
-                        max_depth: float, options: PlaneTargetOptions | None = None) -> np.ndarray:
-    """[H, W] z-depth of the bounding plane where a keyframe's mask lies on it, NaN elsewhere.
-
-    ``depth`` [H, W]: the keyframe's depth targets (z, NaN where none); ``rows`` [H, W]: its object-level mask rows
-    (0: no mask); ``planes`` [P, 4] as :func:`fit_bounding_planes`. A mask lies on a plane when most of its targets
-    do (:class:`PlaneTargetOptions`); its pixels without a target whose ray meets that plane within ``max_depth``
-    (z), away from its outline (``edge``) and near its targets on the plane (``window``), get the plane's depth.
-    The masks say which pixels are one surface, which the plane alone cannot: a ray
-    towards the floor may end on a table leg in front of it."""
+def masks_on_planes(depth: np.ndarray, rows: np.ndarray, K: np.ndarray, c2w: np.ndarray, planes: np.ndarray,
+                    options: PlaneTargetOptions | None = None) -> tuple[list[np.ndarray], list[tuple[np.ndarray, int]]]:
+    """The z-depth of each plane per pixel (P arrays [H, W], inf where the ray does not meet it) and the masks of a
+    keyframe that lie on a plane, as ([H, W] bool, plane index): most of a mask's targets lie on the plane and few in
+    front (:class:`PlaneTargetOptions`; arguments as :func:`plane_depth_targets`)."""
     opt = options or PlaneTargetOptions()
     H, W = depth.shape
-    out = np.full((H, W), np.nan, np.float32)
     if len(planes) == 0 or not (rows > 0).any():
-        return out
+        return [], []
     o, d, cos = image_rays(np.asarray(K, np.float64), np.asarray(c2w, np.float64), W, H)
     z_all = []
     for plane in planes:  # per plane: its z-depth per pixel (inf where the ray does not meet it)
         zp = distance_to_planes(o.double(), d.double(), torch.as_tensor(plane[None], dtype=torch.float64))
         z_all.append((zp * cos.double()).numpy().reshape(H, W))
     has = np.isfinite(depth)
-    radius = int(round(opt.edge * W))
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1,) * 2) if radius > 0 else None
     flat_rows = rows.reshape(-1)
+    found = []
     for r in np.unique(flat_rows[flat_rows > 0]):
         mask = rows == r
         targets = mask & has
         if targets.sum() < opt.min_targets:
             continue
-        for zp in z_all:
+        for p, zp in enumerate(z_all):
             meets = np.isfinite(zp[targets])
             if not meets.mean() > 0.9:  # the mask's rays must head for the plane
                 continue
@@ -267,9 +336,60 @@ def plane_depth_targets(depth: np.ndarray, rows: np.ndarray, K: np.ndarray, c2w:
             share = float(np.mean(np.abs(rel) <= opt.on_plane))
             front = float(np.mean(rel < -opt.on_plane))
             if share >= opt.min_share and front <= opt.max_in_front:
-                inner = cv2.erode(mask.astype(np.uint8), kernel).astype(bool) if kernel is not None else mask
-                fill = inner & ~has & np.isfinite(zp) & (zp <= max_depth) & _on_plane_nearby(
-                    depth, zp, targets, opt.on_plane, max(1, int(round(opt.window * W))))
-                out[fill] = zp[fill]
+                found.append((mask, p))
                 break
+    return z_all, found
+
+
+def plane_depth_targets(depth: np.ndarray, rows: np.ndarray, K: np.ndarray, c2w: np.ndarray, planes: np.ndarray,
+                        max_depth: float, options: PlaneTargetOptions | None = None) -> np.ndarray:
+    """[H, W] z-depth of the bounding plane where a keyframe's mask lies on it, NaN elsewhere.
+
+    ``depth`` [H, W]: the keyframe's depth targets (z, NaN where none); ``rows`` [H, W]: its object-level mask rows
+    (0: no mask); ``planes`` [P, 4] as :func:`fit_bounding_planes`. A mask lies on a plane when most of its targets
+    do (:func:`masks_on_planes`); its pixels without a target whose ray meets that plane within ``max_depth``
+    (z), away from its outline (``edge``) and near its targets on the plane (``window``), get the plane's depth.
+    The masks say which pixels are one surface, which the plane alone cannot: a ray
+    towards the floor may end on a table leg in front of it."""
+    opt = options or PlaneTargetOptions()
+    H, W = depth.shape
+    out = np.full((H, W), np.nan, np.float32)
+    has = np.isfinite(depth)
+    z_all, on = masks_on_planes(depth, rows, K, c2w, planes, opt)
+    for mask, p in on:
+        zp = z_all[p]
+        fill = _inner(mask, opt.edge * W) & ~has & np.isfinite(zp) & (zp <= max_depth) & _on_plane_nearby(
+            depth, zp, mask & has, opt.on_plane, max(1, int(round(opt.window * W))))
+        out[fill] = zp[fill]
     return out
+
+
+def plane_seen_points(depth: np.ndarray, rows: np.ndarray, K: np.ndarray, c2w: np.ndarray, planes: np.ndarray,
+                      max_distance: float, options: PlaneTargetOptions | None = None, stride: int = 2) -> np.ndarray:
+    """[M, 3] where the rays of a keyframe's masks that lie on a plane (:func:`masks_on_planes`, ``edge`` in from
+    their outlines, every ``stride``-th pixel) meet it, within ``max_distance`` along the ray: how far the 2D stage
+    saw the plane, beyond the depth targets' reach (a floor's mask covers the far floor, up to its edge)."""
+    opt = options or PlaneTargetOptions()
+    H, W = depth.shape
+    z_all, on = masks_on_planes(depth, rows, K, c2w, planes, opt)
+    if not on:
+        return np.zeros((0, 3))
+    o, d, cos = image_rays(np.asarray(K, np.float64), np.asarray(c2w, np.float64), W, H)
+    o, d, cos = o.numpy().reshape(H, W, 3), d.numpy().reshape(H, W, 3), cos.numpy().reshape(H, W)
+    grid = np.zeros((H, W), bool)
+    grid[::stride, ::stride] = True
+    out = []
+    for mask, p in on:
+        t = z_all[p] / cos
+        pick = _inner(mask, opt.edge * W) & grid & np.isfinite(t) & (t <= max_distance)
+        out.append(o[pick] + d[pick] * t[pick][:, None])
+    return np.concatenate(out)
+
+
+def _inner(mask: np.ndarray, edge: float) -> np.ndarray:
+    """``mask`` eroded by ``edge`` pixels (rounded)."""
+    radius = int(round(edge))
+    if radius <= 0:
+        return mask
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1,) * 2)
+    return cv2.erode(mask.astype(np.uint8), kernel).astype(bool)

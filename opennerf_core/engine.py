@@ -104,7 +104,7 @@ class Engine:
         that warp masks between views); None before that."""
         if self.model is None or self.step_count < self.config.rendered_cloud_after_steps:
             return None
-        return self.render_view(frame.K, frame.pose_c2w, frame.width, frame.height)["depth"]
+        return self.render_view(frame.K, frame.pose_c2w, frame.width, frame.height, planes=False)["depth"]
 
     def set_labels(self, labels: SceneLabels) -> None:
         self.labels.merge(labels)
@@ -322,22 +322,23 @@ class Engine:
 
     # --- rendering whole views (offline evaluation; on a CPU this is seconds per view) ---
     @torch.no_grad()
-    def render_view(self, K: np.ndarray, c2w: np.ndarray, width: int, height: int) -> dict[str, np.ndarray]:
+    def render_view(self, K: np.ndarray, c2w: np.ndarray, width: int, height: int,
+                    planes: bool = True) -> dict[str, np.ndarray]:
         """Volume-render a view: rgb [H,W,3] uint8, depth [H,W] (z), opacity [H,W], features [H,W,C] and the
-        rays' directions [H*W, 3]; with bounding planes also "plane" [H,W] (the plane each ray heads for within
-        what was seen of it, -1 for none) and "plane_features" ([P, C],
-        :func:`~opennerf_core.engine_geometry.plane_features`)."""
+        rays' directions [H*W, 3]; with bounding planes (and ``planes``) also "plane" [H,W] (the plane each ray heads
+        for within what was seen of it, -1 for none) and "plane_features" ([P, C],
+        :func:`~opennerf_core.engine_geometry.plane_features`; rendered again after each training step)."""
         o, d, cos = image_rays(K, c2w, width, height)
         outs = {"rgb": [], "depth": [], "opacity": [], "features": []}
-        planes = {}
+        beyond = {}
         with self.locked():
-            features = plane_features(self)
+            features = plane_features(self) if planes else None
             if features is not None:
                 index = rays_to_planes(o.to(torch.float64), d.to(torch.float64), self.bounding_planes.double(),
                                        self.plane_extents)[1]
                 seen = features.abs().sum(dim=1) > 0  # a plane none of whose pixels was rendered is unknown
                 index = torch.where(seen[index.clamp_min(0)] & (index >= 0), index, torch.full_like(index, -1))
-                planes = {"plane": index.numpy().reshape(height, width), "plane_features": features.numpy()}
+                beyond = {"plane": index.numpy().reshape(height, width), "plane_features": features.numpy()}
             for sl, r in self.render_rays_in_chunks(o, d):
                 outs["rgb"].append(r.rgb.cpu())
                 outs["depth"].append((r.depth * cos[sl].to(self.device)).cpu())
@@ -350,7 +351,7 @@ class Engine:
             "opacity": torch.cat(outs["opacity"]).numpy().reshape(height, width),
             "features": torch.cat(outs["features"]).numpy().reshape(height, width, -1),
             "directions": d.numpy(),
-            **planes,
+            **beyond,
         }
 
     def render_rays_in_chunks(self, o: torch.Tensor, d: torch.Tensor):

@@ -102,7 +102,7 @@ def load_engine(cls: type[Engine], path: str, config_overrides: dict | None = No
     engine.trainer._initialised = True
     engine.cloud.set(state["cloud"]["points"], state["cloud"]["colors"])
     engine._latest_view = state["latest_view"]
-    planes = state.get("planes")  # absent in checkpoints written before 2026-12-26
+    planes = state.get("planes")  # absent in checkpoints written before the planes were kept, and without planes
     if planes is not None:
         engine.bounding_planes = torch.as_tensor(planes["planes"], dtype=torch.float32)
         engine.plane_extents = torch.as_tensor(planes["extents"], dtype=torch.float32)

@@ -55,6 +55,10 @@ class EngineConfig:
     """``SfmOptions.sfm_min_size`` of that triangulation: keyframes smaller than this are matched upsampled (0: at
     their own size). Measured on the demo without depth (seed 0, 300 steps): 400 triangulated 7024 points instead of
     ~2030 in 133 s instead of 10 s, and the AUPRC fell to 77.4 (FPR95 21.3) from 80.3 (8.2), so 0."""
+    triangulate_threads: int = -1
+    """``SfmOptions.num_threads`` of that triangulation (-1: all cores). COLMAP's threaded matching differs from run to
+    run, and so do the points: the demo floor's plane from 24 views tilted 0.04-1.7 degrees over 8 runs; 1 thread
+    gives the same points every run (the tests use it)."""
     stereo_depth: bool = True
     """Keyframes without sensor depth also get dense depth targets where two stereo partners agree (OpenCV's
     rectification and semi-global matching with their known poses; ``sfm/stereo.py``), between the triangulated

@@ -33,8 +33,9 @@ def triangulate_keyframes(engine, progress: bool = False, window: int | None = N
     from opennerf_core.sfm.errors import SfmError
 
     try:
-        tri = triangulate_with_poses(images, Ks, poses, SfmOptions(sfm_min_size=engine.config.triangulate_min_size),
-                                     progress=progress)
+        options = SfmOptions(sfm_min_size=engine.config.triangulate_min_size,
+                             num_threads=engine.config.triangulate_threads)
+        tri = triangulate_with_poses(images, Ks, poses, options, progress=progress)
     except SfmError as exc:
         log.warning("triangulation of %d keyframes without depth failed: %s", len(todo), exc)
         with engine.locked():

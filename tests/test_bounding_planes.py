@@ -175,7 +175,8 @@ def demo_engine_without_depth():
 
     frames, labels = generate_frames(SceneConfig(num_frames=24, width=200, height=150))
     frames = list(frames)
-    engine = Engine(engine_config(), backend=make_fast_backend(labels))
+    # One COLMAP thread: the same points every run (with all cores the plane tilted by up to 2 degrees in 1 of ~8)
+    engine = Engine(engine_config(triangulate_threads=1), backend=make_fast_backend(labels))
     engine.set_labels(labels)
     for f in frames:
         engine.add_keyframe(dataclasses.replace(f, depth=None))
@@ -188,8 +189,8 @@ def test_an_engine_without_depth_finds_the_demo_floor_and_gives_its_masks_the_fl
     its plane; the floor's masks then take the plane's depth, and nothing else does."""
     engine, frames, labels = demo_engine_without_depth
     planes = engine.bounding_planes.numpy()
-    # z = 0, within 2 degrees and 4 cm (COLMAP's threads vary the points between runs; a floor's wrong matches lie in
-    # front of it and draw the fit up by up to 3 cm in 24 views, 1 mm in the demo's 63)
+    # z = 0, within 2 degrees and 4 cm (with one thread: 0.6 degrees, 0 cm; with all cores COLMAP's points vary
+    # between runs, and a floor's wrong matches lie in front of it and drew the fit up by up to 4 cm in 24 views)
     assert len(planes) == 1 and planes[0, 2] > np.cos(np.radians(2.0)) and abs(planes[0, 3]) < 0.04
     slots = engine.store.stacked()
     plane = slots["depth_plane"].numpy()

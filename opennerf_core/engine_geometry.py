@@ -80,6 +80,7 @@ def update_bounding_planes(engine, per_keyframe: int = 2000) -> int:
     the map's blocks around them. The fits run without the engine lock. Returns how many planes there are."""
     from opennerf_core.sfm.bounding_planes import (
         fit_bounding_planes,
+        masks_on_planes,
         plane_depth_targets,
         plane_extents,
         plane_seen_points,
@@ -109,11 +110,14 @@ def update_bounding_planes(engine, per_keyframe: int = 2000) -> int:
     planes = fit_bounding_planes(points, np.stack(centres), seed=cfg.seed)
     # As far as sensor depth would reach: twice the median measured target depth (the map's max_depth when set).
     limit = cfg.map.auto_max_depth(np.concatenate([d.reshape(-1) for _, d, *_ in views]) if views else np.zeros(0))
+    # Which masks of each keyframe lie on a plane: judged once, used for the extents and the plane depth.
+    on = {index: masks_on_planes(depth, rows, K, c2w, planes) for index, depth, rows, K, c2w in views}
     # How far each plane was seen: its targets and, twice as far as they reach, the rays of the masks on it.
-    seen = [plane_seen_points(depth, rows, K, c2w, planes, 2.0 * limit) for _, depth, rows, K, c2w in views]
+    seen = [plane_seen_points(depth, rows, K, c2w, planes, 2.0 * limit, masks=on[index])
+            for index, depth, rows, K, c2w in views]
     extents = plane_extents(np.concatenate([points, *seen]), planes, np.stack(centres), seed=cfg.seed)
     # Every keyframe gets its plane depth anew (none where the planes are gone: the old is cleared).
-    plane_depths = {index: plane_depth_targets(depth, rows, K, c2w, planes, limit)
+    plane_depths = {index: plane_depth_targets(depth, rows, K, c2w, planes, limit, masks=on[index])
                     for index, depth, rows, K, c2w in views}
     filled = 0
     with engine.locked():

@@ -342,7 +342,8 @@ def masks_on_planes(depth: np.ndarray, rows: np.ndarray, K: np.ndarray, c2w: np.
 
 
 def plane_depth_targets(depth: np.ndarray, rows: np.ndarray, K: np.ndarray, c2w: np.ndarray, planes: np.ndarray,
-                        max_depth: float, options: PlaneTargetOptions | None = None) -> np.ndarray:
+                        max_depth: float, options: PlaneTargetOptions | None = None,
+                        masks: tuple | None = None) -> np.ndarray:
     """[H, W] z-depth of the bounding plane where a keyframe's mask lies on it, NaN elsewhere.
 
     ``depth`` [H, W]: the keyframe's depth targets (z, NaN where none); ``rows`` [H, W]: its object-level mask rows
@@ -355,7 +356,7 @@ def plane_depth_targets(depth: np.ndarray, rows: np.ndarray, K: np.ndarray, c2w:
     H, W = depth.shape
     out = np.full((H, W), np.nan, np.float32)
     has = np.isfinite(depth)
-    z_all, on = masks_on_planes(depth, rows, K, c2w, planes, opt)
+    z_all, on = masks if masks is not None else masks_on_planes(depth, rows, K, c2w, planes, opt)
     for mask, p in on:
         zp = z_all[p]
         fill = _inner(mask, opt.edge * W) & ~has & np.isfinite(zp) & (zp <= max_depth) & _on_plane_nearby(
@@ -365,13 +366,15 @@ def plane_depth_targets(depth: np.ndarray, rows: np.ndarray, K: np.ndarray, c2w:
 
 
 def plane_seen_points(depth: np.ndarray, rows: np.ndarray, K: np.ndarray, c2w: np.ndarray, planes: np.ndarray,
-                      max_distance: float, options: PlaneTargetOptions | None = None, stride: int = 2) -> np.ndarray:
+                      max_distance: float, options: PlaneTargetOptions | None = None, stride: int = 2,
+                      masks: tuple | None = None) -> np.ndarray:
     """[M, 3] where the rays of a keyframe's masks that lie on a plane (:func:`masks_on_planes`, ``edge`` in from
     their outlines, every ``stride``-th pixel) meet it, within ``max_distance`` along the ray: how far the 2D stage
-    saw the plane, beyond the depth targets' reach (a floor's mask covers the far floor, up to its edge)."""
+    saw the plane, beyond the depth targets' reach (a floor's mask covers the far floor, up to its edge). ``masks``:
+    :func:`masks_on_planes`'s result for this keyframe when already computed (as for :func:`plane_depth_targets`)."""
     opt = options or PlaneTargetOptions()
     H, W = depth.shape
-    z_all, on = masks_on_planes(depth, rows, K, c2w, planes, opt)
+    z_all, on = masks if masks is not None else masks_on_planes(depth, rows, K, c2w, planes, opt)
     if not on:
         return np.zeros((0, 3))
     o, d, cos = image_rays(np.asarray(K, np.float64), np.asarray(c2w, np.float64), W, H)

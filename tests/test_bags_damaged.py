@@ -77,9 +77,8 @@ def read_all(path: Path) -> tuple[list[tuple[str, int, bytes]] | None, list[BagD
 
 
 @pytest.fixture(scope="module")
-def small_bag():
-    tmp = Path(tempfile.mkdtemp(prefix="damaged_"))
-    path = tmp / "small.mcap"
+def small_bag(tmp_path_factory):
+    path = tmp_path_factory.mktemp("damaged") / "small.mcap"
     messages = write_small_bag(path)
     return path.read_bytes(), messages
 

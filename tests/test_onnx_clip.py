@@ -19,7 +19,8 @@ pytest.importorskip("onnx")
 if importlib.util.find_spec("open_clip") is None:  # importing it needs torchvision or the export shim: only look
     pytest.skip("open_clip_torch is not installed (requirements/models.txt)", allow_module_level=True)
 
-from opennerf_core.backends.manifest import check_model_dir, load_manifest  # noqa: E402
+from opennerf_core.backends.manifest import load_manifest  # noqa: E402
+from opennerf_core.backends.model_check import check_model_dir  # noqa: E402
 from opennerf_core.backends.onnx_clip import (  # noqa: E402
     ClipDenseFeatures,
     ClipImageEncoder,

@@ -20,7 +20,8 @@ pytest.importorskip("onnx")
 if importlib.util.find_spec("segment_anything") is None:  # its package init wants torchvision: only look
     pytest.skip("segment-anything is not installed", allow_module_level=True)
 
-from opennerf_core.backends.manifest import check_model_dir, update_manifest  # noqa: E402
+from opennerf_core.backends.manifest import update_manifest  # noqa: E402
+from opennerf_core.backends.model_check import check_model_dir  # noqa: E402
 from opennerf_core.backends.onnx_sam import (  # noqa: E402
     SamOnnxConfig,
     box_prompts,

@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _check(args: argparse.Namespace) -> int:
-    from opennerf_core.backends.manifest import check_model_dir
+    from opennerf_core.backends.model_check import check_model_dir
 
     report = check_model_dir(args.dir, verify_checksums=not args.no_checksums)
     print(report.format())
@@ -119,7 +119,7 @@ def _export(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     except (ValueError, FileNotFoundError, OSError) as exc:
         raise CliError(str(exc)) from None
-    from opennerf_core.backends.manifest import check_model_dir
+    from opennerf_core.backends.model_check import check_model_dir
 
     report = check_model_dir(out, verify_checksums=False)
     print(report.format())

@@ -46,6 +46,8 @@ class RayStore:
         self._slots: dict[str, Tensor] = {}
         self.depth_version = 0
         """Incremented when sparse depth is set (the trainer re-lists the pixels that have a depth target)."""
+        self.removed_poses: list[tuple[int, np.ndarray]] = []
+        """(stamp_ns, camera-to-world pose) of every keyframe removed (at the keyframe cap), for the trajectory."""
 
     @staticmethod
     def _arrays(keyframe: Keyframe) -> dict[str, np.ndarray]:
@@ -140,7 +142,15 @@ class RayStore:
         self.depth_version += 1
         self.keyframes.pop(position)
         self._repoint(position)
+        self.removed_poses.append((kf.frame.stamp_ns, np.array(kf.frame.pose_c2w, dtype=np.float64)))
         return kf
+
+    def trajectory(self) -> tuple[list[int], list[np.ndarray]]:
+        """Stamps (ns) and camera-to-world poses of every keyframe the store has held, removed ones included,
+        in stamp order."""
+        held = [(kf.frame.stamp_ns, kf.frame.pose_c2w) for kf in self.keyframes]
+        rows = sorted(self.removed_poses + held, key=lambda r: r[0])
+        return [r[0] for r in rows], [r[1] for r in rows]
 
     def __len__(self) -> int:
         return len(self.keyframes)

@@ -426,6 +426,18 @@ def test_checkpoint_restart_answers_the_same_at_once(world):
     res = call(save, Trigger.Request())
     assert res.success, res.message
     path = res.message
+    # Beside it, the trajectory (TUM) of every keyframe: here all 24 frames, at their stamps and poses.
+    from pathlib import Path
+
+    from opennerf_core.sfm import read_tum
+
+    stamps, poses = read_tum(Path(path).parent / "trajectory.tum")
+    frames = {f.stamp_ns: f for f in world["frames"]}
+    assert len(stamps) == 24
+    for stamp, pose in zip(stamps, poses):
+        frame = frames[min(frames, key=lambda s: abs(s * 1e-9 - stamp))]
+        assert abs(frame.stamp_ns * 1e-9 - stamp) < 1e-6
+        np.testing.assert_allclose(pose, frame.pose_c2w, atol=1e-5)
     before = call(world["client"], request("mug"))
     assert before.success
 

@@ -191,6 +191,29 @@ def test_ray_store_grows_in_place_and_removes_by_shifting(keyframes):
     check()
 
 
+def test_ray_store_trajectory_keeps_the_removed_keyframes(keyframes):
+    """The node's trajectory.tum lists every keyframe it trained on: the store remembers the poses of the keyframes
+    it removed (at the keyframe cap) and gives them with the held ones, in stamp order."""
+    import dataclasses
+
+    kfs, _ = keyframes
+    poses = []
+    store = RayStore(("object", "part", "background"), torch.device("cpu"))
+    for i, kf in enumerate(kfs):
+        pose = kf.frame.pose_c2w.copy()
+        pose[:3, 3] += [0.1 * i, 0.0, 0.0]
+        poses.append(pose)
+        store.add(Keyframe(dataclasses.replace(kf.frame, stamp_ns=(len(kfs) - i) * 10**9, pose_c2w=pose),
+                           kf.knowledge))
+    store.remove(2)
+    store.remove(0)
+    stamps, got = store.trajectory()
+    assert len(store) == len(kfs) - 2
+    assert stamps == sorted((len(kfs) - i) * 10**9 for i in range(len(kfs)))
+    for stamp, pose in zip(stamps, got):
+        np.testing.assert_array_equal(pose, poses[len(kfs) - stamp // 10**9])
+
+
 def test_ray_store_capacity_grows_by_a_quarter(keyframes):
     """Slots are reserved a quarter at a time (at least 8), not doubled: a training set of n keyframes reserves
     at most n + max(8, n / 4) + 1 slots."""

@@ -174,8 +174,9 @@ class ServicesMixin:
             self.visualization.publish_answer(request, result, response)
 
     def save_checkpoint_now(self) -> Path:
-        """Write the checkpoint to ``checkpoint_path`` and ``trajectory.tum`` (the keyframes' poses) beside it;
-        ValueError when training has not started, OSError when the file cannot be written."""
+        """Write the checkpoint to ``checkpoint_path`` and ``trajectory.tum`` beside it (the poses of every keyframe
+        the node has trained on, those dropped at ``max_keyframes`` included); ValueError when training has not
+        started, OSError when the file cannot be written."""
         if self.engine.model is None:
             raise ValueError("nothing to save: training has not started")
         path = Path(os.path.expanduser(self._params["checkpoint_path"]))
@@ -184,10 +185,9 @@ class ServicesMixin:
             # Held for the whole write: on CPU the state dict aliases the live weights that training updates.
             with self.engine.lock:
                 self.engine.save_checkpoint(str(path))
-                frames = [kf.frame for kf in self.engine.store.keyframes]
+                stamps, poses = self.engine.store.trajectory()
             # The trajectory of the keyframes the field was trained on (TUM, optical frame in the fixed frame).
-            write_tum(path.parent / "trajectory.tum", [f.stamp_ns * 1e-9 for f in frames],
-                      [f.pose_c2w for f in frames])
+            write_tum(path.parent / "trajectory.tum", [s * 1e-9 for s in stamps], poses)
         return path
 
     def _on_save(self, request: Any, response: Any) -> Any:

@@ -31,11 +31,20 @@ def K_to_colmap_params(K: np.ndarray, model: str = "PINHOLE") -> list[float]:
 
 
 def colmap_camera_to_K(camera) -> np.ndarray:
-    """A pycolmap ``Camera`` (a pinhole model) -> the project's ``K`` [3, 3] (principal point shifted by -0.5)."""
+    """A pycolmap ``Camera`` (a pinhole model) -> the project's ``K`` [3, 3] (principal point shifted by -0.5).
+
+    ValueError for another model, or for focal lengths or a size that are not positive and finite (a corrupt
+    model: pycolmap reads what it can, zeros included, without complaint)."""
     if camera.model_name not in ("PINHOLE", "SIMPLE_PINHOLE"):
         raise ValueError(
             f"COLMAP camera {camera.camera_id}: model {camera.model_name}; expected PINHOLE or SIMPLE_PINHOLE "
             "(undistort the model first, e.g. with `colmap image_undistorter`)"
+        )
+    fx, fy = float(camera.focal_length_x), float(camera.focal_length_y)
+    if not (np.isfinite([fx, fy]).all() and fx > 0 and fy > 0 and camera.width > 0 and camera.height > 0):
+        raise ValueError(
+            f"COLMAP camera {camera.camera_id}: focal lengths {fx:g}, {fy:g} and size {camera.width}x{camera.height};"
+            " expected positive values (a truncated or corrupt cameras file?)"
         )
     return np.array(
         [

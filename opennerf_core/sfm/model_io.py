@@ -42,25 +42,41 @@ def find_model_dir(path: str | Path) -> Path:
 
 
 def read_model(path: str | Path):
-    """A pycolmap Reconstruction from the model at or below ``path`` (see :func:`find_model_dir`)."""
+    """A pycolmap Reconstruction from the model at or below ``path`` (see :func:`find_model_dir`); SfmError naming
+    the folder when it cannot be read (a truncated cameras.bin included)."""
     import pycolmap
 
     model_dir = find_model_dir(path)
     try:
-        return pycolmap.Reconstruction(model_dir)
+        reconstruction = pycolmap.Reconstruction(model_dir)
     except Exception as exc:  # pycolmap raises plain RuntimeErrors for corrupt files
         raise SfmError(f"{model_dir}: cannot read the COLMAP model ({exc})") from None
+    if all((model_dir / f).is_file() for f in MODEL_FILES):  # the binary model is the one read
+        cameras_bin = model_dir / "cameras.bin"
+        # pycolmap reads a truncated cameras.bin without complaint (the missing numbers repeat the last one read):
+        # its size must be what its cameras take (a count, then id, model, width, height and the parameters each).
+        expected = 8 + sum(24 + 8 * len(c.params) for c in reconstruction.cameras.values())
+        if cameras_bin.stat().st_size != expected:
+            raise SfmError(f"{model_dir}: cannot read the COLMAP model (cameras.bin is {cameras_bin.stat().st_size} "
+                           f"bytes, the {len(reconstruction.cameras)} camera(s) it lists take {expected}: truncated "
+                           "or corrupt)")
+    return reconstruction
 
 
-def registered_images(reconstruction) -> dict[str, ModelImage]:
-    """name -> :class:`ModelImage` for every image of ``reconstruction`` that has a pose."""
+def registered_images(reconstruction, model_dir: str | Path | None = None) -> dict[str, ModelImage]:
+    """name -> :class:`ModelImage` for every image of ``reconstruction`` that has a pose; SfmError (naming
+    ``model_dir``, the folder it was read from, when given) for a camera that is not a valid pinhole camera."""
     out = {}
     for image in reconstruction.images.values():
         if not image.has_pose:
             continue
         camera = reconstruction.camera(image.camera_id)
+        try:
+            K = colmap_camera_to_K(camera)
+        except ValueError as exc:
+            raise SfmError(str(exc) if model_dir is None else f"{model_dir}: {exc}") from None
         out[image.name] = ModelImage(
-            name=image.name, K=colmap_camera_to_K(camera), pose_c2w=cam_from_world_to_c2w(image.cam_from_world()),
+            name=image.name, K=K, pose_c2w=cam_from_world_to_c2w(image.cam_from_world()),
             size=(int(camera.width), int(camera.height)),
         )
     return out

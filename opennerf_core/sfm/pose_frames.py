@@ -12,7 +12,7 @@ import numpy as np
 from opennerf_core.sfm.alignment import AlignmentResult, align_trajectory, level_rotation
 from opennerf_core.sfm.errors import SfmError
 from opennerf_core.sfm.mapping import SfmResult, run_sfm
-from opennerf_core.sfm.model_io import read_model, registered_images
+from opennerf_core.sfm.model_io import find_model_dir, read_model, registered_images
 from opennerf_core.sfm.options import SfmOptions
 from opennerf_core.sfm.scale import scale_from_depth, scale_from_reference
 from opennerf_core.types import Frame
@@ -117,7 +117,7 @@ def pose_frames_from_model(frames: Sequence[Frame], names: Sequence[str], model_
     """Pose ``frames`` (named ``names`` in the model, input order) from a COLMAP model on disk, used as it is
     (``--poses colmap:DIR``); frames the model lacks are dropped."""
     frames = list(frames)
-    model = registered_images(read_model(model_path))
+    model = registered_images(read_model(model_path), find_model_dir(model_path))
     if not model:
         raise SfmError(f"{model_path}: the COLMAP model has no registered images")
     posed, dropped = [], []

@@ -25,6 +25,11 @@ def add_sfm_arguments(p: argparse.ArgumentParser) -> None:
                    "same model on every run, several threads may register a different set of frames)")
 
 
+SFM_FLAGS = {"sfm_max_size": "--sfm-max-size", "sfm_min_size": "--sfm-min-size", "matching": "--sfm-matching",
+             "num_threads": "--sfm-threads"}
+"""SfmOptions field -> the argument that sets it (an invalid value's error names the argument)."""
+
+
 def sfm_options(args: argparse.Namespace):
     from opennerf_core.sfm import SfmOptions
 
@@ -33,7 +38,8 @@ def sfm_options(args: argparse.Namespace):
     try:
         options.validate()
     except ValueError as exc:
-        raise CliError(f"--sfm-max-size / --sfm-min-size / --sfm-matching / --sfm-threads: {exc}") from None
+        flag = next((f for name, f in SFM_FLAGS.items() if str(exc).startswith(name)), " / ".join(SFM_FLAGS.values()))
+        raise CliError(f"{flag}: {exc}") from None
     return options
 
 

@@ -71,6 +71,7 @@ def replay_source(args: argparse.Namespace, topics, out: Path) -> tuple[object, 
         return source, source
     if poses == "topic":
         raise CliError(f"--poses topic: {path} is not a bag; a folder's poses are its own (or use --poses colmap)")
+    options = sfm_options(args) if poses == "colmap" else None  # bad --sfm-* values fail before the frames load
     try:
         loaded = load_frames(path, topics, max_frames=args.max_frames)
         if poses == "":
@@ -81,7 +82,7 @@ def replay_source(args: argparse.Namespace, topics, out: Path) -> tuple[object, 
             frames = loaded.frames
         else:
             if poses == "colmap":
-                posed = posed_by_sfm(loaded, sfm_options(args), workdir=out / "sfm_work", model_dir=out / "colmap",
+                posed = posed_by_sfm(loaded, options, workdir=out / "sfm_work", model_dir=out / "colmap",
                                      progress=not args.quiet)
                 print(f"structure from motion: {len(posed.frames)} of {len(loaded.frames)} frames registered "
                       f"({posed.sfm.matching} matching); model in {out / 'colmap'}", flush=True)

@@ -23,7 +23,7 @@ def read_colmap_folder(path: str | Path, image_dir: str | Path | None = None) ->
     path = Path(path)
     try:
         model_dir = find_model_dir(path)
-        images = registered_images(read_model(model_dir))
+        images = registered_images(read_model(model_dir), model_dir)
     except SfmError as exc:
         raise SourceError(str(exc)) from None
     if not images:

@@ -217,21 +217,67 @@ def match_features(prepared: PreparedImages, database_path: Path, options: SfmOp
         if options.loop_detection and n > 3 * options.sequential_overlap:  # shorter: the overlap covers it
             pairing.loop_detection = True
             pairing.loop_detection_period = options.loop_detection_period
-            pairing.vocab_tree_path = options.vocab_tree_path or str(build_vocab_tree(database_path, workdir))
+            if not options.vocab_tree_path:
+                with tqdm(total=1, desc="SfM 2/3 matching: vocabulary tree for loop detection", unit="tree",
+                          disable=not progress, dynamic_ncols=True) as bar:
+                    pairing.vocab_tree_path = str(build_vocab_tree(database_path, workdir))
+                    bar.update(1)
+            else:
+                pairing.vocab_tree_path = options.vocab_tree_path
             method += "+loops"
         pairs = n * options.sequential_overlap
-    bar = tqdm(total=1, desc=f"SfM 2/3 matching ({method}, ~{pairs} pairs)", unit="stage", disable=not progress,
-               dynamic_ncols=True)
-    if method == "exhaustive":
-        pycolmap.match_exhaustive(database_path, matching_options=matching, verification_options=verification,
-                                  device=pycolmap.Device.cpu)
-    else:
-        pycolmap.match_sequential(database_path, matching_options=matching, pairing_options=pairing,
-                                  verification_options=verification, device=pycolmap.Device.cpu)
-    bar.update(1)
-    bar.close()
+    with tqdm(total=pairs, desc=f"SfM 2/3 matching ({method}, image pairs)", unit="pair", disable=not progress,
+              dynamic_ncols=True) as bar, _matched_pairs_into(bar, database_path, enabled=progress):
+        if method == "exhaustive":
+            pycolmap.match_exhaustive(database_path, matching_options=matching, verification_options=verification,
+                                      device=pycolmap.Device.cpu)
+        else:
+            pycolmap.match_sequential(database_path, matching_options=matching, pairing_options=pairing,
+                                      verification_options=verification, device=pycolmap.Device.cpu)
     prepared.timings["matching"] = time.monotonic() - t0
     return method
+
+
+@contextlib.contextmanager
+def _matched_pairs_into(bar, database_path: Path, enabled: bool = True, period_s: float = 0.5):
+    """While COLMAP's matcher runs, count the image pairs it has written to the database (a read-only connection
+    beside its writer; the database is in WAL mode) into the progress ``bar``; at the end the bar holds the final
+    count. A count that cannot be read (locked, not yet created) is skipped."""
+    import sqlite3
+    import threading
+
+    stop = threading.Event()
+
+    def count() -> int | None:
+        try:
+            with contextlib.closing(sqlite3.connect(f"file:{database_path}?mode=ro", uri=True, timeout=0.1)) as db:
+                return int(db.execute("SELECT COUNT(*) FROM matches").fetchone()[0])
+        except sqlite3.Error:
+            return None
+
+    def show(value: int | None) -> None:
+        if value is not None and value != bar.n:
+            bar.total = max(bar.total or 0, value)
+            bar.n = value
+            bar.refresh()
+
+    def poll() -> None:
+        while not stop.wait(period_s):
+            show(count())
+
+    thread = threading.Thread(target=poll, name="sfm-matching-progress", daemon=True) if enabled else None
+    if thread is not None:
+        thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        if thread is not None:
+            thread.join()
+            final = count()
+            if final is not None:
+                bar.total = final
+                show(final)
 
 
 def build_vocab_tree(database_path: Path, workdir: Path, max_descriptors: int = 50_000) -> Path:

@@ -184,11 +184,11 @@ def _zero_focal_length(model_dir):
     (model_dir / "cameras.txt").write_text("\n".join([*cameras[:-1], " ".join([*fields[:4], "0", *fields[5:]])]))
 
 
-def _distorted_camera(model_dir):
+def _unsupported_camera(model_dir):
     model = pycolmap.Reconstruction(model_dir)
     camera = model.camera(2)
-    camera.model = "OPENCV"
-    camera.params = [60.0, 60.0, 33.0, 25.0, 0.1, 0.0, 0.0, 0.0]
+    camera.model = "FOV"
+    camera.params = [60.0, 60.0, 33.0, 25.0, 0.1]
     model.write(model_dir)
 
 
@@ -198,8 +198,8 @@ MODEL_CASES = {
     "garbage_images_txt": (True, _garbage_images_txt, "cannot read the COLMAP model"),
     "zero_focal_length": (True, _zero_focal_length, "COLMAP camera 2: focal lengths 0, 0 and size 64x48; expected "
                           "positive values"),
-    "distorted_camera": (False, _distorted_camera, "COLMAP camera 2: model OPENCV; expected PINHOLE or "
-                         "SIMPLE_PINHOLE"),
+    "unsupported_camera": (False, _unsupported_camera, "COLMAP camera 2: model FOV; expected one of SIMPLE_PINHOLE, "
+                           "PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV, FULL_OPENCV, OPENCV_FISHEYE"),
 }
 
 

@@ -27,19 +27,55 @@ def K_to_colmap_params(K: np.ndarray, model: str = "PINHOLE") -> list[float]:
         return [float(K[0, 0]), float(K[1, 1]), float(cx), float(cy)]
     if model == "SIMPLE_PINHOLE":
         return [float(0.5 * (K[0, 0] + K[1, 1])), float(cx), float(cy)]
-    raise ValueError(f"camera model {model!r}: expected PINHOLE or SIMPLE_PINHOLE (frames are undistorted pinhole)")
+    raise ValueError(f"camera model {model!r}: expected PINHOLE or SIMPLE_PINHOLE (given intrinsics are pinhole)")
+
+
+COLMAP_LENS_MODELS: dict[str, str | None] = {
+    "SIMPLE_PINHOLE": None,
+    "PINHOLE": None,
+    "SIMPLE_RADIAL": "plumb_bob",
+    "RADIAL": "plumb_bob",
+    "OPENCV": "plumb_bob",
+    "FULL_OPENCV": "rational_polynomial",
+    "OPENCV_FISHEYE": "equidistant",
+}
+"""COLMAP camera models read here -> the CameraInfo ``distortion_model`` whose D is the same lens (None: pinhole).
+COLMAP defines these distortions as OpenCV does, on the normalised coordinates: SIMPLE_RADIAL's k and RADIAL's
+k1, k2 are plumb_bob's k1, k2 with the rest 0; OPENCV is plumb_bob (k1 k2 p1 p2); FULL_OPENCV is
+rational_polynomial (k1 k2 p1 p2 k3 k4 k5 k6); OPENCV_FISHEYE is equidistant (k1..k4)."""
+
+
+def colmap_camera_distortion(camera) -> tuple[str, np.ndarray] | None:
+    """A pycolmap ``Camera`` -> (CameraInfo ``distortion_model``, D) of its lens, or None for a pinhole camera
+    (or a lens model whose coefficients are all 0). ValueError for a model not in :data:`COLMAP_LENS_MODELS`."""
+    name = camera.model_name
+    if name not in COLMAP_LENS_MODELS:
+        raise ValueError(f"COLMAP camera {camera.camera_id}: model {name}; expected one of "
+                         f"{', '.join(COLMAP_LENS_MODELS)} (undistort the model first, e.g. with `colmap "
+                         "image_undistorter`)")
+    ros_model = COLMAP_LENS_MODELS[name]
+    if ros_model is None:
+        return None
+    extra = np.asarray(camera.params, dtype=np.float64)[list(camera.extra_params_idxs())]
+    if not np.all(np.isfinite(extra)):
+        raise ValueError(f"COLMAP camera {camera.camera_id}: distortion {extra.tolist()}; expected finite values")
+    if name in ("SIMPLE_RADIAL", "RADIAL"):
+        D = np.zeros(5)
+        D[: len(extra)] = extra
+    else:
+        D = extra
+    if ros_model != "equidistant" and not D.any():
+        return None
+    return ros_model, D
 
 
 def colmap_camera_to_K(camera) -> np.ndarray:
-    """A pycolmap ``Camera`` (a pinhole model) -> the project's ``K`` [3, 3] (principal point shifted by -0.5).
+    """A pycolmap ``Camera`` -> the project's ``K`` [3, 3] of its pinhole part (principal point shifted by -0.5);
+    its lens distortion, if any, is :func:`colmap_camera_distortion`.
 
-    ValueError for another model, or for focal lengths or a size that are not positive and finite (a corrupt
-    model: pycolmap reads what it can, zeros included, without complaint)."""
-    if camera.model_name not in ("PINHOLE", "SIMPLE_PINHOLE"):
-        raise ValueError(
-            f"COLMAP camera {camera.camera_id}: model {camera.model_name}; expected PINHOLE or SIMPLE_PINHOLE "
-            "(undistort the model first, e.g. with `colmap image_undistorter`)"
-        )
+    ValueError for a model not in :data:`COLMAP_LENS_MODELS`, or for focal lengths or a size that are not positive
+    and finite (a corrupt model: pycolmap reads what it can, zeros included, without complaint)."""
+    colmap_camera_distortion(camera)  # the model is one of ours
     fx, fy = float(camera.focal_length_x), float(camera.focal_length_y)
     if not (np.isfinite([fx, fy]).all() and fx > 0 and fy > 0 and camera.width > 0 and camera.height > 0):
         raise ValueError(

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from opennerf_core.sfm.conventions import cam_from_world_to_c2w, colmap_camera_to_K
+from opennerf_core.sfm.conventions import cam_from_world_to_c2w, colmap_camera_distortion, colmap_camera_to_K
 from opennerf_core.sfm.errors import SfmError, TooFewRegisteredError
 from opennerf_core.sfm.features import (
     ImageInput,
@@ -20,6 +20,7 @@ from opennerf_core.sfm.features import (
     prepare_images,
     to_input_pixels,
 )
+from opennerf_core.sfm.lens import LensChoice, choose_lens, has_lens_coefficients
 from opennerf_core.sfm.options import SfmOptions
 from opennerf_core.sfm.points import TriangulatedPoints, points_of_reconstruction
 
@@ -35,7 +36,8 @@ class SfmResult:
     poses_c2w: np.ndarray
     """[N, 4, 4] camera(optical)-to-world per input image; NaN where not registered."""
     K: np.ndarray
-    """[N, 3, 3] intrinsics per input image (the given ones, or the refined shared camera), project convention."""
+    """[N, 3, 3] intrinsics per input image (the given ones, or the refined shared camera), project convention: the
+    pinhole part of the camera; its lens is :attr:`distortion`."""
     points: TriangulatedPoints
     """The model's 3D points with their observations."""
     model_dir: Path | None
@@ -44,6 +46,12 @@ class SfmResult:
     """"exhaustive" or "sequential+loops" / "sequential"."""
     timings: dict[str, float] = field(default_factory=dict)
     """stage (extraction, matching, mapping) -> seconds."""
+    distortion: list = field(default_factory=list)
+    """Per input image: None (a pinhole camera), or (CameraInfo ``distortion_model``, D) of the estimated lens
+    (``SfmOptions.camera_model`` SIMPLE_RADIAL and the like): the images must be undistorted with it before they
+    are used as pinhole images with :attr:`K`."""
+    lens: LensChoice | None = None
+    """Whether an estimated lens was kept, and why (None: given intrinsics, or a pinhole camera model)."""
     reconstruction: object = None
     """The pycolmap Reconstruction."""
     folds: list[int] = field(default_factory=list)
@@ -145,12 +153,18 @@ def run_sfm(
         result = sfm_result(reconstruction, prepared.names, matching, {})
         if matching.startswith("sequential"):
             result = unfolded(result, options, database, prepared, work, pipeline)
+        if cameras is None and has_lens_coefficients(result.reconstruction):
+            chosen, result.lens = choose_lens(result.reconstruction, options.lens_max_error_ratio)
+            if chosen is not result.reconstruction:
+                again = sfm_result(chosen, prepared.names, matching, {})
+                result.reconstruction, result.poses_c2w, result.registered = chosen, again.poses_c2w, again.registered
+                result.K, result.points, result.distortion = again.K, again.points, again.distortion
         result.timings = {**prepared.timings, "mapping": time.monotonic() - t0}
         reconstruction = result.reconstruction
         if prepared.scale > 1:  # mapped on upsampled images: back to the input's pixels
             to_input_pixels(reconstruction, prepared.scale)
             again = sfm_result(reconstruction, prepared.names, matching, {})
-            result.K, result.points = again.K, again.points
+            result.K, result.points, result.distortion = again.K, again.points, again.distortion
         if int(result.registered.sum()) < options.min_registered:
             raise TooFewRegisteredError(
                 f"only {int(result.registered.sum())} of {n} images registered; structure from motion needs at "
@@ -235,9 +249,9 @@ def mapping_options(options: SfmOptions, fixed: bool, max_error: float):
     pipeline.extract_colors = True
     pipeline.ba_refine_focal_length = not fixed
     pipeline.ba_refine_principal_point = False
-    pipeline.ba_refine_extra_params = False
+    pipeline.ba_refine_extra_params = not fixed  # the lens coefficients of an estimated camera
     pipeline.mapper.abs_pose_refine_focal_length = not fixed
-    pipeline.mapper.abs_pose_refine_extra_params = False
+    pipeline.mapper.abs_pose_refine_extra_params = not fixed
     pipeline.min_model_size = options.min_registered
     pipeline.mapper.init_min_num_inliers = options.init_min_num_inliers
     pipeline.mapper.abs_pose_min_num_inliers = options.abs_pose_min_num_inliers
@@ -280,22 +294,26 @@ def sfm_result(reconstruction, names: list[str], matching: str, timings: dict[st
     registered = np.zeros(n, dtype=bool)
     poses = np.full((n, 4, 4), np.nan)
     Ks = np.full((n, 3, 3), np.nan)
+    lenses: list = [None] * n
     by_name = {im.name: im for im in reconstruction.images.values()}
     for i, name in enumerate(names):
         image = by_name.get(name)
         if image is None:
             continue
         Ks[i] = colmap_camera_to_K(reconstruction.camera(image.camera_id))
+        lenses[i] = colmap_camera_distortion(reconstruction.camera(image.camera_id))
         if image.has_pose:
             registered[i] = True
             poses[i] = cam_from_world_to_c2w(image.cam_from_world())
     if not registered.any():
         raise SfmError("the SfM model registered none of the given images")
     # Images outside the model still get the shared camera (same size), so callers can build frames for them.
-    shared = Ks[registered][0]
-    Ks[np.isnan(Ks[:, 0, 0])] = shared
+    first = int(np.flatnonzero(registered)[0])
+    outside = np.isnan(Ks[:, 0, 0])
+    Ks[outside] = Ks[first]
+    lenses = [lenses[first] if outside[i] else lens for i, lens in enumerate(lenses)]
     return SfmResult(
-        names=list(names), registered=registered, poses_c2w=poses, K=Ks,
+        names=list(names), registered=registered, poses_c2w=poses, K=Ks, distortion=lenses,
         points=points_of_reconstruction(reconstruction, names), model_dir=None, matching=matching,
         timings=timings, reconstruction=reconstruction,
     )

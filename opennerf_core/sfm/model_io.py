@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from opennerf_core.sfm.conventions import cam_from_world_to_c2w, colmap_camera_to_K
+from opennerf_core.sfm.conventions import cam_from_world_to_c2w, colmap_camera_distortion, colmap_camera_to_K
 from opennerf_core.sfm.errors import SfmError
 
 MODEL_FILES = ("cameras.bin", "images.bin", "points3D.bin")
@@ -26,6 +26,9 @@ class ModelImage:
     """[4, 4] camera(optical)-to-world."""
     size: tuple[int, int]
     """(width, height) of the camera."""
+    distortion: tuple[str, np.ndarray] | None = None
+    """The camera's lens as (CameraInfo ``distortion_model``, D), None for a pinhole camera: the image must be
+    undistorted with it to be the pinhole image of ``K``."""
 
 
 def find_model_dir(path: str | Path) -> Path:
@@ -72,11 +75,11 @@ def registered_images(reconstruction, model_dir: str | Path | None = None) -> di
             continue
         camera = reconstruction.camera(image.camera_id)
         try:
-            K = colmap_camera_to_K(camera)
+            K, lens = colmap_camera_to_K(camera), colmap_camera_distortion(camera)
         except ValueError as exc:
             raise SfmError(str(exc) if model_dir is None else f"{model_dir}: {exc}") from None
         out[image.name] = ModelImage(
             name=image.name, K=K, pose_c2w=cam_from_world_to_c2w(image.cam_from_world()),
-            size=(int(camera.width), int(camera.height)),
+            size=(int(camera.width), int(camera.height)), distortion=lens,
         )
     return out

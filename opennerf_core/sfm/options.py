@@ -5,6 +5,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+ESTIMATED_CAMERA_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "SIMPLE_PINHOLE", "PINHOLE")
+"""COLMAP camera models :attr:`SfmOptions.camera_model` may estimate (their lenses:
+``conventions.COLMAP_LENS_MODELS``)."""
+
 
 @dataclass
 class SfmOptions:
@@ -40,9 +44,17 @@ class SfmOptions:
     """Sequential matching: every this many images, look for loop closures."""
     vocab_tree_path: str = ""
     """A COLMAP vocabulary tree file for loop detection; empty = build one from this sequence's descriptors."""
-    camera_model: str = "SIMPLE_PINHOLE"
-    """Camera model when no intrinsics are given (one shared camera, focal length refined): SIMPLE_PINHOLE or
-    PINHOLE. Frames are pinhole images, so no distortion model is estimated."""
+    camera_model: str = "SIMPLE_RADIAL"
+    """Camera model when no intrinsics are given (one shared camera, focal length and any lens coefficients
+    refined): SIMPLE_RADIAL (COLMAP's default for an unknown camera: one radial coefficient), RADIAL, OPENCV,
+    SIMPLE_PINHOLE or PINHOLE. A photograph's lens bends rays (11 photos of openMVG's Sceaux Castle: k = -0.16,
+    reprojection error 0.69 px against 1.15 px as a pinhole, focal length 2.3 % from the dataset's calibration
+    against 6.5 %); the posed frames are then undistorted with the estimated lens (``distortion`` of
+    :class:`SfmResult`), where the lens is kept (:attr:`lens_max_error_ratio`). Given intrinsics (CameraInfo, whose
+    images are rectified) are always a fixed PINHOLE."""
+    lens_max_error_ratio: float = 0.9
+    """An estimated camera keeps its lens coefficients only when its mean reprojection error is at most this
+    fraction of the same model's as a pinhole (``opennerf_core.sfm.lens``); 1 keeps every lens, 0 none."""
     init_min_num_inliers: int = 30
     """Inlier matches the mapper's first image pair needs (COLMAP's default, 100, suits megapixel images; small
     images such as 200x150 have only ~200 SIFT features each)."""
@@ -110,8 +122,11 @@ class SfmOptions:
             raise ValueError(f"sfm_max_size must be at least 64 pixels, got {self.sfm_max_size}")
         if self.max_num_features < 64:
             raise ValueError(f"max_num_features must be at least 64, got {self.max_num_features}")
-        if self.camera_model not in ("SIMPLE_PINHOLE", "PINHOLE"):
-            raise ValueError(f"camera_model {self.camera_model!r}: expected SIMPLE_PINHOLE or PINHOLE")
+        if self.camera_model not in ESTIMATED_CAMERA_MODELS:
+            raise ValueError(f"camera_model {self.camera_model!r}: expected one of "
+                             f"{', '.join(ESTIMATED_CAMERA_MODELS)}")
+        if not (math.isfinite(self.lens_max_error_ratio) and 0 <= self.lens_max_error_ratio <= 1):
+            raise ValueError(f"lens_max_error_ratio must be in [0, 1], got {self.lens_max_error_ratio}")
         if self.num_threads == 0 or self.num_threads < -1:
             raise ValueError(f"num_threads must be -1 (all cores) or at least 1, got {self.num_threads}")
         if not (math.isfinite(self.min_triangulation_angle_deg) and 0 < self.min_triangulation_angle_deg < 90):

@@ -39,6 +39,9 @@ class PosedFrames:
     """The posed trajectory against the source's own poses (Sim(3), ATE), where the source had poses."""
     sfm: SfmResult | None
     """The SfM run (None when a model was read from disk)."""
+    distortion: list = dataclasses.field(default_factory=list)
+    """Per posed frame: None, or the lens (CameraInfo ``distortion_model``, D) the model estimated for its camera;
+    such a frame's images are still the raw ones, to be undistorted before use (empty: all pinhole)."""
 
     def scale_line(self) -> str:
         """One line on the metric scale, for the user."""
@@ -110,7 +113,8 @@ def pose_frames_with_sfm(
              for i in np.flatnonzero(reg)]
     warning = "; ".join(w for w in (result.dropped_warning(), result.fold_warning()) if w)
     return PosedFrames(frames=posed, dropped=result.dropped, warning=warning, scale_source=source,
-                       scale=scale, scale_samples=samples, alignment=alignment, sfm=result)
+                       scale=scale, scale_samples=samples, alignment=alignment, sfm=result,
+                       distortion=[result.distortion[i] for i in np.flatnonzero(reg)] if result.distortion else [])
 
 
 def pose_frames_from_model(frames: Sequence[Frame], names: Sequence[str], model_path: str | Path) -> PosedFrames:
@@ -120,7 +124,7 @@ def pose_frames_from_model(frames: Sequence[Frame], names: Sequence[str], model_
     model = registered_images(read_model(model_path), find_model_dir(model_path))
     if not model:
         raise SfmError(f"{model_path}: the COLMAP model has no registered images")
-    posed, dropped = [], []
+    posed, dropped, lenses = [], [], []
     for i, (frame, name) in enumerate(zip(frames, names, strict=True)):
         image = model.get(name)
         if image is None:
@@ -130,6 +134,7 @@ def pose_frames_from_model(frames: Sequence[Frame], names: Sequence[str], model_
             raise SfmError(f"{model_path}: image {name} is {image.size[0]}x{image.size[1]} in the model but "
                            f"{frame.width}x{frame.height} in the source")
         posed.append(dataclasses.replace(frame, pose_c2w=image.pose_c2w, K=image.K))
+        lenses.append(image.distortion)
     if not posed:
         some = ", ".join(sorted(model)[:3])
         raise SfmError(f"{model_path}: none of the source's {len(frames)} images is in the model (model images: "
@@ -139,4 +144,4 @@ def pose_frames_from_model(frames: Sequence[Frame], names: Sequence[str], model_
         warning = (f"{len(dropped)} of {len(frames)} images are not in the COLMAP model and are dropped: "
                    + ", ".join(names[i] for i in dropped[:20]))
     return PosedFrames(frames=posed, dropped=dropped, warning=warning, scale_source="model", scale=1.0,
-                       scale_samples=0, alignment=None, sfm=None)
+                       scale_samples=0, alignment=None, sfm=None, distortion=lenses)

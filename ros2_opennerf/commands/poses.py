@@ -57,6 +57,8 @@ def add_parser(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from opennerf_core.sfm import SfmError, trajectory_extent, write_tum
     from ros2_opennerf.bags import BagError
     from ros2_opennerf.frames import TopicConfig
@@ -88,9 +90,18 @@ def run(args: argparse.Namespace) -> int:
     print(f"registered {len(frames)} of {n} frames ({posed.sfm.matching} matching, {len(posed.sfm.points)} points); "
           f"per frame: {per_frame}")
     print(posed.scale_line())
+    if posed.sfm.lens is not None:
+        print(posed.sfm.lens.line())
+    camera = _camera_summary(posed.sfm)
+    if not all(f.K.size and np.isfinite(f.K).all() for f in loaded.frames):
+        lens = camera.get("distortion_model")
+        print(f"camera estimated: fx {camera['K'][0][0]:.2f}, fy {camera['K'][1][1]:.2f}, principal point "
+              f"({camera['K'][0][2]:.2f}, {camera['K'][1][2]:.2f})"
+              + (f", lens {lens} D = {[round(d, 5) for d in camera['D']]} (frames undistorted with it)" if lens
+                 else ", no lens distortion"))
     summary = {"source": str(args.source), "frames": n, "registered": len(frames), "dropped": posed.dropped,
                "matching": posed.sfm.matching, "points": len(posed.sfm.points), "scale_source": posed.scale_source,
-               "scale": posed.scale, "timings_s": {k: round(v, 3) for k, v in timings.items()}}
+               "scale": posed.scale, "camera": camera, "timings_s": {k: round(v, 3) for k, v in timings.items()}}
     if posed.alignment is not None:
         a = posed.alignment
         extent = trajectory_extent([f.pose_c2w for f in loaded.frames])
@@ -102,6 +113,18 @@ def run(args: argparse.Namespace) -> int:
     (out / "poses.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(f"wrote {tum}, {posed.sfm.model_dir}/ (COLMAP binary model), {out / 'poses.json'}")
     return 0
+
+
+def _camera_summary(sfm) -> dict:
+    """The first registered image's camera for poses.json: K (project pixel convention) and its lens, if any."""
+    import numpy as np
+
+    first = int(np.flatnonzero(sfm.registered)[0])
+    lens = sfm.distortion[first] if sfm.distortion else None
+    camera = {"K": np.round(sfm.K[first], 6).tolist()}
+    if lens is not None:
+        camera.update(distortion_model=lens[0], D=[float(d) for d in lens[1]])
+    return camera
 
 
 def _named(source, exc: Exception) -> str:

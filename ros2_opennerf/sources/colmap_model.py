@@ -7,6 +7,7 @@ from pathlib import Path
 from opennerf_core.sfm.errors import SfmError
 from opennerf_core.sfm.model_io import find_model_dir, read_model, registered_images
 from ros2_opennerf.sources.base import FolderFrames, SourceError, make_frame, read_depth_png, read_rgb
+from ros2_opennerf.sources.lens import undistort_frame
 
 
 def is_colmap_folder(path: str | Path) -> bool:
@@ -47,7 +48,8 @@ def read_colmap_folder(path: str | Path, image_dir: str | Path | None = None) ->
                               f"{image.size[0]}x{image.size[1]}")
         depth_file = depth_dir / f"{Path(name).stem}.png"
         depth = read_depth_png(depth_file, rgb.shape[:2]) if depth_file.is_file() else None
-        frames.append(make_frame(i, rgb, K=image.K, pose_c2w=image.pose_c2w, depth=depth))
+        frame = make_frame(i, rgb, K=image.K, pose_c2w=image.pose_c2w, depth=depth)
+        frames.append(frame if image.distortion is None else undistort_frame(frame, *image.distortion, where=str(file)))
         names.append(name)
         paths.append(file)
     return FolderFrames(kind="colmap", path=path, frames=frames, names=names, image_paths=paths, image_dir=image_dir,

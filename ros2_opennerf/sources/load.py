@@ -15,6 +15,7 @@ import numpy as np
 from opennerf_core.sfm import PosedFrames, SfmOptions, pose_frames_from_model, pose_frames_with_sfm
 from opennerf_core.types import Frame, SceneLabels
 from ros2_opennerf.sources import SourceError, is_bag, open_folder
+from ros2_opennerf.sources.lens import undistorted
 
 
 @dataclass
@@ -76,10 +77,18 @@ def posed_by_sfm(loaded: LoadedFrames, options: SfmOptions, workdir: Path, model
     if len(loaded.frames) < options.min_registered:
         raise SourceError(f"{len(loaded.frames)} frames; structure from motion needs at least "
                           f"{options.min_registered}")
-    return pose_frames_with_sfm(loaded.frames, images=loaded.image_paths, names=loaded.names, options=options,
-                                workdir=workdir, model_dir=model_dir, progress=progress)
+    posed = pose_frames_with_sfm(loaded.frames, images=loaded.image_paths, names=loaded.names, options=options,
+                                 workdir=workdir, model_dir=model_dir, progress=progress)
+    return undistorted(posed, _posed_names(loaded, posed))
 
 
 def posed_by_model(loaded: LoadedFrames, model_path: Path) -> PosedFrames:
-    """The frames posed by a COLMAP model written before (``--poses colmap:DIR``, e.g. by ``opennerf poses``)."""
-    return pose_frames_from_model(loaded.frames, loaded.names, model_path)
+    """The frames posed by a COLMAP model written before (``--poses colmap:DIR``, e.g. by ``opennerf poses``),
+    undistorted where the model's camera has a lens."""
+    posed = pose_frames_from_model(loaded.frames, loaded.names, model_path)
+    return undistorted(posed, _posed_names(loaded, posed))
+
+
+def _posed_names(loaded: LoadedFrames, posed: PosedFrames) -> list[str]:
+    dropped = set(posed.dropped)
+    return [name for i, name in enumerate(loaded.names) if i not in dropped]

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-import msg_adapters
 from ros2_opennerf.sources.base import FolderFrames, SourceError, make_frame, read_depth_png, read_rgb
+from ros2_opennerf.sources.lens import undistort_frame
 
 OPENGL_TO_OPTICAL = np.diag([1.0, -1.0, -1.0, 1.0])
 """Right-multiplied onto an OpenGL camera-to-world pose: the optical (REP 103) camera-to-world pose."""
@@ -113,12 +113,8 @@ def read_transforms_json(path: str | Path) -> FolderFrames:
         depth = None
         if entry.get("depth_file_path"):
             depth = read_depth_png(base / str(entry["depth_file_path"]), (h, w))
-        if np.any(D != 0):
-            camera = msg_adapters.CameraModel(K=K, width=w, height=h, distortion_model="plumb_bob", D=D)
-            rgb, K = msg_adapters.undistort_image(rgb, camera)
-            if depth is not None:
-                depth = msg_adapters.undistort_image(depth, camera, interpolation="nearest")[0]
-        frames.append(make_frame(i, rgb, K=K, pose_c2w=pose, depth=depth))
+        frame = make_frame(i, rgb, K=K, pose_c2w=pose, depth=depth)
+        frames.append(undistort_frame(frame, "plumb_bob", D, where=where) if np.any(D != 0) else frame)
         paths.append(image_path)
         names.append(str(image_path.relative_to(base)))
     return FolderFrames(kind="nerfstudio", path=path, frames=frames, names=names, image_paths=paths, image_dir=base,

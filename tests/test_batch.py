@@ -19,7 +19,8 @@ import pytest
 from conftest import REPO, run_cli
 
 from ros2_opennerf import cli
-from ros2_opennerf.batch import MARKER, SUMMARY, WORK_DIR, BatchError, plan_jobs, read_replay_results, source_name
+from ros2_opennerf.batch import MARKER, SUMMARY, WORK_DIR, BatchError, plan_jobs, source_name
+from ros2_opennerf.batch_results import read_replay_results
 
 REPLAY_OPTIONS = ["--iters", "2", "--max-frames", "6", "--holdout-every", "3", "--query", "mug"]
 """Options every tiny job gets (replay's own, passed through by batch)."""

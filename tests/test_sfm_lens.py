@@ -165,6 +165,8 @@ def test_a_colmap_model_with_a_distorted_camera_is_read_undistorted(tmp_path):
     model.write(root / "sparse" / "0")
     loaded = load_frames(root)
     assert len(loaded.frames) == 3
+    # the files are not the images the frames hold: structure from motion (--poses colmap) must read the frames
+    assert loaded.image_paths is None
     np.testing.assert_allclose(loaded.frames[0].K, K, atol=1e-9)
     expected = cv2.remap(distorted[1], *cv2.initUndistortRectifyMap(K, D, np.eye(3), K, (200, 150), cv2.CV_32FC1),
                          cv2.INTER_LINEAR)

@@ -40,6 +40,9 @@ class FolderFrames:
     """What the poses came from ("transforms.json", "the COLMAP model", "pose files"); "" when there are none."""
     labels: SceneLabels = field(default_factory=SceneLabels)
     """Object names (folders carry no annotations: empty)."""
+    undistorted: bool = False
+    """Some frames' images were undistorted on reading (a camera with a lens): their files are not the images the
+    frames hold, so structure from motion must read the frames' arrays, not :attr:`image_paths`."""
 
     @property
     def has_poses(self) -> bool:

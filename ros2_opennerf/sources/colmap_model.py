@@ -53,4 +53,5 @@ def read_colmap_folder(path: str | Path, image_dir: str | Path | None = None) ->
         names.append(name)
         paths.append(file)
     return FolderFrames(kind="colmap", path=path, frames=frames, names=names, image_paths=paths, image_dir=image_dir,
+                        undistorted=any(images[name].distortion is not None for name in names),
                         poses_from="the COLMAP model")

@@ -62,7 +62,8 @@ def load_frames(path: str | Path, topics=None, max_frames: int | None = None) ->
     folder = open_folder(path)
     n = len(folder.frames) if max_frames is None else min(max_frames, len(folder.frames))
     return LoadedFrames(kind=folder.kind, frames=folder.frames[:n], names=folder.names[:n],
-                        image_paths=folder.image_paths[:n], labels=folder.labels, poses_from=folder.poses_from)
+                        image_paths=None if folder.undistorted else folder.image_paths[:n], labels=folder.labels,
+                        poses_from=folder.poses_from)
 
 
 def posed_by_sfm(loaded: LoadedFrames, options: SfmOptions, workdir: Path, model_dir: Path | None,

@@ -97,6 +97,7 @@ def read_transforms_json(path: str | Path) -> FolderFrames:
             raise SourceError(f"{file}: frames[{n}] needs 'file_path' and 'transform_matrix'")
     entries = sorted(entries, key=lambda e: str(e["file_path"]))
     frames, names, paths = [], [], []
+    undistorted = False
     for i, entry in enumerate(entries):
         where = f"{file}: frame {entry['file_path']}"
         image_path = _resolve(base, str(entry["file_path"]))
@@ -114,8 +115,9 @@ def read_transforms_json(path: str | Path) -> FolderFrames:
         if entry.get("depth_file_path"):
             depth = read_depth_png(base / str(entry["depth_file_path"]), (h, w))
         frame = make_frame(i, rgb, K=K, pose_c2w=pose, depth=depth)
+        undistorted |= bool(np.any(D != 0))
         frames.append(undistort_frame(frame, "plumb_bob", D, where=where) if np.any(D != 0) else frame)
         paths.append(image_path)
         names.append(str(image_path.relative_to(base)))
     return FolderFrames(kind="nerfstudio", path=path, frames=frames, names=names, image_paths=paths, image_dir=base,
-                        poses_from="transforms.json")
+                        undistorted=undistorted, poses_from="transforms.json")

@@ -45,14 +45,20 @@ k1, k2 are plumb_bob's k1, k2 with the rest 0; OPENCV is plumb_bob (k1 k2 p1 p2)
 rational_polynomial (k1 k2 p1 p2 k3 k4 k5 k6); OPENCV_FISHEYE is equidistant (k1..k4)."""
 
 
+def _supported_model(camera) -> str:
+    """The camera's model name; ValueError naming it and the supported ones when it is not in
+    :data:`COLMAP_LENS_MODELS`."""
+    if camera.model_name not in COLMAP_LENS_MODELS:
+        raise ValueError(f"COLMAP camera {camera.camera_id}: model {camera.model_name}; expected one of "
+                         f"{', '.join(COLMAP_LENS_MODELS)} (undistort the model first, e.g. with `colmap "
+                         "image_undistorter`)")
+    return camera.model_name
+
+
 def colmap_camera_distortion(camera) -> tuple[str, np.ndarray] | None:
     """A pycolmap ``Camera`` -> (CameraInfo ``distortion_model``, D) of its lens, or None for a pinhole camera
     (or a lens model whose coefficients are all 0). ValueError for a model not in :data:`COLMAP_LENS_MODELS`."""
-    name = camera.model_name
-    if name not in COLMAP_LENS_MODELS:
-        raise ValueError(f"COLMAP camera {camera.camera_id}: model {name}; expected one of "
-                         f"{', '.join(COLMAP_LENS_MODELS)} (undistort the model first, e.g. with `colmap "
-                         "image_undistorter`)")
+    name = _supported_model(camera)
     ros_model = COLMAP_LENS_MODELS[name]
     if ros_model is None:
         return None
@@ -75,7 +81,7 @@ def colmap_camera_to_K(camera) -> np.ndarray:
 
     ValueError for a model not in :data:`COLMAP_LENS_MODELS`, or for focal lengths or a size that are not positive
     and finite (a corrupt model: pycolmap reads what it can, zeros included, without complaint)."""
-    colmap_camera_distortion(camera)  # the model is one of ours
+    _supported_model(camera)
     fx, fy = float(camera.focal_length_x), float(camera.focal_length_y)
     if not (np.isfinite([fx, fy]).all() and fx > 0 and fy > 0 and camera.width > 0 and camera.height > 0):
         raise ValueError(

@@ -7,8 +7,10 @@ images, a narrow view: on the demo's 200x150 renders a lens of k1 = -0.1 fits as
 guess. So the model is bundle-adjusted once more as a pinhole (coefficients 0, focal length refined), and the lens
 is kept only when it explains the observations clearly better: a mean reprojection error at most
 ``SfmOptions.lens_max_error_ratio`` (0.9) of the pinhole's. On openMVG's Sceaux Castle (11 photographs, 2832x2128)
-the lens (k = -0.16) gives 0.69 px against the pinhole's 1.56 px, and a focal length 2.3 % from the dataset's
-calibration against 5.6 %.
+the lens (k = -0.16) gives 0.69 px against the re-adjusted pinhole's 1.55 px, and a focal length 2.3 % from the
+dataset's calibration against 5.6 % (a pinhole model mapped on its own: 1.15 px, 6.5 %). Measured with `opennerf
+poses` on the folder (2026-12-25), not by a bench; the demo figures come from ``tests/test_sfm_lens.py``'s scene at
+36 frames (a probe) and 24 (the test).
 """
 
 from __future__ import annotations

@@ -153,17 +153,16 @@ def run_sfm(
         result = sfm_result(reconstruction, prepared.names, matching, {})
         if matching.startswith("sequential"):
             result = unfolded(result, options, database, prepared, work, pipeline)
-        if cameras is None and has_lens_coefficients(result.reconstruction):
-            chosen, result.lens = choose_lens(result.reconstruction, options.lens_max_error_ratio)
-            if chosen is not result.reconstruction:
-                again = sfm_result(chosen, prepared.names, matching, {})
-                result.reconstruction, result.poses_c2w, result.registered = chosen, again.poses_c2w, again.registered
-                result.K, result.points, result.distortion = again.K, again.points, again.distortion
+        mapped = result.reconstruction
+        if cameras is None and has_lens_coefficients(mapped):  # the pinhole re-adjusted instead, unless the lens pays
+            result.reconstruction, result.lens = choose_lens(mapped, options.lens_max_error_ratio)
         result.timings = {**prepared.timings, "mapping": time.monotonic() - t0}
         reconstruction = result.reconstruction
         if prepared.scale > 1:  # mapped on upsampled images: back to the input's pixels
             to_input_pixels(reconstruction, prepared.scale)
+        if reconstruction is not mapped or prepared.scale > 1:
             again = sfm_result(reconstruction, prepared.names, matching, {})
+            result.poses_c2w, result.registered = again.poses_c2w, again.registered
             result.K, result.points, result.distortion = again.K, again.points, again.distortion
         if int(result.registered.sum()) < options.min_registered:
             raise TooFewRegisteredError(

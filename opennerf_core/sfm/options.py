@@ -47,9 +47,8 @@ class SfmOptions:
     camera_model: str = "SIMPLE_RADIAL"
     """Camera model when no intrinsics are given (one shared camera, focal length and any lens coefficients
     refined): SIMPLE_RADIAL (COLMAP's default for an unknown camera: one radial coefficient), RADIAL, OPENCV,
-    SIMPLE_PINHOLE or PINHOLE. A photograph's lens bends rays (11 photos of openMVG's Sceaux Castle: k = -0.16,
-    reprojection error 0.69 px against 1.15 px as a pinhole, focal length 2.3 % from the dataset's calibration
-    against 6.5 %); the posed frames are then undistorted with the estimated lens (``distortion`` of
+    SIMPLE_PINHOLE or PINHOLE. A photograph's lens bends rays (measured in :mod:`opennerf_core.sfm.lens`); the
+    posed frames are then undistorted with the estimated lens (``distortion`` of
     :class:`SfmResult`), where the lens is kept (:attr:`lens_max_error_ratio`). Given intrinsics (CameraInfo, whose
     images are rectified) are always a fixed PINHOLE."""
     lens_max_error_ratio: float = 0.9

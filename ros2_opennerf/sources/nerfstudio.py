@@ -115,8 +115,9 @@ def read_transforms_json(path: str | Path) -> FolderFrames:
         if entry.get("depth_file_path"):
             depth = read_depth_png(base / str(entry["depth_file_path"]), (h, w))
         frame = make_frame(i, rgb, K=K, pose_c2w=pose, depth=depth)
-        undistorted |= bool(np.any(D != 0))
-        frames.append(undistort_frame(frame, "plumb_bob", D, where=where) if np.any(D != 0) else frame)
+        lens = bool(np.any(D != 0))
+        undistorted |= lens
+        frames.append(undistort_frame(frame, "plumb_bob", D, where=where) if lens else frame)
         paths.append(image_path)
         names.append(str(image_path.relative_to(base)))
     return FolderFrames(kind="nerfstudio", path=path, frames=frames, names=names, image_paths=paths, image_dir=base,
